@@ -1,0 +1,301 @@
+"""The object users hold: :func:`build` makes an :class:`Accel`; it answers
+:meth:`Accel.intersect` (closest hit) and :meth:`Accel.occluded` (any hit).
+
+Units and conventions: positions and ``t`` are in world units, ``t`` measured in
+multiples of the direction vector (directions need not be normalised); a hit counts for
+``0 < t < tmax``; ``prim`` is the row of ``faces`` that was hit (-1 on a miss);
+``u, v`` are Mitsuba's barycentrics, ``p = (1-u-v) p0 + u p1 + v p2``.
+
+Memory layout (apart from the algorithms that build and query it, as in Embree):
+``px, py, pz``: world-space vertices per triangle corner (9 floats per triangle);
+``frag_tri, frag_wmin, frag_wmax``: fragments, pixel-sorted (``abuffer``) or
+node-sorted (``pit``); ``pix_count, pix_offset``: per pixel (``abuffer``);
+``entry`` and the node arrays of :mod:`.trees` (``pit``); ``near_tris``: the near list.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+
+import drjit as dr
+import numpy as np
+
+from . import fragments as _frag
+from .trees import build_pit
+from .variant import backend, types
+from .walk import NONE, query
+
+T = types()
+METHODS = ("pit", "abuffer")
+MAX_RESOLUTION = 16384
+
+
+class BudgetError(MemoryError):
+    """The build would need more memory than ``max_bytes`` allows; nothing was allocated
+    for the stage that would not fit."""
+
+
+def default_max_bytes() -> int:
+    """Half of physical memory, at most 16 GiB (override with ``APIT_MAX_BYTES``)."""
+    env = os.environ.get("APIT_MAX_BYTES")
+    if env:
+        return int(float(env))
+    try:
+        phys = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError):
+        phys = 8 << 30
+    return int(min(phys // 2, 16 << 30))
+
+
+def _gib(b: float) -> str:
+    return f"{b / 2**30:.2f} GiB"
+
+
+@dataclass
+class Hits:
+    """Per-ray closest-hit results (Dr.Jit arrays; ``numpy.asarray`` converts them)."""
+    t: object
+    prim: object
+    u: object
+    v: object
+    capped: object
+    counters: dict = field(default_factory=dict)
+
+    def numpy(self) -> dict:
+        out = {k: np.asarray(getattr(self, k)) for k in ("t", "prim", "u", "v", "capped")}
+        out.update({k: np.asarray(v) for k, v in self.counters.items()})
+        return out
+
+
+class Accel:
+    """A built A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
+
+    Build with :func:`build`. ``stats`` holds fragments, nodes, bytes, tree heights,
+    empty pixels, near/degenerate/non-finite triangle counts and per-phase build times.
+    """
+
+    def __init__(self):
+        self.stats: dict = {}
+
+    # --- queries -------------------------------------------------------------
+    def _rays(self, origins, directions, tmax):
+        o = _as_array3f(origins, "origins")
+        d = _as_array3f(directions, "directions")
+        if dr.width(o) != dr.width(d):
+            raise ValueError(f"origins has {dr.width(o)} rays but directions has {dr.width(d)}")
+        if isinstance(tmax, (int, float)):
+            tm = dr.full(T.Float, float(tmax), dr.width(o))
+        else:
+            tm = T.Float(np.asarray(tmax, dtype=np.float32)) if isinstance(tmax, np.ndarray) else T.Float(tmax)
+        return o, d, tm
+
+    def intersect(self, origins, directions, tmax=float("inf"), counters: bool = False) -> Hits:
+        """Closest hit of each ray ``origins + t * directions`` with ``0 < t < tmax``.
+
+        ``origins``/``directions``: NumPy (R, 3) or Dr.Jit Array3f. With ``counters``,
+        ``Hits.counters`` holds per-ray ``frusta``, ``nodes``, ``fragments`` (examined)
+        and ``tests`` (triangle tests); without, the kernel does not compute them.
+        """
+        o, d, tm = self._rays(origins, directions, tmax)
+        r = query(self, o, d, tm, any_hit=False, counters=counters)
+        prim = dr.select(r["prim"] == NONE, T.Int32(-1), T.Int32(r["prim"]))
+        cnt = {k: r[k] for k in ("frusta", "nodes", "fragments", "tests") if k in r}
+        return Hits(r["t"], prim, r["u"], r["v"], r["capped"], cnt)
+
+    def occluded(self, origins, directions, tmax=float("inf")):
+        """True where the ray hits anything with ``0 < t < tmax`` (stops at the first hit)."""
+        o, d, tm = self._rays(origins, directions, tmax)
+        r = query(self, o, d, tm, any_hit=True, counters=False)
+        return r["prim"] != NONE
+
+    def __repr__(self):
+        s = self.stats
+        return (f"Accel(method={self.method!r}, resolution={self.resolution}, "
+                f"triangles={s.get('triangles')}, fragments={s.get('fragments')}, "
+                f"nodes={s.get('nodes')}, bytes={s.get('bytes')})")
+
+
+def _as_array3f(x, name):
+    if isinstance(x, np.ndarray) or isinstance(x, (list, tuple)):
+        a = np.asarray(x, dtype=np.float32)
+        if a.ndim != 2 or a.shape[1] != 3:
+            raise ValueError(f"{name}: expected shape (R, 3), got {a.shape}")
+        return T.Array3f(np.ascontiguousarray(a.T))
+    return T.Array3f(x)
+
+
+def _validate(vertices, faces, center, resolution, method):
+    if method not in METHODS:
+        raise ValueError(f"method={method!r}: expected one of {METHODS}")
+    if not isinstance(resolution, (int, np.integer)) or not 1 <= resolution <= MAX_RESOLUTION:
+        raise ValueError(f"resolution={resolution!r}: expected an integer in [1, {MAX_RESOLUTION}]")
+    v = np.asarray(vertices)
+    if v.ndim == 1 and v.size % 3 == 0:
+        v = v.reshape(-1, 3)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices: expected shape (V, 3), got {v.shape}")
+    f = np.asarray(faces)
+    if f.ndim == 1 and f.size % 3 == 0:
+        f = f.reshape(-1, 3)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces: expected shape (F, 3), got {f.shape}")
+    if f.size and not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces: expected integer indices, got dtype {f.dtype}")
+    if f.size and (f.min() < 0 or f.max() >= len(v)):
+        bad = int(np.nonzero((f < 0).any(1) | (f >= len(v)).any(1))[0][0])
+        raise ValueError(f"faces: row {bad} = {f[bad].tolist()} indexes outside [0, {len(v)}) vertices")
+    if len(f) >= 2**31 // 3:
+        raise ValueError(f"faces: {len(f)} triangles exceed the limit of {2**31 // 3 - 1}")
+    c = np.asarray(center, dtype=np.float32).reshape(-1)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ValueError(f"center: expected 3 finite numbers, got {np.asarray(center).tolist()}")
+    return v.astype(np.float32), f.astype(np.int64), c
+
+
+def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *,
+          max_bytes: int | None = None, nonfinite: str = "error", pad_uv: float = 2e-5,
+          pad_w_rel: float = 1e-5, near_rel: float = 1e-4) -> Accel:
+    """Build the A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
+
+    :param vertices: float32 (V, 3) world positions.
+    :param faces: int (F, 3) vertex indices; ``prim`` in query results is a row of it.
+    :param center: the cube's centre ``c`` (the observer), world units.
+    :param resolution: N, pixels per cube-face side (6 N^2 frusta in all).
+    :param max_bytes: memory budget of the build; the estimate is checked before each
+        large allocation and :class:`BudgetError` names both figures. Default:
+        :func:`default_max_bytes`.
+    :param nonfinite: ``"error"`` (default) raises on triangles with a NaN/inf vertex;
+        ``"exclude"`` leaves them out and counts them in ``stats["nonfinite_triangles"]``.
+    :param pad_uv: padding of pixel bounds in face coordinates (face spans 2).
+    :param pad_w_rel: relative padding of fragment (and ray) depth intervals.
+    :param near_rel: triangles reaching within ``near_rel * extent`` of the centre
+        (extent: largest vertex distance from it) go to the near list.
+
+    Degenerate (zero-area) triangles can never be hit by the watertight test; they are
+    left out and counted in ``stats["degenerate_triangles"]``.
+    """
+    t_all = time.perf_counter()
+    phases = {}
+    v, f, c = _validate(vertices, faces, center, resolution, method)
+    n = int(resolution)
+    max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
+    nt = len(f)
+    npix = 6 * n * n
+
+    # --- input triage (explicit, counted) ---
+    t0 = time.perf_counter()
+    tri = v[f] if nt else np.zeros((0, 3, 3), np.float32)  # (F, 3 corners, 3)
+    finite = np.isfinite(tri).all(axis=(1, 2))
+    n_nonfinite = int((~finite).sum())
+    if n_nonfinite and nonfinite == "error":
+        first = int(np.nonzero(~finite)[0][0])
+        raise ValueError(
+            f"vertices: {n_nonfinite} triangle(s) have a NaN or infinite vertex (first: face "
+            f"{first} = {f[first].tolist()}); fix the mesh or pass nonfinite='exclude' to leave "
+            f"them out (they are then counted in stats['nonfinite_triangles'])")
+    if nonfinite not in ("error", "exclude"):
+        raise ValueError(f"nonfinite={nonfinite!r}: expected 'error' or 'exclude'")
+    tri = np.where(finite[:, None, None], tri, 0.0).astype(np.float32)
+    e1 = tri[:, 1].astype(np.float64) - tri[:, 0]
+    e2 = tri[:, 2].astype(np.float64) - tri[:, 0]
+    degenerate = finite & ~np.any(np.cross(e1, e2) != 0, axis=1)
+    usable = finite & ~degenerate
+    q = (tri - c).astype(np.float32)  # float32, as the walk computes o - c
+    extent = float(np.abs(q[usable]).max() * np.sqrt(3.0)) if usable.any() else 1.0
+    extent = extent if extent > 0 else 1.0
+    near_radius = float(near_rel * extent)
+    pad_w_abs = float(1e-6 * extent)
+
+    est0 = nt * (6 * _frag.BYTES_PER_PAIR + 80) + npix * 16
+    if est0 > max_bytes:
+        raise BudgetError(
+            f"build(resolution={n}, {nt} triangles): the per-pixel arrays and triangle pairs "
+            f"alone need about {_gib(est0)}, over the budget max_bytes={_gib(max_bytes)}")
+
+    acc = Accel()
+    acc.method, acc.resolution = method, n
+    acc.center = tuple(float(x) for x in c)
+    flat = tri.reshape(-1, 3)
+    acc.px, acc.py, acc.pz = (T.Float(np.ascontiguousarray(flat[:, k])) for k in range(3))
+    qf = q.reshape(-1, 3)
+    qx, qy, qz = (T.Float(np.ascontiguousarray(qf[:, k])) for k in range(3))
+    ids = T.UInt32(np.nonzero(usable)[0].astype(np.uint32))
+    dr.eval(acc.px, acc.py, acc.pz, qx, qy, qz, ids)
+    dr.sync_thread()
+    phases["upload"] = (time.perf_counter() - t0) * 1e3
+
+    # --- 1. pairs: (triangle, face) -> candidate pixel rectangles, near list ---
+    t0 = time.perf_counter()
+    *pairs, near_mask = _frag.build_pairs(qx, qy, qz, ids, n, pad_uv, near_radius)
+    near = dr.compress(near_mask)
+    acc.near_tris = dr.gather(T.UInt32, ids, near) if dr.width(near) else dr.zeros(T.UInt32, 1)
+    acc.near_count = int(dr.width(near))
+    candidates = int(dr.sum(pairs[5])[0]) if dr.width(pairs[5]) else 0
+    dr.sync_thread()
+    phases["pairs"] = (time.perf_counter() - t0) * 1e3
+
+    est = est0 + candidates * _frag.BYTES_PER_CANDIDATE
+    if est > max_bytes:
+        raise BudgetError(
+            f"build(resolution={n}, {nt} triangles): {candidates:,} candidate (triangle, pixel) "
+            f"pairs need about {_gib(est)}, over the budget max_bytes={_gib(max_bytes)}; lower "
+            f"the resolution or raise max_bytes")
+    if candidates >= 2**32 - 1:
+        raise BudgetError(f"build(resolution={n}): {candidates:,} candidate pairs exceed 2^32-1")
+
+    # --- 2+3. candidates -> exact clipped fragments, sorted by pixel ---
+    t0 = time.perf_counter()
+    (frag_tri, frag_pixel, wmin, wmax), _ = _frag.build_candidates(
+        qx, qy, qz, pairs, n, pad_uv, pad_w_rel, pad_w_abs)
+    dr.sync_thread()
+    phases["fragments"] = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    count, offset = _frag.pixel_offsets(frag_pixel, npix)
+    dr.sync_thread()
+    phases["scan"] = (time.perf_counter() - t0) * 1e3
+    nfrag = int(dr.width(frag_tri))
+    del qx, qy, qz
+
+    acc.near_radius = near_radius
+    acc.pad_w_rel, acc.pad_w_abs = pad_w_rel, pad_w_abs
+    stats = dict(method=method, resolution=n, triangles=nt, candidates=candidates,
+                 fragments=nfrag, near_triangles=acc.near_count,
+                 degenerate_triangles=int(degenerate.sum()), nonfinite_triangles=n_nonfinite,
+                 empty_pixels=int(dr.count(count == 0)[0]) if npix else 0, pixels=npix,
+                 max_fragments_per_pixel=int(dr.max(count)[0]) if npix else 0,
+                 near_radius=near_radius, backend=backend())
+    if method == "abuffer":
+        acc.frag_tri, acc.frag_wmin, acc.frag_wmax = frag_tri, wmin, wmax
+        acc.pix_count, acc.pix_offset = count, offset
+        stats.update(nodes=0, max_height=0, mean_height=0.0)
+        nbytes = nfrag * 12 + npix * 8
+    else:
+        t0 = time.perf_counter()
+        tr = build_pit(frag_pixel, wmin, wmax, count, offset, npix)
+        o = tr.order
+        acc.frag_tri = dr.gather(T.UInt32, frag_tri, o)
+        acc.frag_wmin = dr.gather(T.Float, wmin, o)
+        acc.frag_wmax = dr.gather(T.Float, wmax, o)
+        acc.entry, acc.disc, acc.left, acc.right, acc.parent = tr.entry, tr.disc, tr.left, tr.right, tr.parent
+        acc.node_begin, acc.node_count, acc.node_depth = tr.frag_begin, tr.frag_count, tr.depth
+        dr.eval(acc.frag_tri, acc.frag_wmin, acc.frag_wmax)
+        dr.sync_thread()
+        phases["trees"] = (time.perf_counter() - t0) * 1e3
+        nnodes = int(dr.count(tr.frag_count > 0)[0]) if nfrag else 0
+        # Per-pixel tree height = 1 + deepest node of the pixel.
+        heights = dr.zeros(T.UInt32, npix)
+        if nnodes:
+            node_pixel = dr.gather(T.UInt32, frag_pixel, dr.gather(T.UInt32, o, tr.frag_begin))
+            dr.scatter_reduce(dr.ReduceOp.Max, heights, tr.depth + 1, node_pixel, tr.frag_count > 0)
+        nonempty = npix - stats["empty_pixels"]
+        stats.update(nodes=nnodes, max_height=int(dr.max(heights)[0]) if nnodes else 0,
+                     mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
+                     insertion_order="increasing triangle index within each pixel")
+        nbytes = nfrag * 12 + npix * 4 + nnodes * 24
+    nbytes += nt * 36 + acc.near_count * 4
+    stats["bytes"] = int(nbytes)
+    phases["total"] = (time.perf_counter() - t_all) * 1e3
+    stats["build_ms"] = phases
+    acc.stats = stats
+    return acc

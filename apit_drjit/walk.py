@@ -1,0 +1,268 @@
+"""Ray queries: walk the pixel frusta in order of t (apit.md section 5).
+
+One symbolic Dr.Jit loop per query. Each iteration a lane may (1) step to the next
+frustum when its current one is exhausted, (2) take one step of the pre-order walk of
+that pixel's tree (``pit``; parent links, no stack), and (3) examine one fragment and
+run the watertight triangle test on it. Invariants:
+
+* The frusta visited partition the ray's parameter range ``[0, tmax)``: each starts
+  where the previous one ended (``t_in = t_out``), and the crossing parameter of a plane
+  is computed from the same coefficients on both sides.
+* The walk stops when the best hit so far lies before the start of the next frustum, at
+  ``tmax``, or when the ray stays in its frustum forever (``t_out = inf``).
+* Inside the ball of radius ``near_radius`` around the centre (where the projection is
+  ill-conditioned) there is no frustum walk: every triangle that reaches into that ball
+  is on the near list, which every ray tests first; the walk jumps across the ball. Rays
+  that start at the centre (primary rays) therefore start directly in the frustum of
+  their direction, with depth interval [0, inf).
+* A frustum-step cap (``12 N + 16``, more than any arc on the cube can cross) guards
+  against an endless walk; rays that reach it are flagged (``capped``), never silent.
+
+Counters (frusta, nodes, fragments examined, triangle tests) exist only when asked for:
+without them the loop state and the kernel do not contain them.
+"""
+from __future__ import annotations
+
+import drjit as dr
+
+from .cube import (comp, dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
+                   to_face)
+from .triangle import intersect_triangle, ray_setup
+from .variant import types
+
+T = types()
+INF = float("inf")
+NONE = 0xFFFFFFFF
+FROM_PARENT, FROM_LEFT, FROM_RIGHT = 0, 1, 2
+
+
+def _tri_vertices(data, tri, active):
+    out = []
+    for c in range(3):
+        idx = tri * 3 + c
+        out.append(T.Array3f(dr.gather(T.Float, data.px, idx, active),
+                             dr.gather(T.Float, data.py, idx, active),
+                             dr.gather(T.Float, data.pz, idx, active)))
+    return out
+
+
+def query(data, o, d, tmax, any_hit: bool, counters: bool):
+    """Closest hit (``any_hit=False``) or first hit of rays ``o + t d``, ``0 < t < tmax``.
+
+    ``data`` is an :class:`apit_drjit.accel.Accel`'s array bundle. Returns a dict of
+    Dr.Jit arrays: ``t``, ``prim`` (UInt32, NONE on a miss), ``u``, ``v``, ``capped``
+    and, with ``counters``, ``frusta``, ``nodes``, ``fragments``, ``tests``.
+    """
+    n = data.resolution
+    pit = data.method == "pit"
+    c = T.Array3f(*data.center)
+    q0 = o - c
+    dd = dr.squared_norm(d)
+    valid = (dd > 0) & dr.isfinite(dd) & dr.all(dr.isfinite(q0)) & ~dr.isnan(tmax)
+    rs = ray_setup(o, d)
+
+    best_t = dr.select(valid, T.Float(tmax), T.Float(0.0))
+    best_prim = dr.full(T.UInt32, NONE, dr.width(best_t))
+    best_u = dr.zeros(T.Float, dr.width(best_t))
+    best_v = dr.zeros(T.Float, dr.width(best_t))
+    active = T.Bool(valid)
+
+    # --- Near list: triangles reaching within near_radius of the centre ---
+    if data.near_count:
+        k = T.UInt32(0)
+
+        def near_body(k, best_t, best_prim, best_u, best_v, active):
+            tri = dr.gather(T.UInt32, data.near_tris, k)
+            p0, p1, p2 = _tri_vertices(data, tri, active)
+            hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, active)
+            best_t = dr.select(hit, t, best_t)
+            best_prim = dr.select(hit, tri, best_prim)
+            best_u = dr.select(hit, u, best_u)
+            best_v = dr.select(hit, v, best_v)
+            if any_hit:
+                active &= ~hit
+            return k + 1, best_t, best_prim, best_u, best_v, active
+
+        k, best_t, best_prim, best_u, best_v, active = dr.while_loop(
+            (k, best_t, best_prim, best_u, best_v, active),
+            lambda k, bt, bp, bu, bv, a: a & (k < data.near_count), near_body)
+        active = T.Bool(valid) & (best_prim == NONE) if any_hit else T.Bool(valid)
+
+    # --- The ball around the centre: where the walk starts or jumps ---
+    inv_dd = dr.rcp(dd)
+    t_c = -dr.dot(q0, d) * inv_dd
+    perp = dr.fma(d, t_c, q0)
+    dist2 = dr.squared_norm(perp)
+    r2 = data.near_radius * data.near_radius
+    half = dr.sqrt(dr.maximum(r2 - dist2, 0.0) * inv_dd)
+    has_ball = valid & (dist2 < r2) & (t_c + half > 0)
+    tb0 = t_c - half
+    tb1 = t_c + half
+    start_in_ball = has_ball & (tb0 <= 0)
+    pending_jump = has_ball & (tb0 > 0)
+    q_start = dr.select(start_in_ball, dr.fma(d, tb1 - t_c, perp), q0)
+    t_start = dr.select(start_in_ball, tb1, 0.0)
+    active &= t_start < best_t
+
+    def frustum_exit(f, i, j, t_in):
+        """(t_out, exit plane 0..3 or 4, z0, zd) of pixel (f, i, j)."""
+        x0, y0, z0 = to_face(q0, f)
+        xd, yd, zd = to_face(d, f)
+        u0, u1 = pixel_bounds(i, n)
+        v0, v1 = pixel_bounds(j, n)
+        P0 = pixel_planes(x0, y0, z0, u0, u1, v0, v1)
+        Pd = pixel_planes(xd, yd, zd, u0, u1, v0, v1)
+        t_out = T.Float(INF)
+        m_out = T.UInt32(4)
+        for m in range(4):
+            tm = dr.select(Pd[m] < 0, -P0[m] / Pd[m], INF)
+            better = tm < t_out
+            t_out = dr.select(better, tm, t_out)
+            m_out = dr.select(better, T.UInt32(m), m_out)
+        return dr.maximum(t_out, t_in), m_out, z0, zd
+
+    def enter_point(q):
+        f = dominant_face(q)
+        i, j = pixel_of_face(q, f, n)
+        return f, i, j
+
+    f, i, j = enter_point(q_start)
+    t_in = T.Float(t_start)
+    t_out, m_out, z0, zd = frustum_exit(f, i, j, t_in)
+    pixel = (f * n + j) * n + i
+    if pit:
+        node = dr.gather(T.Int32, data.entry, pixel, active)
+        from_ = T.UInt32(FROM_PARENT)
+        fcur = T.UInt32(0)
+        fend = T.UInt32(0)
+    else:
+        node = T.Int32(-1)
+        from_ = T.UInt32(0)
+        fcur = dr.gather(T.UInt32, data.pix_offset, pixel, active)
+        fend = fcur + dr.gather(T.UInt32, data.pix_count, pixel, active)
+    steps = T.UInt32(1)
+    capped = T.Bool(False)
+    cap = 12 * n + 16
+    w_ = dr.width(best_t)
+    cnt = [dr.full(T.UInt32, 1, w_)] + [dr.zeros(T.UInt32, w_) for _ in range(3)] if counters else []
+
+    state = [active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
+             best_t, best_prim, best_u, best_v, pending_jump, steps, capped] + cnt
+
+    def depth_interval(t_in, t_out, best_t, z0, zd):
+        t_hi = dr.minimum(t_out, best_t)
+        wa = dr.fma(t_in, zd, z0)
+        wb = dr.select(dr.isinf(t_hi), dr.select(zd > 0, INF, dr.select(zd < 0, -INF, z0)),
+                       dr.fma(t_hi, zd, z0))
+        lo, hi = dr.minimum(wa, wb), dr.maximum(wa, wb)
+        pad = data.pad_w_rel * dr.maximum(dr.abs(lo), dr.abs(hi)) + data.pad_w_abs
+        return lo - pad, hi + pad
+
+    def body(*s):
+        (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
+         best_t, best_prim, best_u, best_v, pending_jump, steps, capped) = s[:20]
+        cnt = list(s[20:])
+
+        # --- 1. Next frustum, when this one has nothing left to examine ---
+        idle = active & (fcur >= fend) & (node < 0)
+        jump = idle & pending_jump & (t_out >= tb0)
+        t_next = dr.select(jump, tb1, t_out)
+        # best_t starts at tmax, so this also stops at tmax.
+        finished = idle & ((best_t <= t_next) | (~jump & ((m_out == 4) | (steps >= cap))))
+        capped |= idle & ~jump & (m_out != 4) & (steps >= cap) & (best_t > t_next)
+        active &= ~finished
+        step = idle & ~finished
+        # Neighbour across the exit plane, or the adjacent face at a face border.
+        k, s_ax, t_ax, _ = face_axes(f)
+        m = m_out
+        inner = dr.select(m == 0, i > 0, dr.select(m == 1, i < n - 1, dr.select(m == 2, j > 0, j < n - 1)))
+        ni = dr.select(m == 0, i - 1, dr.select(m == 1, i + 1, i))
+        nj = dr.select(m == 2, j - 1, dr.select(m == 3, j + 1, j))
+        axis = dr.select(m < 2, s_ax, t_ax)
+        nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
+        q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_out, q0))
+        jf = dominant_face(q_e)
+        nf = dr.select(jump, jf, nf)
+        ci, cj = pixel_of_face(q_e, nf, n)
+        outer = jump | ~inner
+        f = dr.select(step & outer, nf, f)
+        i = dr.select(step, dr.select(outer, ci, ni), i)
+        j = dr.select(step, dr.select(outer, cj, nj), j)
+        pending_jump &= ~(step & jump)
+        t_in = dr.select(step, t_next, t_in)
+        n_t_out, n_m, n_z0, n_zd = frustum_exit(f, i, j, t_in)
+        t_out = dr.select(step, n_t_out, t_out)
+        m_out = dr.select(step, n_m, m_out)
+        z0 = dr.select(step, n_z0, z0)
+        zd = dr.select(step, n_zd, zd)
+        steps += dr.select(step, 1, 0)
+        pixel = (f * n + j) * n + i
+        if pit:
+            node = dr.select(step, dr.gather(T.Int32, data.entry, pixel, step), node)
+            from_ = dr.select(step, T.UInt32(FROM_PARENT), from_)
+        else:
+            b0 = dr.gather(T.UInt32, data.pix_offset, pixel, step)
+            fcur = dr.select(step, b0, fcur)
+            fend = dr.select(step, b0 + dr.gather(T.UInt32, data.pix_count, pixel, step), fend)
+        if counters:
+            cnt[0] += dr.select(step, 1, 0)
+
+        lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
+
+        # --- 2. One step of the pre-order walk of the pixel's tree (pit) ---
+        if pit:
+            tstep = active & (fcur >= fend) & (node >= 0)
+            nd = dr.gather(T.Float, data.disc, node, tstep)
+            L = dr.gather(T.Int32, data.left, node, tstep)
+            R = dr.gather(T.Int32, data.right, node, tstep)
+            P = dr.gather(T.Int32, data.parent, node, tstep)
+            go_l = (lo < nd) & (L >= 0)
+            go_r = (hi > nd) & (R >= 0)
+            arrive = tstep & (from_ == FROM_PARENT)
+            b0 = dr.gather(T.UInt32, data.node_begin, node, arrive)
+            fcur = dr.select(arrive, b0, fcur)
+            fend = dr.select(arrive, b0 + dr.gather(T.UInt32, data.node_count, node, arrive), fend)
+            if counters:
+                cnt[1] += dr.select(arrive, 1, 0)
+            down_l = arrive & go_l
+            down_r = (arrive & ~go_l & go_r) | (tstep & (from_ == FROM_LEFT) & go_r)
+            up = tstep & ~down_l & ~down_r
+            pl = dr.gather(T.Int32, data.left, P, up & (P >= 0))
+            new_node = dr.select(down_l, L, dr.select(down_r, R, P))
+            new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
+                                 T.UInt32(FROM_PARENT))
+            node = dr.select(tstep, new_node, node)
+            from_ = dr.select(tstep, new_from, from_)
+
+        # --- 3. Examine one fragment: depth filter (pit) and triangle test ---
+        has = active & (fcur < fend)
+        if pit:
+            wlo = dr.gather(T.Float, data.frag_wmin, fcur, has)
+            whi = dr.gather(T.Float, data.frag_wmax, fcur, has)
+            test = has & (wlo <= hi) & (whi >= lo)
+        else:
+            test = has
+        tri = dr.gather(T.UInt32, data.frag_tri, fcur, test)
+        p0, p1, p2 = _tri_vertices(data, tri, test)
+        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, test)
+        best_t = dr.select(hit, t, best_t)
+        best_prim = dr.select(hit, tri, best_prim)
+        best_u = dr.select(hit, u, best_u)
+        best_v = dr.select(hit, v, best_v)
+        if any_hit:
+            active &= ~hit
+        fcur = dr.select(has, fcur + 1, fcur)
+        if counters:
+            cnt[2] += dr.select(has, 1, 0)
+            cnt[3] += dr.select(test, 1, 0)
+        return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
+                best_t, best_prim, best_u, best_v, pending_jump, steps, capped, *cnt)
+
+    out = dr.while_loop(tuple(state), lambda *s: s[0], body)
+    best_t, best_prim, best_u, best_v = out[13:17]
+    capped = out[19]
+    miss = best_prim == NONE
+    res = dict(t=dr.select(miss, INF, best_t), prim=best_prim, u=best_u, v=best_v, capped=capped)
+    if counters:
+        res.update(frusta=out[20], nodes=out[21], fragments=out[22], tests=out[23])
+    return res
