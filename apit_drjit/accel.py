@@ -279,6 +279,14 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         acc.frag_wmax = dr.gather(T.Float, wmax, o)
         acc.entry, acc.disc, acc.left, acc.right, acc.parent = tr.entry, tr.disc, tr.left, tr.right, tr.parent
         acc.node_begin, acc.node_count, acc.node_depth = tr.frag_begin, tr.frag_count, tr.depth
+        # Per-pixel depth bounds (an addition to the paper): the walk skips a pixel's
+        # tree when the ray's depth interval there misses [pix_wlo, pix_whi].
+        acc.pix_wlo = dr.full(T.Float, float("inf"), npix)
+        acc.pix_whi = dr.full(T.Float, -float("inf"), npix)
+        if nfrag:
+            dr.scatter_reduce(dr.ReduceOp.Min, acc.pix_wlo, wmin, frag_pixel)
+            dr.scatter_reduce(dr.ReduceOp.Max, acc.pix_whi, wmax, frag_pixel)
+        dr.eval(acc.pix_wlo, acc.pix_whi)
         dr.eval(acc.frag_tri, acc.frag_wmin, acc.frag_wmax)
         dr.sync_thread()
         phases["trees"] = (time.perf_counter() - t0) * 1e3
@@ -292,7 +300,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         stats.update(nodes=nnodes, max_height=int(dr.max(heights)[0]) if nnodes else 0,
                      mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
                      insertion_order="increasing triangle index within each pixel")
-        nbytes = nfrag * 12 + npix * 4 + nnodes * 24
+        nbytes = nfrag * 12 + npix * 12 + nnodes * 24
     nbytes += nt * 36 + acc.near_count * 4
     stats["bytes"] = int(nbytes)
     phases["total"] = (time.perf_counter() - t_all) * 1e3

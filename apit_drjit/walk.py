@@ -146,8 +146,10 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     w_ = dr.width(best_t)
     cnt = [dr.full(T.UInt32, 1, w_)] + [dr.zeros(T.UInt32, w_) for _ in range(3)] if counters else []
 
+    cand = dr.full(T.UInt32, NONE, dr.width(best_t))
     state = [active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-             best_t, best_prim, best_u, best_v, pending_jump, steps, capped] + cnt
+             best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand] + cnt
+    NS = 21  # state entries before the counters
 
     def depth_interval(t_in, t_out, best_t, z0, zd):
         t_hi = dr.minimum(t_out, best_t)
@@ -158,13 +160,15 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         pad = data.pad_w_rel * dr.maximum(dr.abs(lo), dr.abs(hi)) + data.pad_w_abs
         return lo - pad, hi + pad
 
-    def body(*s):
+    def find_body(*s):
+        """Cheap inner step: frusta, tree and depth filter, until a triangle to test."""
         (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-         best_t, best_prim, best_u, best_v, pending_jump, steps, capped) = s[:20]
-        cnt = list(s[20:])
+         best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand) = s[:NS]
+        cnt = list(s[NS:])
+        looking = active & (cand == NONE)
 
         # --- 1. Next frustum, when this one has nothing left to examine ---
-        idle = active & (fcur >= fend) & (node < 0)
+        idle = looking & (fcur >= fend) & (node < 0)
         jump = idle & pending_jump & (t_out >= tb0)
         t_next = dr.select(jump, tb1, t_out)
         # best_t starts at tmax, so this also stops at tmax.
@@ -181,8 +185,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         axis = dr.select(m < 2, s_ax, t_ax)
         nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
         q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_out, q0))
-        jf = dominant_face(q_e)
-        nf = dr.select(jump, jf, nf)
+        nf = dr.select(jump, dominant_face(q_e), nf)
         ci, cj = pixel_of_face(q_e, nf, n)
         outer = jump | ~inner
         f = dr.select(step & outer, nf, f)
@@ -197,8 +200,13 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         zd = dr.select(step, n_zd, zd)
         steps += dr.select(step, 1, 0)
         pixel = (f * n + j) * n + i
+        lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
         if pit:
-            node = dr.select(step, dr.gather(T.Int32, data.entry, pixel, step), node)
+            # Per-pixel depth bounds: skip the tree when nothing can overlap.
+            plo = dr.gather(T.Float, data.pix_wlo, pixel, step)
+            phi = dr.gather(T.Float, data.pix_whi, pixel, step)
+            enter = step & (plo <= hi) & (phi >= lo)
+            node = dr.select(step, dr.select(enter, dr.gather(T.Int32, data.entry, pixel, enter), -1), node)
             from_ = dr.select(step, T.UInt32(FROM_PARENT), from_)
         else:
             b0 = dr.gather(T.UInt32, data.pix_offset, pixel, step)
@@ -207,11 +215,9 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         if counters:
             cnt[0] += dr.select(step, 1, 0)
 
-        lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
-
         # --- 2. One step of the pre-order walk of the pixel's tree (pit) ---
         if pit:
-            tstep = active & (fcur >= fend) & (node >= 0)
+            tstep = looking & active & (fcur >= fend) & (node >= 0)
             nd = dr.gather(T.Float, data.disc, node, tstep)
             L = dr.gather(T.Int32, data.left, node, tstep)
             R = dr.gather(T.Int32, data.right, node, tstep)
@@ -234,29 +240,39 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             node = dr.select(tstep, new_node, node)
             from_ = dr.select(tstep, new_from, from_)
 
-        # --- 3. Examine one fragment: depth filter (pit) and triangle test ---
-        has = active & (fcur < fend)
+        # --- 3. Examine one fragment: depth filter (pit) -> candidate triangle ---
+        has = looking & active & (fcur < fend)
         if pit:
             wlo = dr.gather(T.Float, data.frag_wmin, fcur, has)
             whi = dr.gather(T.Float, data.frag_wmax, fcur, has)
             test = has & (wlo <= hi) & (whi >= lo)
         else:
             test = has
-        tri = dr.gather(T.UInt32, data.frag_tri, fcur, test)
-        p0, p1, p2 = _tri_vertices(data, tri, test)
-        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, test)
-        best_t = dr.select(hit, t, best_t)
-        best_prim = dr.select(hit, tri, best_prim)
-        best_u = dr.select(hit, u, best_u)
-        best_v = dr.select(hit, v, best_v)
-        if any_hit:
-            active &= ~hit
+        cand = dr.select(test, dr.gather(T.UInt32, data.frag_tri, fcur, test), cand)
         fcur = dr.select(has, fcur + 1, fcur)
         if counters:
             cnt[2] += dr.select(has, 1, 0)
             cnt[3] += dr.select(test, 1, 0)
         return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-                best_t, best_prim, best_u, best_v, pending_jump, steps, capped, *cnt)
+                best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand, *cnt)
+
+    def body(*s):
+        # --- Find the next candidate triangle (cheap inner loop) ---
+        s = dr.while_loop(tuple(s), lambda *s: s[0] & (s[20] == NONE), find_body)
+        s = list(s)
+        active, best_t, best_prim, best_u, best_v, cand = s[0], s[13], s[14], s[15], s[16], s[20]
+        # --- Watertight triangle test on it (expensive, once per outer step) ---
+        test = active & (cand != NONE)
+        p0, p1, p2 = _tri_vertices(data, cand, test)
+        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, test)
+        s[13] = dr.select(hit, t, best_t)
+        s[14] = dr.select(hit, cand, best_prim)
+        s[15] = dr.select(hit, u, best_u)
+        s[16] = dr.select(hit, v, best_v)
+        if any_hit:
+            s[0] = active & ~hit
+        s[20] = dr.select(test, T.UInt32(NONE), cand)
+        return tuple(s)
 
     out = dr.while_loop(tuple(state), lambda *s: s[0], body)
     best_t, best_prim, best_u, best_v = out[13:17]
@@ -264,5 +280,5 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     miss = best_prim == NONE
     res = dict(t=dr.select(miss, INF, best_t), prim=best_prim, u=best_u, v=best_v, capped=capped)
     if counters:
-        res.update(frusta=out[20], nodes=out[21], fragments=out[22], tests=out[23])
+        res.update(frusta=out[21], nodes=out[22], fragments=out[23], tests=out[24])
     return res
