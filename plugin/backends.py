@@ -1,0 +1,333 @@
+"""Ray-intersection backends behind one small interface.
+
+The integrator asks a backend two questions and never learns which backend answers:
+
+- :meth:`IntersectionBackend.intersect`: closest hit, as a ``mi.PreliminaryIntersection3f``;
+  the caller turns it into a full ``SurfaceInteraction3f`` with
+  ``pi.compute_surface_interaction(ray)``, so shading code is shared by every backend.
+- :meth:`IntersectionBackend.occluded`: any hit in ``[0, ray.maxt)`` (shadow rays).
+
+Backends (:data:`BACKENDS`, :func:`make_backend`):
+
+- ``mitsuba``: the scene's own accelerator (``scene.ray_intersect_preliminary`` /
+  ``scene.ray_test``): Embree on LLVM variants, OptiX on CUDA variants.
+- ``apit`` and ``abuffer``: the A-PIT structure of :mod:`apit_drjit` (methods ``"pit"`` and
+  ``"abuffer"``), built from the scene's triangle meshes.
+- ``bruteforce``: every ray against every triangle (:mod:`.bruteforce`); a reference for tests
+  on small scenes, and a proof that a backend is one class here and no shading code.
+
+Conventions: a ray is ``o + t d`` with ``t`` in units of ``d`` (Mitsuba's ``spawn_ray`` /
+``spawn_ray_to`` already offset the origin, so ``tmin = 0``); hits count for
+``0 < t < ray.maxt``. Barycentrics are Mitsuba's: ``p = (1 - u - v) p0 + u p1 + v p2``.
+"""
+from __future__ import annotations
+
+import inspect
+import time
+from typing import Callable
+
+import numpy as np
+
+import drjit as dr
+import mitsuba as mi
+
+
+class BackendError(RuntimeError):
+    """A backend cannot handle this scene (e.g. a shape that is not a triangle mesh)."""
+
+
+class IntersectionBackend:
+    """The interface every backend implements.
+
+    :meth:`prepare` is called by the integrator before each frame is traced (outside any
+    symbolic loop); it builds or refreshes whatever the backend needs and must be cheap when
+    nothing changed. :meth:`intersect` and :meth:`occluded` are called while the frame's
+    kernel is traced and must be Dr.Jit code that can sit inside a symbolic loop.
+    """
+
+    #: Name used by :func:`make_backend`, the CLI and reports.
+    name = "abstract"
+
+    def prepare(self, scene: mi.Scene) -> None:
+        """Build (or rebuild, when the scene's geometry changed) the backend's structure."""
+
+    def intersect(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
+                  coherent: bool = False) -> mi.PreliminaryIntersection3f:
+        """Closest hit of ``ray`` in ``(0, ray.maxt)``; ``valid`` is False on a miss."""
+        raise NotImplementedError
+
+    def occluded(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool) -> mi.Bool:
+        """True where anything is hit in ``(0, ray.maxt)`` (and ``active``)."""
+        raise NotImplementedError
+
+    @property
+    def stats(self) -> dict:
+        """Structure statistics for reports (empty for backends without a structure)."""
+        return {}
+
+    @property
+    def build_ms(self) -> float:
+        """Wall time of the last structure build in milliseconds (0 without a structure)."""
+        return 0.0
+
+
+# --------------------------------------------------------------------------------------
+# mitsuba: Embree (LLVM) / OptiX (CUDA)
+# --------------------------------------------------------------------------------------
+
+class MitsubaBackend(IntersectionBackend):
+    """The scene's own accelerator; Mitsuba rebuilds it itself when parameters change."""
+
+    name = "mitsuba"
+
+    def intersect(self, scene, ray, active, coherent=False):
+        return scene.ray_intersect_preliminary(ray, coherent=coherent, active=active)
+
+    def occluded(self, scene, ray, active):
+        return scene.ray_test(ray, active)
+
+
+# --------------------------------------------------------------------------------------
+# Structures built from the scene's triangles (apit, abuffer, bruteforce)
+# --------------------------------------------------------------------------------------
+
+def scene_triangles(scene: mi.Scene) -> dict:
+    """World-space triangles of every shape of ``scene``, concatenated.
+
+    Returns a dict with ``vertices`` float32 ``(V, 3)``, ``faces`` int32 ``(F, 3)`` (indices
+    into the concatenated vertices), ``prim_shape`` uint32 ``(F,)`` (index of the triangle's
+    shape in ``scene.shapes_dr()``, the same order as ``scene.shapes()`` within one process)
+    and ``prim_local`` uint32 ``(F,)`` (the triangle's index inside its own mesh).
+
+    Every shape must be a triangle mesh (Mitsuba's ``rectangle``, ``cube``, ``ply``, ``obj``
+    and in-memory ``mi.Mesh`` are; ``sphere``, ``disk``, ``cylinder`` and instances are not):
+    anything else is a :class:`BackendError` naming the shape.
+    """
+    verts, faces, prim_shape, prim_local = [], [], [], []
+    offset = 0
+    for index, shape in enumerate(scene.shapes()):
+        if not shape.is_mesh():
+            raise BackendError(
+                f"shape {shape.id()!r} is a {shape.class_name()}, not a triangle mesh; the "
+                f"A-PIT backends intersect triangles only (use a mesh, e.g. a 'ply' or an "
+                f"in-memory mi.Mesh, or the 'mitsuba' backend)")
+        v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
+        f = np.asarray(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
+        verts.append(v)
+        faces.append(f + offset)
+        prim_shape.append(np.full(len(f), index, np.uint32))
+        prim_local.append(np.arange(len(f), dtype=np.uint32))
+        offset += len(v)
+    if not faces:
+        raise BackendError("the scene has no shapes to build an intersection structure from")
+    return {
+        "vertices": np.concatenate(verts),
+        "faces": np.concatenate(faces).astype(np.int32),
+        "prim_shape": np.concatenate(prim_shape),
+        "prim_local": np.concatenate(prim_local),
+    }
+
+
+def sensor_position(scene: mi.Scene, sensor: int = 0) -> np.ndarray:
+    """World-space position of the scene's sensor (the default A-PIT cube centre)."""
+    sensors = scene.sensors()
+    if not sensors:
+        raise BackendError("the scene has no sensor, so the A-PIT centre must be given")
+    p = sensors[sensor].world_transform() @ mi.Point3f(0.0, 0.0, 0.0)
+    return np.array(p, dtype=np.float64).reshape(-1)[:3]
+
+
+def geometry_key(scene: mi.Scene) -> tuple:
+    """Identifies the scene's current geometry without reading it.
+
+    Mitsuba replaces a mesh's vertex / face buffers with new Dr.Jit variables when its
+    parameters are updated (``params.update()``), so the tuple of the buffers' variable
+    indices changes exactly when a rebuild is needed. The backend keeps references to the
+    buffers it built from, so their indices cannot be reused by other variables meanwhile.
+    """
+    key = []
+    for shape in scene.shapes():
+        if shape.is_mesh():
+            vb, fb = shape.vertex_positions_buffer(), shape.faces_buffer()
+            key.append((vb.index, dr.width(vb), fb.index, dr.width(fb)))
+        else:
+            key.append((shape.class_name(), id(shape)))
+    return tuple(key)
+
+
+def _core_build(method: str) -> Callable:
+    def build(vertices, faces, center, resolution):
+        import apit_drjit
+
+        if not hasattr(apit_drjit, "build"):
+            raise BackendError(
+                "apit_drjit.build is not available yet (the core A-PIT structure has not "
+                "landed in this checkout); use --backend mitsuba")
+        return apit_drjit.build(vertices, faces, center, resolution=resolution, method=method)
+
+    return build
+
+
+class StructureBackend(IntersectionBackend):
+    """A backend whose structure is built from the scene's world-space triangles.
+
+    ``build_fn(vertices, faces, center, resolution)`` returns an object with the
+    :mod:`apit_drjit` accelerator contract: ``intersect(origins, directions, tmax)`` giving
+    ``.t`` (inf on a miss), ``.prim`` (Int32 global triangle index, -1 on a miss), ``.u``,
+    ``.v``; ``occluded(origins, directions, tmax)`` giving a Bool; and a ``stats`` dict.
+
+    The structure is built once per scene on the first :meth:`prepare` and reused for every
+    later frame; it is rebuilt when :func:`geometry_key` changes (the meshes were edited)
+    or when the centre or the scene object changes.
+    """
+
+    def __init__(self, name: str, build_fn: Callable, resolution: int = 128,
+                 center=None):
+        self.name = name
+        self._build_fn = build_fn
+        self.resolution = int(resolution)
+        self.center = None if center is None else np.asarray(center, np.float64).reshape(3)
+        self._accel = None
+        self._key = None
+        self._kept = None   # buffers the structure was built from (see geometry_key)
+        self._build_ms = 0.0
+        self.builds = 0     # how many times a structure was built (tests check reuse)
+
+    # --- Build --------------------------------------------------------------------
+
+    def prepare(self, scene):
+        key = (id(scene), geometry_key(scene),
+               None if self.center is None else tuple(self.center))
+        if self._accel is not None and key == self._key:
+            return
+        tris = scene_triangles(scene)
+        center = self.center if self.center is not None else sensor_position(scene)
+        t0 = time.perf_counter()
+        accel = self._build_fn(tris["vertices"], tris["faces"], center, self.resolution)
+        dr.eval()
+        dr.sync_thread()
+        self._build_ms = (time.perf_counter() - t0) * 1e3
+        self._accel = accel
+        self._intersect_active = "active" in _parameters(accel.intersect)
+        self._occluded_active = "active" in _parameters(accel.occluded)
+        self._prim_shape = mi.UInt32(tris["prim_shape"])
+        self._prim_local = mi.UInt32(tris["prim_local"])
+        self._triangles = len(tris["faces"])
+        self._center_used = np.asarray(center, np.float64)
+        self._key = key
+        self._kept = [(s.vertex_positions_buffer(), s.faces_buffer())
+                      for s in scene.shapes() if s.is_mesh()]
+        self.builds += 1
+
+    def _require(self):
+        if self._accel is None:
+            raise BackendError(f"backend {self.name!r}: prepare(scene) was not called")
+
+    # --- Queries ------------------------------------------------------------------
+
+    def intersect(self, scene, ray, active, coherent=False):
+        self._require()
+        active = mi.Bool(active)
+        # Inactive lanes get an empty interval: the walk stops before its first frustum.
+        tmax = dr.select(active, ray.maxt, 0.0)
+        if self._intersect_active:
+            hits = self._accel.intersect(ray.o, ray.d, tmax, active=active)
+        else:
+            hits = self._accel.intersect(ray.o, ray.d, tmax)
+        prim = mi.Int32(hits.prim)
+        valid = active & (prim >= 0) & dr.isfinite(mi.Float(hits.t))
+        gprim = mi.UInt32(dr.select(valid, prim, 0))
+        shape_index = dr.gather(mi.UInt32, self._prim_shape, gprim, valid)
+        pi = dr.zeros(mi.PreliminaryIntersection3f)
+        pi.valid = valid
+        pi.t = dr.select(valid, mi.Float(hits.t), dr.inf)
+        pi.prim_uv = mi.Point2f(dr.select(valid, mi.Float(hits.u), 0.0),
+                                dr.select(valid, mi.Float(hits.v), 0.0))
+        pi.prim_index = dr.gather(mi.UInt32, self._prim_local, gprim, valid)
+        pi.shape_index = shape_index
+        pi.shape = dr.gather(mi.ShapePtr, scene.shapes_dr(), shape_index, valid)
+        return pi
+
+    def occluded(self, scene, ray, active):
+        self._require()
+        active = mi.Bool(active)
+        tmax = dr.select(active, ray.maxt, 0.0)
+        if self._occluded_active:
+            occ = self._accel.occluded(ray.o, ray.d, tmax, active=active)
+        else:
+            occ = self._accel.occluded(ray.o, ray.d, tmax)
+        return active & mi.Bool(occ)
+
+    # --- Reporting ----------------------------------------------------------------
+
+    @property
+    def build_ms(self):
+        return self._build_ms
+
+    @property
+    def stats(self):
+        if self._accel is None:
+            return {}
+        out = {"triangles": int(self._triangles), "resolution": self.resolution,
+               "center": [float(c) for c in self._center_used], "builds": self.builds}
+        out.update(_plain(getattr(self._accel, "stats", {}) or {}))
+        return out
+
+
+def _parameters(fn) -> set:
+    try:
+        return set(inspect.signature(fn).parameters)
+    except (TypeError, ValueError):
+        return set()
+
+
+def _plain(value):
+    """``value`` with NumPy / Dr.Jit scalars and arrays turned into JSON-friendly Python."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (str, bool, int, float)) or value is None:
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    try:
+        arr = np.asarray(value)
+        return arr.item() if arr.ndim == 0 else arr.tolist()
+    except Exception:
+        return repr(value)
+
+
+# --------------------------------------------------------------------------------------
+# Registry
+# --------------------------------------------------------------------------------------
+
+def _bruteforce_build(vertices, faces, center, resolution):
+    from .bruteforce import BruteForceAccel
+
+    return BruteForceAccel(vertices, faces)
+
+
+#: name -> factory(resolution, center) of every backend. Adding a backend is one entry here.
+BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
+    "mitsuba": lambda resolution=128, center=None: MitsubaBackend(),
+    "apit": lambda resolution=128, center=None: StructureBackend(
+        "apit", _core_build("pit"), resolution, center),
+    "abuffer": lambda resolution=128, center=None: StructureBackend(
+        "abuffer", _core_build("abuffer"), resolution, center),
+    "bruteforce": lambda resolution=128, center=None: StructureBackend(
+        "bruteforce", _bruteforce_build, resolution, center),
+}
+
+
+def make_backend(name: str, resolution: int = 128, center=None) -> IntersectionBackend:
+    """A new backend called ``name`` (one of :data:`BACKENDS`).
+
+    ``resolution`` is the A-Buffer's pixels per cube-face side and ``center`` the cube's
+    centre (default: the sensor's position); the ``mitsuba`` backend ignores both.
+    """
+    try:
+        factory = BACKENDS[name]
+    except KeyError:
+        raise ValueError(f"unknown backend {name!r}; expected one of {sorted(BACKENDS)}") from None
+    return factory(resolution=resolution, center=center)

@@ -1,0 +1,310 @@
+"""Built-in scenes, generated in code (no downloads), and where the paper's meshes live.
+
+Every scene is a closed box ``[-1, 1]^3`` (walls are inward-facing rectangles, i.e. two
+triangles each) seen by a perspective camera inside it, lit by one point light, on a
+``box``-filtered RGB film (each pixel depends on its own samples only, so a differing hit
+changes exactly one pixel). Only triangle meshes are used, because the A-PIT core intersects
+triangles only: the glass ball is an icosphere built here with NumPy.
+
+- ``default``: the main job's scene, exercising every feature: checkerboard-textured diffuse
+  walls (textures are in-memory ``mi.Bitmap``), a mirror, a dielectric icosphere, a diffuse
+  cube, a point light.
+- ``bunny``: the paper's first scene: the Stanford Bunny (``bunny.ply``, 4,968 triangles) in
+  glass between two facing mirrors, three textured walls, a closed box. Needs the mesh folder
+  (``$APIT_DATA_DIR``, else ``../shared/data/meshes`` beside the repository).
+- ``diffuse``: only diffuse surfaces (one textured) and a point light, for comparisons with
+  Mitsuba's ``path`` integrator.
+
+:func:`scene_dict` gives the ``mi.load_dict`` dictionary, :func:`load_scene` the loaded scene
+(a built-in name or a Mitsuba XML file).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+import mitsuba as mi
+
+#: Environment variable naming the folder that holds the paper's ``.ply`` meshes.
+DATA_DIR_ENV = "APIT_DATA_DIR"
+
+
+class SceneDataError(FileNotFoundError):
+    """A mesh that a scene needs is not where it was looked for."""
+
+
+# --------------------------------------------------------------------------------------
+# Pieces
+# --------------------------------------------------------------------------------------
+
+def checkerboard(checks: int = 8, color0=(0.8, 0.8, 0.8), color1=(0.2, 0.2, 0.25),
+                 texels: int = 256) -> mi.Bitmap:
+    """An in-memory RGB checkerboard bitmap (linear float32, ``texels`` x ``texels``)."""
+    i = np.arange(texels) * checks // texels
+    mask = ((i[:, None] + i[None, :]) % 2).astype(bool)
+    img = np.where(mask[..., None], np.asarray(color1, np.float32), np.asarray(color0, np.float32))
+    return mi.Bitmap(img.astype(np.float32))
+
+
+def textured(bitmap: mi.Bitmap) -> dict:
+    """A diffuse BSDF whose reflectance is ``bitmap`` (bilinear, linear colour)."""
+    return {"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": bitmap, "raw": True}}
+
+
+def diffuse(rgb) -> dict:
+    return {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(rgb)}}
+
+
+#: The one point light of every built-in scene: well below the ceiling, because the
+#: inverse-square hot spot right above a point light is what a rare reflection path finds,
+#: and it dominates the variance of the sampled estimator.
+LIGHT = {"type": "point", "position": [0.0, 0.5, 0.1], "intensity": {"type": "rgb", "value": [1.6, 1.6, 1.6]}}
+
+MIRROR = {"type": "conductor", "material": "none"}   # eta 0, k 1: reflectance 1 everywhere
+
+
+def glass(eta: float = 1.5) -> dict:
+    return {"type": "dielectric", "int_ior": float(eta), "ext_ior": 1.0}
+
+
+def box_walls(materials: dict) -> dict:
+    """The six inward-facing walls of ``[-1, 1]^3`` as rectangles.
+
+    ``materials`` maps wall names (``floor``, ``ceiling``, ``back``, ``front``, ``left``,
+    ``right``) to BSDF dictionaries; the camera looks towards ``back`` (-z).
+    """
+    T = mi.ScalarTransform4f
+    place = {
+        "back": T().translate([0, 0, -1]),
+        "front": T().translate([0, 0, 1]).rotate([0, 1, 0], 180),
+        "floor": T().translate([0, -1, 0]).rotate([1, 0, 0], -90),
+        "ceiling": T().translate([0, 1, 0]).rotate([1, 0, 0], 90),
+        "left": T().translate([-1, 0, 0]).rotate([0, 1, 0], 90),
+        "right": T().translate([1, 0, 0]).rotate([0, 1, 0], -90),
+    }
+    return {f"wall_{name}": {"type": "rectangle", "to_world": place[name], "bsdf": materials[name]}
+            for name in place}
+
+
+def icosphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A unit icosphere: vertices float32 ``(V, 3)`` on the sphere, faces int32 ``(F, 3)``
+    (20 * 4^subdivisions triangles, outward winding)."""
+    t = (1.0 + 5 ** 0.5) / 2
+    v = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t),
+         (0, 1, -t), (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
+         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
+         (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    verts = [np.array(p, np.float64) / np.linalg.norm(p) for p in v]
+    faces = list(f)
+    for _ in range(subdivisions):
+        cache: dict = {}
+
+        def mid(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                m = verts[a] + verts[b]
+                verts.append(m / np.linalg.norm(m))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        new = []
+        for a, b, c in faces:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        faces = new
+    return np.array(verts, np.float32), np.array(faces, np.int32)
+
+
+def mesh(name: str, vertices, faces, bsdf: dict, normals=None) -> mi.Mesh:
+    """An in-memory ``mi.Mesh`` with the given world-space vertices, faces and BSDF."""
+    vertices = np.asarray(vertices, np.float32).reshape(-1, 3)
+    faces = np.asarray(faces, np.uint32).reshape(-1, 3)
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    m = mi.Mesh(name, len(vertices), len(faces), props=props,
+                has_vertex_normals=normals is not None)
+    params = mi.traverse(m)
+    params["vertex_positions"] = mi.Float(vertices.ravel())
+    params["faces"] = mi.UInt32(faces.ravel())
+    if normals is not None:
+        params["vertex_normals"] = mi.Float(np.asarray(normals, np.float32).ravel())
+    params.update()
+    return m
+
+
+def glass_ball(center, radius: float, subdivisions: int = 3, eta: float = 1.5) -> mi.Mesh:
+    """A dielectric icosphere with smooth (radial) shading normals."""
+    v, f = icosphere(subdivisions)
+    return mesh("glass_ball", v * radius + np.asarray(center, np.float32), f, glass(eta),
+                normals=v)
+
+
+def camera(width: int, height: int, origin=(0.0, 0.0, 0.9), target=(0.0, -0.25, -1.0),
+           fov: float = 65.0, spp: int = 1) -> dict:
+    return {
+        "type": "perspective",
+        "fov": fov,
+        "to_world": mi.ScalarTransform4f().look_at(origin=list(origin), target=list(target),
+                                                   up=[0, 1, 0]),
+        "sampler": {"type": "independent", "sample_count": spp},
+        "film": {"type": "hdrfilm", "width": width, "height": height, "pixel_format": "rgb",
+                 "rfilter": {"type": "box"}},
+    }
+
+
+# --------------------------------------------------------------------------------------
+# Where the paper's meshes are
+# --------------------------------------------------------------------------------------
+
+def data_dir() -> Path:
+    """``$APIT_DATA_DIR`` if set, else ``../shared/data/meshes`` beside the repository."""
+    env = os.environ.get(DATA_DIR_ENV)
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "meshes"
+
+
+def mesh_path(name: str) -> Path:
+    """Path of the paper's mesh ``name`` (``"bunny"`` -> ``<data_dir>/bunny.ply``)."""
+    path = data_dir() / f"{name}.ply"
+    if not path.is_file():
+        raise SceneDataError(
+            f"mesh {name!r} not found at {path}. Set {DATA_DIR_ENV} to the folder holding "
+            f"{name}.ply (the Stanford 3D Scanning Repository meshes; see SOURCES.md in the "
+            f"shared data folder), or use the built-in 'default' scene, which needs no data.")
+    return path
+
+
+def _ply_fitted(path: Path, height: float, floor: float, center_xz=(0.0, 0.0)):
+    """A 'ply' shape dict scaled to ``height`` and standing on ``y = floor``."""
+    bbox = mi.load_dict({"type": "ply", "filename": str(path)}).bbox()
+    lo, hi = np.array(bbox.min), np.array(bbox.max)
+    s = height / (hi[1] - lo[1])
+    c = (lo + hi) / 2
+    T = mi.ScalarTransform4f
+    to_world = T().translate([center_xz[0], floor + 1e-3, center_xz[1]]).scale(float(s)) \
+        .translate([float(-c[0]), float(-lo[1]), float(-c[2])])
+    return {"type": "ply", "filename": str(path), "to_world": to_world}
+
+
+# --------------------------------------------------------------------------------------
+# Scenes
+# --------------------------------------------------------------------------------------
+
+def default_scene(width: int = 256, height: int = 256) -> dict:
+    """Closed textured box, a mirror, a glass icosphere, a diffuse cube, a point light."""
+    T = mi.ScalarTransform4f
+    walls = box_walls({
+        "floor": textured(checkerboard(8, (0.85, 0.85, 0.8), (0.15, 0.15, 0.2))),
+        "back": textured(checkerboard(6, (0.75, 0.55, 0.35), (0.3, 0.2, 0.15))),
+        "left": textured(checkerboard(4, (0.3, 0.55, 0.3), (0.7, 0.75, 0.7))),
+        "right": diffuse((0.65, 0.2, 0.2)),
+        "ceiling": diffuse((0.8, 0.8, 0.8)),
+        "front": diffuse((0.5, 0.5, 0.6)),
+    })
+    return {
+        "type": "scene",
+        **walls,
+        # A mirror standing in the back-right corner, turned towards the room.
+        "mirror": {"type": "rectangle", "bsdf": MIRROR,
+                   "to_world": T().translate([0.62, -0.4, -0.62]).rotate([0, 1, 0], -45)
+                   .scale([0.36, 0.6, 1.0])},
+        "glass_ball": glass_ball((-0.35, -0.64, -0.3), 0.36),
+        "block": {"type": "cube", "bsdf": diffuse((0.8, 0.7, 0.3)),
+                  "to_world": T().translate([0.2, -0.84, -0.1]).rotate([0, 1, 0], 30).scale(0.16)},
+        "light": LIGHT,
+        "sensor": camera(width, height),
+    }
+
+
+def bunny_scene(width: int = 256, height: int = 256) -> dict:
+    """The paper's scene 1: a glass Stanford Bunny between two mirrors in a closed box."""
+    walls = box_walls({
+        "left": MIRROR,
+        "right": MIRROR,
+        "floor": textured(checkerboard(8, (0.85, 0.85, 0.8), (0.15, 0.15, 0.2))),
+        "back": textured(checkerboard(6, (0.75, 0.55, 0.35), (0.3, 0.2, 0.15))),
+        "ceiling": textured(checkerboard(4, (0.7, 0.75, 0.8), (0.35, 0.4, 0.5))),
+        "front": diffuse((0.5, 0.5, 0.6)),
+    })
+    bunny = _ply_fitted(mesh_path("bunny"), height=0.9, floor=-1.0, center_xz=(0.0, -0.3))
+    bunny["bsdf"] = glass(1.5)
+    return {
+        "type": "scene",
+        **walls,
+        "bunny": bunny,
+        "light": LIGHT,
+        "sensor": camera(width, height, target=(0.0, -0.45, -1.0)),
+    }
+
+
+def diffuse_scene(width: int = 256, height: int = 256) -> dict:
+    """Only diffuse surfaces (one textured wall, a cube) and a point light."""
+    T = mi.ScalarTransform4f
+    walls = box_walls({
+        "floor": textured(checkerboard(8, (0.85, 0.85, 0.8), (0.15, 0.15, 0.2))),
+        "back": diffuse((0.7, 0.7, 0.7)),
+        "left": diffuse((0.3, 0.55, 0.3)),
+        "right": diffuse((0.65, 0.2, 0.2)),
+        "ceiling": diffuse((0.8, 0.8, 0.8)),
+        "front": diffuse((0.5, 0.5, 0.6)),
+    })
+    return {
+        "type": "scene",
+        **walls,
+        "block": {"type": "cube", "bsdf": diffuse((0.8, 0.7, 0.3)),
+                  "to_world": T().translate([0.1, -0.7, -0.4]).rotate([0, 1, 0], 30).scale(0.3)},
+        "light": LIGHT,
+        "sensor": camera(width, height),
+    }
+
+
+#: Built-in scenes by name: ``name -> function(width, height) -> mi.load_dict dictionary``.
+SCENES: dict[str, Callable[..., dict]] = {
+    "default": default_scene,
+    "bunny": bunny_scene,
+    "diffuse": diffuse_scene,
+}
+
+
+def scene_dict(name: str, width: int | None = None, height: int | None = None) -> dict:
+    """The ``mi.load_dict`` dictionary of the built-in scene ``name`` (film size optional)."""
+    try:
+        fn = SCENES[name]
+    except KeyError:
+        raise ValueError(f"unknown built-in scene {name!r}; expected one of {sorted(SCENES)} "
+                         f"or a Mitsuba XML file") from None
+    kwargs = {}
+    if width is not None:
+        kwargs["width"] = int(width)
+    if height is not None or width is not None:
+        kwargs["height"] = int(height if height is not None else width)
+    return fn(**kwargs)
+
+
+def load_scene(scene: str, width: int | None = None, height: int | None = None) -> mi.Scene:
+    """Load a built-in scene by name, or a Mitsuba XML file by path.
+
+    An XML file keeps its own film; its integrator element (if any) is ignored by
+    :mod:`.render`, which always renders with ``apit_whitted``.
+    """
+    if scene in SCENES:
+        return mi.load_dict(scene_dict(scene, width, height))
+    path = Path(scene)
+    if path.suffix.lower() == ".xml" or path.is_file():
+        if not path.is_file():
+            raise FileNotFoundError(f"scene file {path} does not exist")
+        if width is not None:
+            return mi.load_file(str(path), resx=int(width), resy=int(height or width)) \
+                if _has_params(path, ("resx", "resy")) else mi.load_file(str(path))
+        return mi.load_file(str(path))
+    raise ValueError(f"unknown scene {scene!r}: not a built-in ({sorted(SCENES)}) and not a file")
+
+
+def _has_params(path: Path, names) -> bool:
+    text = path.read_text(errors="replace")
+    return all(f'name="{n}"' in text for n in names)
