@@ -1,0 +1,186 @@
+"""The core (``apit_drjit.build``) against the float64 brute-force reference on small meshes.
+
+Every case x method x resolution x ray family; the criteria are in ``_accel_harness``. The
+cases are chosen for what they do to the cube around the centre: a triangle seen edge-on
+(its plane through the centre), the centre inside a closed mesh, on a triangle, on an edge,
+on a vertex, a hair's breadth from a triangle, huge triangles spanning several cube faces,
+a soup of intersecting triangles with degenerate ones among them.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import apit_drjit
+from apit_ref import brute, meshes, raysets
+
+from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
+
+if not hasattr(apit_drjit, "build"):
+    pytest.skip("apit_drjit.build does not exist yet (the core has not landed)",
+                allow_module_level=True)
+
+METHODS = ["pit", "abuffer"]
+RESOLUTIONS = [1, 7, 64]
+
+
+def _with_tetra(v, f, shift):
+    tv, tf = meshes.tetrahedron()
+    return meshes.combine([(v, f), (tv * 0.5 + np.asarray(shift, np.float32), tf)])
+
+
+def _case(name):
+    """(vertices, faces, centre) of a small case."""
+    if name == "triangle":
+        v, f = meshes.single_triangle()
+        return v, f, (0.3, 0.2, 0.6)
+    if name == "triangle_edge_on":
+        v, f = meshes.single_triangle()
+        return v, f, (1.5, 1.25, 0.0)          # the triangle's plane contains the centre
+    if name == "tetrahedron_inside":
+        v, f = meshes.tetrahedron()
+        return v, f, (0.05, 0.02, -0.01)
+    if name == "tetrahedron_outside":
+        v, f = meshes.tetrahedron()
+        return v, f, (1.7, -1.3, 2.1)
+    if name == "sphere_inside":
+        v, f = meshes.icosphere(2)
+        return v, f, (0.2, -0.1, 0.3)
+    if name == "sphere_outside":
+        v, f = meshes.icosphere(2)
+        return v, f, (2.5, 0.3, -0.4)
+    if name == "soup":
+        v, f = meshes.triangle_soup(200, seed=1)   # ends with two zero-area triangles
+        return v, f, (0.05, -0.02, 0.03)
+    if name == "big_triangles":
+        v = np.array([[-10, -10, 1], [10, -10, 1.5], [0, 12, 0.5],
+                      [3, -20, -20], [3, 20, -20], [3, 0, 20],
+                      [-8, 3, -9], [9, -2, -8], [1, 9, -4]], np.float32)
+        return v, np.arange(9, dtype=np.int32).reshape(3, 3), (0.1, 0.2, -0.3)
+    if name == "center_on_triangle":
+        v = np.array([[-1, -1, 0], [1, -1, 0], [0, 1, 0]], np.float32)
+        v, f = _with_tetra(v, np.array([[0, 1, 2]]), (0.2, 0.1, 1.5))
+        return v, f, (0.0, 0.0, 0.0)
+    if name == "center_on_edge":
+        v = np.array([[-1, 0, 0], [1, 0, 0], [0, 1, 0.5], [0, -1, 0.3]], np.float32)
+        v, f = _with_tetra(v, np.array([[0, 1, 2], [1, 0, 3]]), (0.3, -0.2, -1.5))
+        return v, f, (0.0, 0.0, 0.0)
+    if name == "center_on_vertex":
+        v, f = meshes.tetrahedron()
+        return v, f, tuple(v[3].tolist())
+    if name == "center_near_triangle":
+        v = np.array([[-1, -1, 1e-6], [1, -1, 1e-6], [0, 1, 1e-6]], np.float32)
+        v, f = _with_tetra(v, np.array([[0, 1, 2]]), (-0.2, 0.3, -1.5))
+        return v, f, (0.0, 0.0, 0.0)
+    raise KeyError(name)
+
+
+CASES = ["triangle", "triangle_edge_on", "tetrahedron_inside", "tetrahedron_outside",
+         "sphere_inside", "sphere_outside", "soup", "big_triangles", "center_on_triangle",
+         "center_on_edge", "center_on_vertex", "center_near_triangle"]
+
+_SCENES: dict = {}
+_REFS: dict = {}
+_BUILDS = LastBuild()
+
+
+def scene_of(name):
+    if name not in _SCENES:
+        v, f, c = _case(name)
+        _SCENES[name] = (v, f, meshes.open_scene_info(v, f, c, name=name))
+    return _SCENES[name]
+
+
+def rays_and_reference(name, family, resolution):
+    """A family's rays for a case and their brute-force hits (cached; only the pixel-boundary
+    family depends on the resolution)."""
+    key = (name, family, resolution if family == "pixel_boundaries" else None)
+    if key not in _REFS:
+        scene = scene_of(name)
+        o, d, tmax = raysets.FAMILIES[family](scene, N_RAYS, SEED, resolution)
+        _REFS[key] = (o, d, tmax, brute.intersect(scene[0], scene[1], o, d, tmax))
+    return _REFS[key]
+
+
+BUILD_KEYS = [pytest.param((c, m, r), id=f"{c}-{m}-N{r}") for c in CASES for m in METHODS
+              for r in RESOLUTIONS]
+
+
+@pytest.fixture(scope="module", params=BUILD_KEYS)
+def built(request):
+    """(case name, method, resolution, scene, accel); pytest groups the tests by it."""
+    name, method, resolution = request.param
+    scene = scene_of(name)
+    v, f, info = scene
+    accel = _BUILDS.get(request.param, lambda: apit_drjit.build(
+        v, f, info["center"], resolution=resolution, method=method))
+    return name, method, resolution, scene, accel
+
+
+@pytest.mark.parametrize("family", list(raysets.FAMILIES))
+def test_intersect_matches_brute(built, family):
+    """Closest hits agree with brute force ray by ray."""
+    name, method, resolution, scene, accel = built
+    o, d, tmax, ref = rays_and_reference(name, family, resolution)
+    check_intersect(f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref)
+
+
+def test_occluded_agrees_with_intersect(built):
+    """occluded(o, d, tmax) == (t < tmax), intersect with tmax is the cut closest hit, and
+    both agree with brute force, for every family (tmax chosen around the reference hit)."""
+    name, method, resolution, scene, accel = built
+    v, f, _ = scene
+    rays = [(fam, *rays_and_reference(name, fam, resolution)) for fam in raysets.FAMILIES]
+    check_occluded(f"{name} {method} N={resolution}", accel, scene, rays,
+                   lambda o, d, tm: brute.intersect(v, f, o, d, tm))
+
+
+def test_stats_are_reported(built):
+    """stats holds the documented keys with sane values; degenerate triangles are counted."""
+    name, method, resolution, scene, accel = built
+    s = accel.stats
+    for k in ("fragments", "nodes", "bytes", "max_height", "mean_height", "empty_pixels",
+              "near_triangles", "degenerate_triangles", "build_ms"):
+        assert k in s, f"stats lacks {k!r}: {sorted(s)}"
+    assert isinstance(s["build_ms"], dict) and all(v >= 0 for v in s["build_ms"].values())
+    assert s["fragments"] >= 1 and s["bytes"] > 0
+    assert 0 <= s["empty_pixels"] <= 6 * resolution ** 2
+    if method == "pit":
+        assert s["nodes"] >= 1 and s["max_height"] >= 1
+        assert 1 <= s["mean_height"] <= s["max_height"]
+    if name == "soup":
+        assert s["degenerate_triangles"] == 2
+    if name.startswith("center_on") or name == "center_near_triangle":
+        assert s["near_triangles"] >= 1, "a triangle through the centre must be on the near list"
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_drjit_arrays_and_counters(method):
+    """Dr.Jit Array3f rays give the same hits as NumPy ones, and counters=True changes no hit."""
+    scene = scene_of("sphere_outside")
+    v, f, info = scene
+    accel = apit_drjit.build(v, f, info["center"], resolution=7, method=method)
+    o, d, _ = raysets.random_inside(scene, 500, SEED, 7)
+    Array3f = apit_drjit.types().Array3f
+    h_np = accel.intersect(o, d)
+    h_dr = accel.intersect(Array3f(*o.T), Array3f(*d.T))
+    h_ct = accel.intersect(o, d, counters=True)
+    for h in (h_dr, h_ct):
+        np.testing.assert_array_equal(np.asarray(h.t), np.asarray(h_np.t))
+        np.testing.assert_array_equal(np.asarray(h.prim), np.asarray(h_np.prim))
+    ref = brute.intersect(v, f, o, d)
+    np.testing.assert_array_equal(np.asarray(h_np.prim) >= 0, ref.hit)
+
+
+def test_empty_and_single_ray_batches():
+    """One ray, and a scene whose rays all miss, work (no shape surprises)."""
+    v, f = meshes.single_triangle()
+    accel = apit_drjit.build(v, f, (0.3, 0.2, 0.6), resolution=7, method="pit")
+    h = accel.intersect(np.array([[0.25, 0.25, 1.0]], np.float32),
+                        np.array([[0, 0, -1.0]], np.float32))
+    assert np.asarray(h.prim).tolist() == [0]
+    np.testing.assert_allclose(np.asarray(h.t), [1.0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(h.u), [0.25], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(h.v), [0.25], atol=1e-6)
+    h = accel.intersect(np.array([[5, 5, 5]] * 3, np.float32), np.array([[1, 0, 0]] * 3, np.float32))
+    assert np.asarray(h.prim).tolist() == [-1] * 3 and np.isinf(np.asarray(h.t)).all()
