@@ -23,6 +23,8 @@ without them the loop state and the kernel do not contain them.
 """
 from __future__ import annotations
 
+import os
+
 import drjit as dr
 
 from .cube import (comp, dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
@@ -34,6 +36,8 @@ T = types()
 INF = float("inf")
 NONE = 0xFFFFFFFF
 FROM_PARENT, FROM_LEFT, FROM_RIGHT = 0, 1, 2
+#: Inner blocks as real branches (``dr.if_stmt``) instead of masked straight-line code.
+BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "0") == "1"
 
 
 def _tri_vertices(data, tri, active):
@@ -160,37 +164,41 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         pad = data.pad_w_rel * dr.maximum(dr.abs(lo), dr.abs(hi)) + data.pad_w_abs
         return lo - pad, hi + pad
 
-    def find_body(*s):
-        """Cheap inner step: frusta, tree and depth filter, until a triangle to test."""
-        (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-         best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand) = s[:NS]
-        cnt = list(s[NS:])
-        looking = active & (cand == NONE)
+    def if_(cond, fn, *args):
+        """Symbolic branch: Dr.Jit's LLVM backend really skips it for SIMD packets whose
+        lanes are all False (measured 20x faster than a masked select on a rare branch)."""
+        if BRANCHES:
+            return dr.if_stmt(args=args, cond=cond, true_fn=fn, false_fn=lambda *a: a)
+        new = fn(*args)
+        return tuple(dr.select(cond, b, a) for a, b in zip(args, new))
 
-        # --- 1. Next frustum, when this one has nothing left to examine ---
-        idle = looking & (fcur >= fend) & (node < 0)
-        jump = idle & pending_jump & (t_out >= tb0)
+    def next_frustum(active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
+                     pending_jump, steps, capped, best_t, c0):
+        """Lanes whose frustum is exhausted: stop, or step to the next frustum."""
+        jump = pending_jump & (t_out >= tb0)
         t_next = dr.select(jump, tb1, t_out)
         # best_t starts at tmax, so this also stops at tmax.
-        finished = idle & ((best_t <= t_next) | (~jump & ((m_out == 4) | (steps >= cap))))
-        capped |= idle & ~jump & (m_out != 4) & (steps >= cap) & (best_t > t_next)
+        finished = (best_t <= t_next) | (~jump & ((m_out == 4) | (steps >= cap)))
+        capped |= ~jump & (m_out != 4) & (steps >= cap) & (best_t > t_next)
         active &= ~finished
-        step = idle & ~finished
-        # Neighbour across the exit plane, or the adjacent face at a face border.
-        k, s_ax, t_ax, _ = face_axes(f)
+        step = ~finished
         m = m_out
-        inner = dr.select(m == 0, i > 0, dr.select(m == 1, i < n - 1, dr.select(m == 2, j > 0, j < n - 1)))
-        ni = dr.select(m == 0, i - 1, dr.select(m == 1, i + 1, i))
-        nj = dr.select(m == 2, j - 1, dr.select(m == 3, j + 1, j))
-        axis = dr.select(m < 2, s_ax, t_ax)
-        nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
-        q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_out, q0))
-        nf = dr.select(jump, dominant_face(q_e), nf)
-        ci, cj = pixel_of_face(q_e, nf, n)
-        outer = jump | ~inner
-        f = dr.select(step & outer, nf, f)
-        i = dr.select(step, dr.select(outer, ci, ni), i)
-        j = dr.select(step, dr.select(outer, cj, nj), j)
+        inner = ~jump & dr.select(m == 0, i > 0, dr.select(m == 1, i < n - 1,
+                                                        dr.select(m == 2, j > 0, j < n - 1)))
+        i = dr.select(step & inner & (m == 0), i - 1, dr.select(step & inner & (m == 1), i + 1, i))
+        j = dr.select(step & inner & (m == 2), j - 1, dr.select(step & inner & (m == 3), j + 1, j))
+
+        def cross_face(f, i, j):
+            # Adjacent face at a face border (or the far side of the centre ball).
+            _, s_ax, t_ax, _ = face_axes(f)
+            axis = dr.select(m < 2, s_ax, t_ax)
+            nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
+            q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_out, q0))
+            nf = dr.select(jump, dominant_face(q_e), nf)
+            ci, cj = pixel_of_face(q_e, nf, n)
+            return nf, ci, cj
+
+        f, i, j = if_(step & ~inner, cross_face, f, i, j)
         pending_jump &= ~(step & jump)
         t_in = dr.select(step, t_next, t_in)
         n_t_out, n_m, n_z0, n_zd = frustum_exit(f, i, j, t_in)
@@ -200,48 +208,68 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         zd = dr.select(step, n_zd, zd)
         steps += dr.select(step, 1, 0)
         pixel = (f * n + j) * n + i
-        lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
         if pit:
             # Per-pixel depth bounds: skip the tree when nothing can overlap.
+            lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
             plo = dr.gather(T.Float, data.pix_wlo, pixel, step)
             phi = dr.gather(T.Float, data.pix_whi, pixel, step)
             enter = step & (plo <= hi) & (phi >= lo)
-            node = dr.select(step, dr.select(enter, dr.gather(T.Int32, data.entry, pixel, enter), -1), node)
-            from_ = dr.select(step, T.UInt32(FROM_PARENT), from_)
+            node = dr.select(enter, dr.gather(T.Int32, data.entry, pixel, enter), -1)
+            from_ = T.UInt32(FROM_PARENT)
         else:
             b0 = dr.gather(T.UInt32, data.pix_offset, pixel, step)
             fcur = dr.select(step, b0, fcur)
             fend = dr.select(step, b0 + dr.gather(T.UInt32, data.pix_count, pixel, step), fend)
-        if counters:
-            cnt[0] += dr.select(step, 1, 0)
+        c0 = c0 + dr.select(step, 1, 0)
+        return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
+                pending_jump, steps, capped, best_t, c0)
+
+    def tree_step(node, from_, fcur, fend, lo, hi, c1):
+        """One move of the stackless pre-order walk (parent links) of a pixel's PIT."""
+        ok = node >= 0
+        nd = dr.gather(T.Float, data.disc, node, ok)
+        L = dr.gather(T.Int32, data.left, node, ok)
+        R = dr.gather(T.Int32, data.right, node, ok)
+        P = dr.gather(T.Int32, data.parent, node, ok)
+        go_l = (lo < nd) & (L >= 0)
+        go_r = (hi > nd) & (R >= 0)
+        arrive = ok & (from_ == FROM_PARENT)
+        b0 = dr.gather(T.UInt32, data.node_begin, node, arrive)
+        fcur = dr.select(arrive, b0, fcur)
+        fend = dr.select(arrive, b0 + dr.gather(T.UInt32, data.node_count, node, arrive), fend)
+        c1 = c1 + dr.select(arrive, 1, 0)
+        down_l = arrive & go_l
+        down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
+        up = ~down_l & ~down_r
+        pl = dr.gather(T.Int32, data.left, P, up & (P >= 0))
+        new_node = dr.select(down_l, L, dr.select(down_r, R, P))
+        new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
+                             T.UInt32(FROM_PARENT))
+        return new_node, new_from, fcur, fend, lo, hi, c1
+
+    def find_body(*s):
+        """Cheap inner step: frusta, tree and depth filter, until a triangle to test."""
+        (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
+         best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand) = s[:NS]
+        cnt = list(s[NS:])
+        c0 = cnt[0] if counters else T.UInt32(0)
+        c1 = cnt[1] if counters else T.UInt32(0)
+
+        # --- 1. Next frustum, when this one has nothing left to examine ---
+        idle = active & (cand == NONE) & (fcur >= fend) & (node < 0)
+        (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend, pending_jump,
+         steps, capped, _, c0) = if_(idle, next_frustum, active, f, i, j, t_in, t_out, m_out, z0,
+                                      zd, node, from_, fcur, fend, pending_jump, steps, capped,
+                                      best_t, c0)
+        lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
 
         # --- 2. One step of the pre-order walk of the pixel's tree (pit) ---
         if pit:
-            tstep = looking & active & (fcur >= fend) & (node >= 0)
-            nd = dr.gather(T.Float, data.disc, node, tstep)
-            L = dr.gather(T.Int32, data.left, node, tstep)
-            R = dr.gather(T.Int32, data.right, node, tstep)
-            P = dr.gather(T.Int32, data.parent, node, tstep)
-            go_l = (lo < nd) & (L >= 0)
-            go_r = (hi > nd) & (R >= 0)
-            arrive = tstep & (from_ == FROM_PARENT)
-            b0 = dr.gather(T.UInt32, data.node_begin, node, arrive)
-            fcur = dr.select(arrive, b0, fcur)
-            fend = dr.select(arrive, b0 + dr.gather(T.UInt32, data.node_count, node, arrive), fend)
-            if counters:
-                cnt[1] += dr.select(arrive, 1, 0)
-            down_l = arrive & go_l
-            down_r = (arrive & ~go_l & go_r) | (tstep & (from_ == FROM_LEFT) & go_r)
-            up = tstep & ~down_l & ~down_r
-            pl = dr.gather(T.Int32, data.left, P, up & (P >= 0))
-            new_node = dr.select(down_l, L, dr.select(down_r, R, P))
-            new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
-                                 T.UInt32(FROM_PARENT))
-            node = dr.select(tstep, new_node, node)
-            from_ = dr.select(tstep, new_from, from_)
+            tstep = active & (cand == NONE) & (fcur >= fend) & (node >= 0)
+            node, from_, fcur, fend, _, _, c1 = if_(tstep, tree_step, node, from_, fcur, fend, lo, hi, c1)
 
         # --- 3. Examine one fragment: depth filter (pit) -> candidate triangle ---
-        has = looking & active & (fcur < fend)
+        has = active & (cand == NONE) & (fcur < fend)
         if pit:
             wlo = dr.gather(T.Float, data.frag_wmin, fcur, has)
             whi = dr.gather(T.Float, data.frag_wmax, fcur, has)
@@ -251,6 +279,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         cand = dr.select(test, dr.gather(T.UInt32, data.frag_tri, fcur, test), cand)
         fcur = dr.select(has, fcur + 1, fcur)
         if counters:
+            cnt[0], cnt[1] = c0, c1
             cnt[2] += dr.select(has, 1, 0)
             cnt[3] += dr.select(test, 1, 0)
         return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
@@ -263,14 +292,17 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         active, best_t, best_prim, best_u, best_v, cand = s[0], s[13], s[14], s[15], s[16], s[20]
         # --- Watertight triangle test on it (expensive, once per outer step) ---
         test = active & (cand != NONE)
-        p0, p1, p2 = _tri_vertices(data, cand, test)
-        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, test)
-        s[13] = dr.select(hit, t, best_t)
-        s[14] = dr.select(hit, cand, best_prim)
-        s[15] = dr.select(hit, u, best_u)
-        s[16] = dr.select(hit, v, best_v)
-        if any_hit:
-            s[0] = active & ~hit
+
+        def tri_test(active, best_t, best_prim, best_u, best_v):
+            ok = cand != NONE
+            p0, p1, p2 = _tri_vertices(data, cand, ok)
+            hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok)
+            if any_hit:
+                active = active & ~hit
+            return (active, dr.select(hit, t, best_t), dr.select(hit, cand, best_prim),
+                    dr.select(hit, u, best_u), dr.select(hit, v, best_v))
+
+        s[0], s[13], s[14], s[15], s[16] = if_(test, tri_test, active, best_t, best_prim, best_u, best_v)
         s[20] = dr.select(test, T.UInt32(NONE), cand)
         return tuple(s)
 
