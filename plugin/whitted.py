@@ -129,6 +129,7 @@ class ScenePlan:
     eta: object = None
     spec_r: object = None
     spec_t: object = None
+    textured: object = None
 
     def features(self) -> dict:
         return {"refraction": self.refraction, "shadow_rays": self.shadow,
@@ -221,14 +222,14 @@ def plan_scene(scene: mi.Scene, max_depth: int, split_depth: int = 0,
                    if not kinds & {CONDUCTOR, DIELECTRIC} else
                    "bounce loop beyond the first hit (max_depth < 3)"),
         "texture": "texture lookups (no textured diffuse BSDF)",
-        "split": "split branches (split_depth = 0 or nothing specular)",
     }
     # Without lights there is nothing to shadow-test, specialised or not.
     have = dict(need) if specialize else {k: True for k in need}
     if not specialize:
         have["shadow"] = bool(lights) and max_depth >= 2
         have["split"] = split_depth > 0 and max_depth >= 3
-    left_out = [why[k] for k in need if not have[k]]
+    # split_depth is the caller's choice, not a need of the scene: never listed as left out.
+    left_out = [why[k] for k in why if not have[k]]
     plan = ScenePlan(materials=mats, lights=lights, refraction=have["refraction"],
                      shadow=have["shadow"], bounce=have["bounce"], texture=have["texture"],
                      split=have["split"], left_out=left_out)
@@ -248,7 +249,9 @@ def _tables(scene, plan: ScenePlan) -> None:
     eta = np.ones(max(n, 2), np.float32)
     spec_r = np.ones((max(n, 2), 3), np.float32)
     spec_t = np.ones((max(n, 2), 3), np.float32)
+    textured = np.zeros(max(n, 2), bool)
     for m in plan.materials:
+        textured[m.index] = m.textured
         kind[m.index] = m.kind
         albedo[m.index] = m.albedo
         eta[m.index] = m.eta
@@ -268,6 +271,7 @@ def _tables(scene, plan: ScenePlan) -> None:
     plan.eta = mi.Float(eta)
     plan.spec_r = mi.Color3f(*[mi.Float(spec_r[:, c]) for c in range(3)])
     plan.spec_t = mi.Color3f(*[mi.Float(spec_t[:, c]) for c in range(3)])
+    plan.textured = mi.Bool(textured)
 
 
 # --------------------------------------------------------------------------------------
@@ -286,6 +290,7 @@ class _Vertex:
     w_r: object
     wo_t: object        # local refracted direction and its weight (dielectrics)
     w_t: object
+    sig: object = None  # UInt32 hash of this vertex's hit and shadow answers (hit_signature)
 
 
 class WhittedIntegrator(mi.SamplingIntegrator):
@@ -331,6 +336,13 @@ class WhittedIntegrator(mi.SamplingIntegrator):
        - |string|
        - Dr.Jit mode of the bounce loop: ``symbolic`` (one kernel) or ``evaluated``.
          (Default: ``symbolic``)
+     * - hit_signature
+       - |bool|
+       - Add an AOV channel ``hit_signature``: per sample a 24-bit hash of every hit's
+         (shape, triangle), every shadow ray's answer and every branch choice along the
+         path, averaged per pixel like the image. Two renders with the same seed have equal
+         signatures exactly where all their rays found the same hits, which separates
+         "a hit differs" from rounding. (Default: ``false``)
 
     Materials: ``diffuse`` (constant or textured reflectance), smooth ``conductor`` (a mirror,
     weighted by its Fresnel reflectance) and smooth ``dielectric``; lights: ``point`` and
@@ -370,6 +382,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
             raise ValueError("apit_whitted: split_depth must be >= 0")
         self.specialize = bool(props.get("specialize", True))
         self.loop = str(props.get("loop", "symbolic"))
+        self.hit_signature = bool(props.get("hit_signature", False))
         if self.loop not in LOOP_MODES:
             raise ValueError(f"apit_whitted: loop must be one of {LOOP_MODES}")
         self.backend: IntersectionBackend = make_backend(
@@ -398,46 +411,65 @@ class WhittedIntegrator(mi.SamplingIntegrator):
                medium: mi.Medium = None, active: mi.Bool = True):
         """Radiance along ``ray``: one accumulative Whitted path (see the module docstring)."""
         plan = self.prepare(scene)
-        L, valid = self._path(scene, plan, sampler, mi.Ray3f(ray), mi.Bool(active), 0)
-        return L, valid, []
+        L, valid, sig = self._path(scene, plan, sampler, mi.Ray3f(ray), mi.Bool(active), 0)
+        aovs = [mi.Float(sig >> 8)] if self.hit_signature else []
+        return L, valid, aovs
+
+    def aov_names(self):
+        return ["hit_signature"] if self.hit_signature else []
+
+    def _mix(self, sig, value):
+        """FNV-style mixing of ``value`` (UInt32) into the path signature ``sig``."""
+        if not self.hit_signature:
+            return sig
+        return (sig ^ mi.UInt32(value)) * 16777619
 
     def _path(self, scene, plan, sampler, ray, active, depth: int):
-        """Radiance of the path that starts with ``ray`` at vertex ``depth`` (a Python int)."""
+        """Radiance of the path that starts with ``ray`` at vertex ``depth`` (a Python int),
+        whether its first ray hit anything, and its hit signature."""
         # --- First vertex of this (sub)path ---
         v = self._vertex(scene, plan, ray, active, depth, coherent=depth == 0)
         L = mi.Color3f(v.L)
+        sig = self._mix(mi.UInt32(2166136261), v.sig)
         if not plan.bounce or depth + 2 >= self.max_depth:
-            return L, v.hit
+            return L, v.hit, sig
 
         # --- The paper's split: both branches for the first split_depth vertices ---
         if plan.split and depth < self.split_depth:
             ray_r = v.si.spawn_ray(v.si.to_world(v.wo_r))
-            L_r, _ = self._path(scene, plan, sampler, ray_r, v.specular & (v.R > 0), depth + 1)
+            L_r, _, sig_r = self._path(scene, plan, sampler, ray_r, v.specular & (v.R > 0),
+                                       depth + 1)
             L += v.R * v.w_r * L_r
+            sig = self._mix(sig, sig_r)
             if plan.refraction:
                 ray_t = v.si.spawn_ray(v.si.to_world(v.wo_t))
-                L_t, _ = self._path(scene, plan, sampler, ray_t,
-                                    v.specular & (v.R < 1), depth + 1)
+                L_t, _, sig_t = self._path(scene, plan, sampler, ray_t,
+                                           v.specular & (v.R < 1), depth + 1)
                 L += (1.0 - v.R) * v.w_t * L_t
-            return L, v.hit
+                sig = self._mix(sig, sig_t)
+            return L, v.hit, sig
 
         # --- One sampled branch per vertex from here on ---
-        ray_n, beta, cont = self._choose(plan, sampler, v, mi.Color3f(1.0))
+        ray_n, beta, cont, reflect = self._choose(plan, sampler, v, mi.Color3f(1.0))
+        sig = self._mix(sig, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)))
         depth_n = mi.UInt32(depth + 1)
 
-        def cond(sampler, ray, beta, L, depth, active):
+        def cond(sampler, ray, beta, L, depth, sig, active):
             return active
 
-        def body(sampler, ray, beta, L, depth, active):
+        def body(sampler, ray, beta, L, depth, sig, active):
             v = self._vertex(scene, plan, ray, active, depth, coherent=False)
             L = L + beta * v.L
-            ray, beta, cont = self._choose(plan, sampler, v, beta)
+            sig = self._mix(sig, v.sig)
+            ray, beta, cont, reflect = self._choose(plan, sampler, v, beta)
+            sig = self._mix(sig, dr.select(cont, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)),
+                                                mi.UInt32(0)))
             cont &= depth + 2 < self.max_depth
-            return sampler, ray, beta, L, depth + 1, cont
+            return sampler, ray, beta, L, depth + 1, sig, cont
 
-        state = dr.while_loop((sampler, ray_n, beta, L, depth_n, cont), cond, body,
+        state = dr.while_loop((sampler, ray_n, beta, L, depth_n, sig, cont), cond, body,
                               mode=self.loop, label="apit_whitted bounces")
-        return state[3], v.hit
+        return state[3], v.hit, state[5]
 
     def _choose(self, plan, sampler, v: _Vertex, beta):
         """Next ray of a sampled path: reflect with probability R, else refract."""
@@ -448,9 +480,10 @@ class WhittedIntegrator(mi.SamplingIntegrator):
             w = dr.select(reflect, v.w_r, v.w_t)
         else:
             wo, w = v.wo_r, v.w_r
+            reflect = mi.Bool(True)
         beta = beta * w
         cont = v.specular & (dr.max(beta) > 0)
-        return v.si.spawn_ray(v.si.to_world(wo)), beta, cont
+        return v.si.spawn_ray(v.si.to_world(wo)), beta, cont, reflect
 
     def _vertex(self, scene, plan: ScenePlan, ray, active, depth, coherent) -> _Vertex:
         """Intersect ``ray``, then the direct light and specular branches at its hit."""
@@ -462,6 +495,9 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         mat = dr.gather(mi.UInt32, plan.shape_material, reg, hit)
         kind = dr.gather(mi.UInt32, plan.kind, mat, hit)
         cos_i = mi.Frame3f.cos_theta(si.wi)
+        sig = None
+        if self.hit_signature:
+            sig = dr.select(hit, pi.shape_index * 2654435761 + pi.prim_index + 1, mi.UInt32(0))
 
         # --- Direct light from point lights, through shadow rays (diffuse vertices) ---
         L = mi.Color3f(0.0)
@@ -469,19 +505,19 @@ class WhittedIntegrator(mi.SamplingIntegrator):
             diffuse = hit & (kind == DIFFUSE) & (depth + 1 < self.max_depth)
             albedo = dr.gather(mi.Color3f, plan.albedo, mat, diffuse)
             if plan.texture:
-                if self.specialize:
-                    for m in plan.materials:
-                        if m.textured:
-                            sel = diffuse & (mat == m.index)
-                            albedo = dr.select(sel, m.bsdf.eval_diffuse_reflectance(si, sel),
-                                               albedo)
-                else:   # generic: ask every BSDF through a virtual call
-                    albedo = si.bsdf().eval_diffuse_reflectance(si, diffuse)
+                # Textured reflectance through the BSDF's own lookup (one virtual call over
+                # the scene's BSDFs); constant ones come from the table above.
+                textured = diffuse & dr.gather(mi.Bool, plan.textured, mat, diffuse)
+                albedo = dr.select(textured, si.bsdf().eval_diffuse_reflectance(si, textured),
+                                   albedo)
             for light in plan.lights:
                 ds, Li = light.sample_direction(si, mi.Point2f(0.5, 0.5), diffuse)
                 cos_o = mi.Frame3f.cos_theta(si.to_local(ds.d))
                 lit = diffuse & (cos_i > 0) & (cos_o > 0) & (ds.pdf > 0)
                 blocked = self.backend.occluded(scene, si.spawn_ray_to(ds.p), lit)
+                if self.hit_signature:
+                    sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
+                                              mi.UInt32(0))
                 L += dr.select(lit & ~blocked, albedo * dr.inv_pi * cos_o * Li, 0.0)
 
         # --- Specular branches: mirror reflection, dielectric reflection / refraction ---
@@ -509,7 +545,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
                 w_t = dr.select(glass, dr.gather(mi.Color3f, plan.spec_t, mat, glass), w_t)
                 wo_t = mi.refract(si.wi, cos_t, eta_ti)
                 specular = specular | glass
-        return _Vertex(si, hit, L, specular, R, wo_r, w_r, wo_t, w_t)
+        return _Vertex(si, hit, L, specular, R, wo_r, w_r, wo_t, w_t, sig)
 
     def to_string(self):
         return (f"WhittedIntegrator[backend={self.backend_name}, resolution={self.resolution}, "

@@ -1,0 +1,211 @@
+"""The ``apit`` command.
+
+``apit render SCENE --backend {mitsuba,abuffer,apit} --resolution N --spp S [--max-depth K]
+[--seed S] -o OUT.exr`` renders SCENE (a built-in scene name, see ``apit scenes``, or a Mitsuba
+XML file, whose own integrator is replaced by ``apit_whitted``) and writes ``OUT.exr``,
+``OUT.png`` (sRGB preview) and ``OUT.json`` (settings, timings, kernel sizes, structure
+statistics). ``N`` is the A-Buffer's pixels per cube-face side (ignored by ``mitsuba``); the
+image size comes from the scene's film.
+
+``apit main`` runs the main job (:mod:`.main_job`): the built-in default scene with every
+backend, and a comparison report in ``reports/``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import apit_mitsuba  # noqa: F401  (libLLVM, variant, plugin registration)
+
+import mitsuba as mi  # noqa: E402
+
+from . import images, scenes  # noqa: E402
+from .backends import BACKENDS  # noqa: E402
+from .render import full_kernel_ops, render_progressive  # noqa: E402
+
+#: Backends offered on the command line (``bruteforce`` is for tests on tiny scenes).
+CLI_BACKENDS = ("mitsuba", "abuffer", "apit")
+
+
+def make_integrator(backend: str = "mitsuba", resolution: int = 128, max_depth: int = 8,
+                    fresnel: str = "schlick", split_depth: int = 0, center=None,
+                    specialize: bool = True, loop: str = "symbolic",
+                    hit_signature: bool = False):
+    """An ``apit_whitted`` integrator with these settings (see its parameter table)."""
+    d = {"type": "apit_whitted", "backend": backend, "resolution": int(resolution),
+         "max_depth": int(max_depth), "fresnel": fresnel, "split_depth": int(split_depth),
+         "specialize": bool(specialize), "loop": loop, "hit_signature": bool(hit_signature)}
+    if center is not None:
+        d["center"] = mi.ScalarPoint3f(*[float(c) for c in center])
+    return mi.load_dict(d)
+
+
+def render_to_files(scene: str, out: str | Path, backend: str = "mitsuba",
+                    resolution: int = 128, spp: int = 16, spp_per_frame: int = 1,
+                    max_depth: int = 8, seed: int = 0, fresnel: str = "schlick",
+                    split_depth: int = 0, center=None, film=None, specialize: bool = True,
+                    compare_full_kernel: bool = True, progress: bool = True,
+                    loaded_scene: mi.Scene | None = None) -> dict:
+    """Render and write ``OUT.exr``, ``OUT.png`` and ``OUT.json``; returns the JSON dict
+    (plus the image under the key ``"_image"``, not written to the JSON)."""
+    out = Path(out)
+    if out.suffix.lower() != ".exr":
+        out = out.with_suffix(".exr")
+    t_load = time.perf_counter()
+    width, height = (film if film is not None else (None, None))
+    sc = loaded_scene if loaded_scene is not None else scenes.load_scene(scene, width, height)
+    load_ms = (time.perf_counter() - t_load) * 1e3
+    integ = make_integrator(backend, resolution, max_depth, fresnel, split_depth, center,
+                            specialize)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=spp // spp_per_frame, desc=f"{Path(str(scene)).stem}/{backend}",
+                   unit="frame", file=sys.stderr, leave=False)
+    try:
+        res = render_progressive(sc, integ, spp, spp_per_frame, seed,
+                                 progress=(lambda n: bar.update(1)) if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    kernel = res.kernel.as_dict()
+    if compare_full_kernel:
+        full = full_kernel_ops(sc, integ)
+        kernel["ops_full"] = full.ops
+        kernel["compile_ms_full"] = full.compile_ms
+        kernel["ops_saved_fraction"] = (1.0 - res.kernel.ops / full.ops) if full.ops else None
+
+    h, w = res.image.shape[:2]
+    info = {
+        "scene": str(scene),
+        "film": [w, h],
+        "backend": backend,
+        "resolution": int(resolution) if backend != "mitsuba" else None,
+        "spp": res.spp,
+        "spp_per_frame": res.spp_per_frame,
+        "frames": res.frames,
+        "seed": res.seed,
+        "max_depth": int(max_depth),
+        "fresnel": fresnel,
+        "split_depth": int(split_depth),
+        "specialize": bool(specialize),
+        "variant": mi.variant(),
+        "load_ms": load_ms,
+        "build_ms": res.build_ms,
+        "compile_ms": res.compile_ms,
+        "render_ms": res.render_ms,
+        "ms_per_frame": res.ms_per_frame,
+        "frame_ms": res.frame_ms,
+        "left_out": res.left_out,
+        "kernel": kernel,
+        "structure": res.stats,
+        "machine": {"cpu": platform.processor() or platform.machine(),
+                    "python": platform.python_version()},
+        "images": {"exr": str(out), "png": str(out.with_suffix(".png"))},
+    }
+    images.write_exr(out, res.image, metadata={k: info[k] for k in (
+        "scene", "backend", "resolution", "spp", "max_depth", "seed", "variant")})
+    images.write_png(out.with_suffix(".png"), res.image)
+    out.with_suffix(".json").write_text(json.dumps(info, indent=2) + "\n")
+    info["_image"] = res.image
+    return info
+
+
+def _center(text: str):
+    parts = [float(x) for x in text.replace(" ", "").split(",")]
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError("--center takes x,y,z")
+    return parts
+
+
+def _film(text: str):
+    w, _, h = text.lower().partition("x")
+    return int(w), int(h or w)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="apit", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("render", help="render a built-in scene or an XML file")
+    r.add_argument("scene", help=f"built-in scene ({', '.join(scenes.SCENES)}) or XML file")
+    r.add_argument("--backend", choices=sorted(set(CLI_BACKENDS) | set(BACKENDS)),
+                   default="apit")
+    r.add_argument("--resolution", type=int, default=128,
+                   help="A-Buffer pixels per cube-face side (ignored by mitsuba)")
+    r.add_argument("--spp", type=int, default=16, help="samples per pixel in all")
+    r.add_argument("--spp-per-frame", type=int, default=1,
+                   help="samples per pixel of one frame (spp must be a multiple)")
+    r.add_argument("--max-depth", type=int, default=8,
+                   help="path segments incl. the shadow segment (2 = direct light only)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--fresnel", choices=("schlick", "exact"), default="schlick")
+    r.add_argument("--split-depth", type=int, default=0,
+                   help="take both branches at the first K vertices")
+    r.add_argument("--center", type=_center, default=None,
+                   help="A-PIT cube centre x,y,z (default: the camera position)")
+    r.add_argument("--film", type=_film, default=None,
+                   help="film size WxH for built-in scenes (default: the scene's, 256x256)")
+    r.add_argument("--no-specialize", action="store_true",
+                   help="trace the full kernel (nothing left out)")
+    r.add_argument("--no-full-kernel", action="store_true",
+                   help="skip measuring the full kernel's size for comparison")
+    r.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    r.add_argument("-o", "--output", required=True, help="OUT.exr (OUT.png, OUT.json beside)")
+
+    m = sub.add_parser("main", help="the main job: default scene, every backend, report")
+    m.add_argument("--out", default="reports", help="report folder (default: reports)")
+    m.add_argument("--spp", type=int, default=32)
+    m.add_argument("--resolution", type=int, default=128)
+    m.add_argument("--film", type=_film, default=(256, 256))
+    m.add_argument("--quiet", action="store_true")
+
+    sub.add_parser("scenes", help="list the built-in scenes")
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    if args.command == "scenes":
+        for name, fn in scenes.SCENES.items():
+            print(f"{name:10s} {(fn.__doc__ or '').strip().splitlines()[0]}")
+        return 0
+    if args.command == "main":
+        from .main_job import run
+
+        run(out_dir=args.out, spp=args.spp, resolution=args.resolution, film=args.film,
+            progress=not args.quiet)
+        return 0
+    if args.film is not None and args.scene not in scenes.SCENES:
+        print("apit: --film applies to built-in scenes only (an XML file has its own film)",
+              file=sys.stderr)
+        return 2
+    try:
+        info = render_to_files(
+            args.scene, args.output, backend=args.backend, resolution=args.resolution,
+            spp=args.spp, spp_per_frame=args.spp_per_frame, max_depth=args.max_depth,
+            seed=args.seed, fresnel=args.fresnel, split_depth=args.split_depth,
+            center=args.center, film=args.film, specialize=not args.no_specialize,
+            compare_full_kernel=not args.no_full_kernel, progress=not args.quiet)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"apit: {e}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        k = info["kernel"]
+        full = f" (full kernel {k['ops_full']})" if "ops_full" in k else ""
+        print(f"{info['images']['exr']}: {info['film'][0]}x{info['film'][1]}, {info['spp']} spp, "
+              f"backend {info['backend']}: build {info['build_ms']:.0f} ms, compile "
+              f"{info['compile_ms']:.0f} ms, {info['ms_per_frame']:.1f} ms/frame; kernel "
+              f"{k['ops']} ops{full}; left out: {', '.join(info['left_out']) or 'nothing'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

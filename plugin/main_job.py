@@ -1,0 +1,172 @@
+"""The main job: the built-in default scene rendered with every backend, and a report.
+
+``apit main`` (or ``python experiments/main_job.py``) renders the ``default`` scene (a closed
+box with checkerboard-textured walls, a mirror, a glass icosphere, a diffuse cube and a point
+light; generated in code, no data needed) with the ``mitsuba`` (Embree), ``apit`` and
+``abuffer`` backends, same seed and samples, then writes
+
+- ``reports/main_job/<backend>.{exr,png,json}`` (see :func:`.cli.render_to_files`),
+- ``reports/main_job/diff_<backend>.png`` (difference from ``mitsuba``; red = differing pixel),
+- ``reports/main_job.json`` (everything in the tables) and ``reports/main_job.md``.
+
+It also measures what trace-time specialisation leaves out: the kernel's operation count on
+the ``default`` and the all-diffuse ``diffuse`` scene, against the full kernel.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+import mitsuba as mi
+
+from . import images, scenes
+from .cli import make_integrator, render_to_files
+from .render import full_kernel_ops, render_progressive
+
+BACKEND_ORDER = ("mitsuba", "apit", "abuffer")
+
+
+def _kernel_rows(resolution: int, film, backend: str = "apit") -> list[dict]:
+    rows = []
+    for name in ("default", "diffuse"):
+        sc = scenes.load_scene(name, *film)
+        integ = make_integrator(backend, resolution)
+        res = render_progressive(sc, integ, spp=1)
+        full = full_kernel_ops(sc, integ)
+        rows.append({"scene": name, "backend": backend, "left_out": res.left_out,
+                     "ops": res.kernel.ops, "ops_full": full.ops,
+                     "saved": 1.0 - res.kernel.ops / full.ops if full.ops else None})
+    return rows
+
+
+def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256),
+        max_depth: int = 8, seed: int = 0, progress: bool = True) -> dict:
+    """Run the main job; returns what ``reports/main_job.json`` holds."""
+    t_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    img_dir = out_dir / "main_job"
+    img_dir.mkdir(parents=True, exist_ok=True)
+
+    sc = scenes.load_scene("default", *film)
+    runs = {}
+    for backend in BACKEND_ORDER:
+        info = render_to_files("default", img_dir / f"{backend}.exr", backend=backend,
+                               resolution=resolution, spp=spp, max_depth=max_depth, seed=seed,
+                               film=film, compare_full_kernel=False, progress=progress,
+                               loaded_scene=sc)
+        runs[backend] = info
+        if progress:
+            print(f"  {backend:8s} build {info['build_ms']:8.1f} ms  compile "
+                  f"{info['compile_ms']:8.1f} ms  {info['ms_per_frame']:8.1f} ms/frame")
+
+    ref = runs["mitsuba"].pop("_image")
+    for backend in BACKEND_ORDER[1:]:
+        img = runs[backend].pop("_image")
+        runs[backend]["vs_mitsuba"] = images.compare(img, ref)
+        images.write_png(img_dir / f"diff_{backend}.png", images.difference_image(img, ref))
+
+    kernel_rows = _kernel_rows(resolution, film)
+    total_s = time.perf_counter() - t_start
+    report = {
+        "scene": "default", "film": list(film), "spp": spp, "resolution": resolution,
+        "max_depth": max_depth, "seed": seed, "variant": mi.variant(),
+        "machine": {"cpu": platform.processor() or platform.machine(),
+                    "cores": os.cpu_count(), "python": platform.python_version()},
+        "runs": runs, "kernels": kernel_rows, "total_s": total_s,
+    }
+    (out_dir / "main_job.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out_dir / "main_job.md").write_text(_markdown(report))
+    if progress:
+        print(f"main job: {total_s:.1f} s; report in {out_dir / 'main_job.md'}")
+    return report
+
+
+def _fmt(x, nd=1):
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def _markdown(r: dict) -> str:
+    w, h = r["film"]
+    runs = r["runs"]
+    lines = [
+        "# Main job: accumulative Whitted ray tracing on the built-in default scene",
+        "",
+        f"Written by `apit main` in {r['total_s']:.1f} s on {r['machine']['cores']} CPU cores "
+        f"({r['machine']['cpu']}), Mitsuba variant `{r['variant']}`.",
+        "",
+        f"Scene `default` (generated in code, `plugin/scenes.py`): a closed box with "
+        f"checkerboard-textured diffuse walls, a mirror in the back-right corner, a glass "
+        f"icosphere (1,280 triangles, Schlick Fresnel, eta 1.5), a diffuse cube, one point "
+        f"light. Film {w}x{h}, box filter; {r['spp']} samples per pixel rendered as "
+        f"{r['spp']} frames of 1 spp, the same seed ({r['seed']}) for every backend; "
+        f"max_depth {r['max_depth']}; A-Buffer resolution {r['resolution']} pixels per cube "
+        f"face, centred on the camera.",
+        "",
+        "## Time and difference from the `mitsuba` (Embree) backend",
+        "",
+        "| backend | build ms | compile ms | ms per frame (1 spp) | render ms (all frames) "
+        "| kernel ops | differing pixels | max abs diff |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for b, info in runs.items():
+        cmp = info.get("vs_mitsuba")
+        diff = ("reference" if cmp is None else
+                f"{cmp['differing_pixels']} / {cmp['pixels']} ({cmp['differing_fraction']:.2e})")
+        lines.append(
+            f"| `{b}` | {_fmt(info['build_ms'])} | {_fmt(info['compile_ms'])} | "
+            f"{_fmt(info['ms_per_frame'])} | {_fmt(info['render_ms'], 0)} | "
+            f"{info['kernel']['ops']} | {diff} | "
+            f"{'-' if cmp is None else format(cmp['max_abs_diff'], '.2e')} |")
+    lines += [
+        "",
+        "How measured: wall clock after `dr.sync_thread()`. *build*: the structure build "
+        "(Mitsuba builds Embree's BVH while loading the scene, not counted). *compile*: Dr.Jit "
+        "code generation + LLVM compilation of the first frame's kernels from "
+        "`dr.kernel_history()` (near 0 when Dr.Jit's kernel cache already held them). *ms per "
+        "frame*: mean of frames 2..n. A pixel *differs* when a channel differs by more than "
+        f"{images.ATOL:g} + {images.RTOL:g} x the reference value; below that is float "
+        "rounding between triangle tests that found the same hit.",
+        "",
+        "## Images",
+        "",
+        "| " + " | ".join(f"`{b}`" for b in runs) + " |",
+        "|" + "---|" * len(runs),
+        "| " + " | ".join(f"![{b}](main_job/{b}.png)" for b in runs) + " |",
+        "| difference from mitsuba: | " + " | ".join(
+            f"![diff {b}](main_job/diff_{b}.png)" for b in list(runs)[1:]) + " |",
+        "",
+        "Difference images: grey = |difference| scaled to the largest one, red = differing pixel.",
+        "",
+        "## What the kernel leaves out",
+        "",
+        "The integrator inspects the scene before tracing and compiles only what it uses; "
+        "`specialize=false` traces the full kernel. Operation counts are Dr.Jit's for the "
+        "render kernel (backend `apit`).",
+        "",
+        "| scene | left out | kernel ops | full kernel ops | saved |",
+        "|---|---|---|---|---|",
+    ]
+    for k in r["kernels"]:
+        lines.append(f"| `{k['scene']}` | {'; '.join(k['left_out']) or 'nothing'} | {k['ops']} "
+                     f"| {k['ops_full']} | {_fmt(100 * k['saved'] if k['saved'] is not None else None)} % |")
+    st = runs.get("apit", {}).get("structure", {})
+    sb = runs.get("abuffer", {}).get("structure", {})
+    if st:
+        lines += [
+            "",
+            "## Structures",
+            "",
+            "| backend | triangles | fragments | nodes | max tree height | bytes |",
+            "|---|---|---|---|---|---|",
+        ]
+        for name, s in (("apit", st), ("abuffer", sb)):
+            if s:
+                lines.append(f"| `{name}` | {s.get('triangles')} | {s.get('fragments')} | "
+                             f"{s.get('nodes')} | {s.get('max_height')} | {s.get('bytes')} |")
+    lines += ["", "Regenerate: `.venv/bin/apit main` (settings in `reports/main_job.json`).", ""]
+    return "\n".join(lines)

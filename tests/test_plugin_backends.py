@@ -1,0 +1,164 @@
+"""The plugin's intersection backends against Mitsuba's own (Embree) ray queries.
+
+Every custom backend must hand the integrator the same PreliminaryIntersection3f that
+``scene.ray_intersect_preliminary`` gives (shape, triangle, t, barycentrics), and the same
+shadow-ray answers, except at ties (a ray through an edge shared by two triangles).
+"""
+import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
+
+import numpy as np
+import pytest
+
+import drjit as dr
+import mitsuba as mi
+
+import apit_drjit
+from apit_mitsuba import backends, scenes
+
+CORE = hasattr(apit_drjit, "build")
+needs_core = pytest.mark.skipif(not CORE, reason="apit_drjit.build (the core) is not available")
+
+
+def small_scene():
+    """The default scene's layout with a coarse glass ball (80 triangles) for brute force."""
+    d = scenes.scene_dict("default", 16)
+    d["glass_ball"] = scenes.glass_ball((-0.35, -0.64, -0.3), 0.36, subdivisions=1)
+    return mi.load_dict(d)
+
+
+def camera_rays(scene, n=4096, seed=1):
+    """Rays from the camera position in random directions (primary-ray-like: they start at
+    the A-PIT centre) and from random points inside the box (secondary-ray-like)."""
+    rng = np.random.default_rng(seed)
+    c = backends.sensor_position(scene)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.repeat(c[None], n, axis=0)
+    o[n // 2:] = rng.uniform(-0.95, 0.95, size=(n - n // 2, 3))
+    return mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+
+
+def pi_numpy(pi):
+    return {"valid": np.array(pi.valid), "t": np.array(pi.t), "prim": np.array(pi.prim_index),
+            "shape": np.array(pi.shape_index), "uv": np.array(pi.prim_uv)}
+
+
+def compare_to_mitsuba(scene, backend, ray):
+    backend.prepare(scene)
+    active = mi.Bool(True)
+    ref = pi_numpy(scene.ray_intersect_preliminary(ray, active=active))
+    got = pi_numpy(backend.intersect(scene, ray, active))
+    same = (ref["valid"] == got["valid"]) & (ref["shape"] == got["shape"]) & \
+        (ref["prim"] == got["prim"])
+    return ref, got, same
+
+
+@pytest.mark.parametrize("name", ["bruteforce", pytest.param("apit", marks=needs_core),
+                                  pytest.param("abuffer", marks=needs_core)])
+def test_closest_hit_matches_embree(name):
+    """Same shape, triangle, t and barycentrics as Embree for >= 99.9 % of rays."""
+    scene = small_scene()
+    ray = camera_rays(scene)
+    ref, got, same = compare_to_mitsuba(scene, backends.make_backend(name, resolution=32), ray)
+    assert ref["valid"].all(), "the box is closed: every ray must hit"
+    assert same.mean() >= 0.999, f"{name}: {np.count_nonzero(~same)} of {same.size} hits differ"
+    assert np.allclose(got["t"][same], ref["t"][same], rtol=1e-4, atol=1e-6)
+    assert np.allclose(got["uv"][:, same], ref["uv"][:, same], atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["bruteforce", pytest.param("apit", marks=needs_core)])
+def test_shadow_rays_match_embree(name):
+    """Any-hit answers equal ``scene.ray_test`` for segments between random points, and
+    the shape pointer of a hit is the one ``scene.shapes_dr()`` holds."""
+    scene = small_scene()
+    rng = np.random.default_rng(3)
+    a = rng.uniform(-0.95, 0.95, size=(4096, 3)).astype(np.float32)
+    b = rng.uniform(-0.95, 0.95, size=(4096, 3)).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(*a.T), mi.Vector3f(*(b - a).T))
+    ray.maxt = mi.Float(np.full(4096, 1 - 1e-4, np.float32))
+    be = backends.make_backend(name, resolution=32)
+    be.prepare(scene)
+    ref = np.array(scene.ray_test(ray, mi.Bool(True)))
+    got = np.array(be.occluded(scene, ray, mi.Bool(True)))
+    assert 0.05 < ref.mean() < 0.95, "the test needs both blocked and free segments"
+    assert (ref == got).mean() >= 0.999
+    # The shape pointer: compute_surface_interaction must see the right mesh.
+    pi = be.intersect(scene, camera_rays(scene, 256), mi.Bool(True))
+    ids = np.array(dr.reinterpret_array(mi.UInt32, pi.shape))
+    table = np.array(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()))
+    assert (ids == table[np.array(pi.shape_index)]).all()
+
+
+def test_inactive_lanes_report_no_hit():
+    """Masked-off lanes are invalid (t = inf) whatever their ray would hit."""
+    scene = small_scene()
+    be = backends.make_backend("bruteforce")
+    be.prepare(scene)
+    ray = camera_rays(scene, 64)
+    active = mi.Bool(np.arange(64) % 2 == 0)
+    pi = be.intersect(scene, ray, active)
+    valid = np.array(pi.valid)
+    assert valid[::2].all() and not valid[1::2].any()
+    assert np.isinf(np.array(pi.t)[1::2]).all()
+    assert not np.array(be.occluded(scene, ray, active))[1::2].any()
+
+
+def test_scene_triangles_concatenates_world_space_meshes():
+    """Vertices are world-space, faces offset into the concatenation, and the per-triangle
+    table points back at (shape index in shapes_dr, local triangle)."""
+    scene = small_scene()
+    tris = backends.scene_triangles(scene)
+    shapes = scene.shapes()
+    assert len(tris["faces"]) == sum(s.face_count() for s in shapes)
+    for k in (0, len(tris["faces"]) // 2, len(tris["faces"]) - 1):
+        s = shapes[tris["prim_shape"][k]]
+        local = tris["prim_local"][k]
+        f = np.array(s.faces_buffer()).reshape(-1, 3)[local]
+        v = np.array(s.vertex_positions_buffer()).reshape(-1, 3)[f]
+        assert np.array_equal(tris["vertices"][tris["faces"][k]], v)
+
+
+def test_non_mesh_shape_is_a_clear_error():
+    """An analytic sphere cannot go into a triangle structure: the error names the shape."""
+    scene = mi.load_dict({"type": "scene", "ball": {"type": "sphere"},
+                          "sensor": scenes.camera(8, 8)})
+    with pytest.raises(backends.BackendError, match="'ball'.*not a triangle mesh"):
+        backends.make_backend("bruteforce").prepare(scene)
+
+
+def test_centre_defaults_to_the_sensor_position():
+    scene = small_scene()
+    assert np.allclose(backends.sensor_position(scene), [0.0, 0.0, 0.9], atol=1e-6)
+    be = backends.make_backend("bruteforce")
+    be.prepare(scene)
+    assert np.allclose(be.stats["center"], [0.0, 0.0, 0.9], atol=1e-6)
+    be2 = backends.make_backend("bruteforce", center=[0.1, 0.2, 0.3])
+    be2.prepare(scene)
+    assert np.allclose(be2.stats["center"], [0.1, 0.2, 0.3])
+
+
+def test_structure_is_reused_and_rebuilt_when_geometry_changes():
+    """Built once per scene across frames; moving a mesh through mi.traverse rebuilds it,
+    and the rebuilt structure sees the new geometry."""
+    scene = small_scene()
+    be = backends.make_backend("bruteforce")
+    be.prepare(scene)
+    be.prepare(scene)
+    assert be.builds == 1
+    ray = mi.Ray3f(mi.Point3f(0.0, 0.0, 0.9), mi.Vector3f(0.0, 0.0, -1.0))
+    t_before = float(np.array(be.intersect(scene, ray, mi.Bool(True)).t)[0])
+    params = mi.traverse(scene)
+    key = "wall_back.to_world"
+    params[key] = mi.ScalarTransform4f().translate([0, 0, -0.5])
+    params.update()
+    be.prepare(scene)
+    assert be.builds == 2
+    t_after = float(np.array(be.intersect(scene, ray, mi.Bool(True)).t)[0])
+    ref = float(np.array(scene.ray_intersect_preliminary(ray, active=mi.Bool(True)).t)[0])
+    assert t_before == pytest.approx(1.9, abs=1e-5)
+    assert t_after == pytest.approx(ref, abs=1e-5) and t_after == pytest.approx(1.4, abs=1e-5)
+
+
+def test_unknown_backend_name():
+    with pytest.raises(ValueError, match="unknown backend"):
+        backends.make_backend("kdtree")
