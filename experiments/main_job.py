@@ -1,7 +1,13 @@
-"""The main job (the README's first command runs it as ``apit main``): see apit_mitsuba.main_job."""
+"""The main job (the README's first command runs it as ``apit main``): see apit_mitsuba.main_job.
+
+Writes into the repository's reports/ folder wherever it is started from.
+"""
+from pathlib import Path
+
 import apit_mitsuba  # noqa: F401  (libLLVM, variant, plugin; before anything imports mitsuba)
 
 from apit_mitsuba.cli import main
 
 if __name__ == "__main__":
-    raise SystemExit(main(["main"]))
+    reports = Path(__file__).resolve().parent.parent / "reports"
+    raise SystemExit(main(["main", "--out", str(reports)]))

@@ -165,6 +165,7 @@ def parser() -> argparse.ArgumentParser:
     m.add_argument("--spp", type=int, default=32)
     m.add_argument("--resolution", type=int, default=128)
     m.add_argument("--film", type=_film, default=(256, 256))
+    m.add_argument("--split-depth", type=int, default=2)
     m.add_argument("--quiet", action="store_true")
 
     sub.add_parser("scenes", help="list the built-in scenes")
@@ -181,7 +182,7 @@ def main(argv=None) -> int:
         from .main_job import run
 
         run(out_dir=args.out, spp=args.spp, resolution=args.resolution, film=args.film,
-            progress=not args.quiet)
+            split_depth=args.split_depth, progress=not args.quiet)
         return 0
     if args.film is not None and args.scene not in scenes.SCENES:
         print("apit: --film applies to built-in scenes only (an XML file has its own film)",

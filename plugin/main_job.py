@@ -45,7 +45,7 @@ def _kernel_rows(resolution: int, film, backend: str = "apit") -> list[dict]:
 
 
 def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256),
-        max_depth: int = 8, seed: int = 0, progress: bool = True) -> dict:
+        max_depth: int = 8, split_depth: int = 2, seed: int = 0, progress: bool = True) -> dict:
     """Run the main job; returns what ``reports/main_job.json`` holds."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -57,7 +57,7 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
     for backend in BACKEND_ORDER:
         info = render_to_files("default", img_dir / f"{backend}.exr", backend=backend,
                                resolution=resolution, spp=spp, max_depth=max_depth, seed=seed,
-                               film=film, compare_full_kernel=False, progress=progress,
+                               split_depth=split_depth, film=film, compare_full_kernel=False, progress=progress,
                                loaded_scene=sc)
         runs[backend] = info
         if progress:
@@ -74,7 +74,8 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
     total_s = time.perf_counter() - t_start
     report = {
         "scene": "default", "film": list(film), "spp": spp, "resolution": resolution,
-        "max_depth": max_depth, "seed": seed, "variant": mi.variant(),
+        "max_depth": max_depth, "split_depth": split_depth, "seed": seed,
+        "variant": mi.variant(),
         "machine": {"cpu": platform.processor() or platform.machine(),
                     "cores": os.cpu_count(), "python": platform.python_version()},
         "runs": runs, "kernels": kernel_rows, "total_s": total_s,
@@ -104,8 +105,10 @@ def _markdown(r: dict) -> str:
         f"icosphere (1,280 triangles, Schlick Fresnel, eta 1.5), a diffuse cube, one point "
         f"light. Film {w}x{h}, box filter; {r['spp']} samples per pixel rendered as "
         f"{r['spp']} frames of 1 spp, the same seed ({r['seed']}) for every backend; "
-        f"max_depth {r['max_depth']}; A-Buffer resolution {r['resolution']} pixels per cube "
-        f"face, centred on the camera.",
+        f"max_depth {r['max_depth']}; both branches (reflection and refraction) taken at the "
+        f"first {r['split_depth']} vertices, one sampled after that (split_depth, the paper's "
+        f"option); A-Buffer resolution {r['resolution']} pixels per cube face, centred on the "
+        f"camera.",
         "",
         "## Time and difference from the `mitsuba` (Embree) backend",
         "",
@@ -130,7 +133,10 @@ def _markdown(r: dict) -> str:
         "`dr.kernel_history()` (near 0 when Dr.Jit's kernel cache already held them). *ms per "
         "frame*: mean of frames 2..n. A pixel *differs* when a channel differs by more than "
         f"{images.ATOL:g} + {images.RTOL:g} x the reference value; below that is float "
-        "rounding between triangle tests that found the same hit.",
+        "rounding between triangle tests that found the same hit. The few differing pixels "
+        "are ties: rays through an edge shared by two walls, shadow rays grazing an edge, a "
+        "branch choice u ~ R (see tests/test_plugin_integrator.py, which also replays every "
+        "ray of a render through apit and finds the same hits).",
         "",
         "## Images",
         "",
@@ -146,7 +152,7 @@ def _markdown(r: dict) -> str:
         "",
         "The integrator inspects the scene before tracing and compiles only what it uses; "
         "`specialize=false` traces the full kernel. Operation counts are Dr.Jit's for the "
-        "render kernel (backend `apit`).",
+        "render kernel (backend `apit`, split_depth 0).",
         "",
         "| scene | left out | kernel ops | full kernel ops | saved |",
         "|---|---|---|---|---|",
