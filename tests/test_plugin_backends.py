@@ -162,3 +162,16 @@ def test_structure_is_reused_and_rebuilt_when_geometry_changes():
 def test_unknown_backend_name():
     with pytest.raises(ValueError, match="unknown backend"):
         backends.make_backend("kdtree")
+
+
+def test_integrator_parameters_from_xml():
+    """Parameters parse from XML as documented (``center`` is a point)."""
+    integ = mi.load_string(
+        '<integrator version="3.0.0" type="apit_whitted"><string name="backend" value="abuffer"/>'
+        '<integer name="resolution" value="32"/><point name="center" value="0.1, 0.2, 0.3"/>'
+        '<integer name="max_depth" value="5"/><string name="fresnel" value="exact"/>'
+        '<integer name="split_depth" value="1"/></integrator>')
+    assert integ.backend_name == "abuffer" and integ.resolution == 32
+    assert np.allclose(integ.center, [0.1, 0.2, 0.3])
+    assert integ.max_depth == 5 and integ.fresnel == "exact" and integ.split_depth == 1
+    assert integ.backend.name == "abuffer" and np.allclose(integ.backend.center, [0.1, 0.2, 0.3])

@@ -80,6 +80,7 @@ def test_custom_backends_render_what_embree_renders(scene_name, max_depth):
         same = res.signature == ref.signature
         assert np.abs(res.image - ref.image)[same].max() < 1e-4
         assert res.stats["triangles"] > 0 and res.build_ms > 0
+        assert res.stats["builds"] == 1       # built once, reused by every frame
 
 
 class RecordingBackend(backends.IntersectionBackend):
@@ -150,19 +151,26 @@ def test_bruteforce_backend_renders_what_embree_renders():
 # Direct light equals Mitsuba's path tracer
 # --------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("backend", ["mitsuba", pytest.param("apit", marks=needs_core)])
-def test_direct_light_equals_path_integrator(backend):
+@pytest.mark.parametrize("backend, light", [
+    ("mitsuba", "point"), ("mitsuba", "spot"), pytest.param("apit", "point", marks=needs_core)])
+def test_direct_light_equals_path_integrator(backend, light):
     """All-diffuse scene, one point light, max_depth=2: ``path`` computes exactly the direct
     light (one emitter sample, MIS weight 1 for a delta light), and both integrators get the
     same camera rays from the same seed, so the images agree to float rounding: max |diff|
     <= 1e-6 absolute (measured: 0, bitwise equal, with the mitsuba backend)."""
-    scene = scenes.load_scene("diffuse", 64)
+    d = scenes.scene_dict("diffuse", 64)
+    if light == "spot":
+        d["light"] = {"type": "spot", "cutoff_angle": 40.0,
+                      "intensity": {"type": "rgb", "value": [3.0, 3.0, 3.0]},
+                      "to_world": mi.ScalarTransform4f().look_at([0, 0.5, 0.1], [0.1, -1, -0.4],
+                                                                 [0, 0, 1])}
+    scene = mi.load_dict(d)
     path = mi.render(scene, integrator=mi.load_dict({"type": "path", "max_depth": 2}),
                      spp=4, seed=7)
     ours = mi.render(scene, integrator=make_integrator(backend, max_depth=2, resolution=32),
                      spp=4, seed=7)
     a, b = np.array(path), np.array(ours)
-    assert a.mean() > 0.05
+    assert a.mean() > 0.02
     if backend == "mitsuba":
         assert np.abs(a - b).max() <= 1e-6
     else:   # a different triangle test: equal except where a hit differs
