@@ -20,7 +20,6 @@ import platform
 import time
 from pathlib import Path
 
-import numpy as np
 
 import mitsuba as mi
 
@@ -57,7 +56,8 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
     for backend in BACKEND_ORDER:
         info = render_to_files("default", img_dir / f"{backend}.exr", backend=backend,
                                resolution=resolution, spp=spp, max_depth=max_depth, seed=seed,
-                               split_depth=split_depth, film=film, compare_full_kernel=False, progress=progress,
+                               split_depth=split_depth, film=film, compare_full_kernel=False,
+                               progress=progress,
                                loaded_scene=sc)
         runs[backend] = info
         if progress:
@@ -159,7 +159,8 @@ def _markdown(r: dict) -> str:
     ]
     for k in r["kernels"]:
         lines.append(f"| `{k['scene']}` | {'; '.join(k['left_out']) or 'nothing'} | {k['ops']} "
-                     f"| {k['ops_full']} | {_fmt(100 * k['saved'] if k['saved'] is not None else None)} % |")
+                     f"| {k['ops_full']} | "
+                     f"{_fmt(None if k['saved'] is None else 100 * k['saved'])} % |")
     st = runs.get("apit", {}).get("structure", {})
     sb = runs.get("abuffer", {}).get("structure", {})
     if st:

@@ -61,7 +61,8 @@ def diffuse(rgb) -> dict:
 #: The one point light of every built-in scene: well below the ceiling, because the
 #: inverse-square hot spot right above a point light is what a rare reflection path finds,
 #: and it dominates the variance of the sampled estimator.
-LIGHT = {"type": "point", "position": [0.0, 0.5, 0.1], "intensity": {"type": "rgb", "value": [1.6, 1.6, 1.6]}}
+LIGHT = {"type": "point", "position": [0.0, 0.5, 0.1],
+         "intensity": {"type": "rgb", "value": [1.6, 1.6, 1.6]}}
 
 MIRROR = {"type": "conductor", "material": "none"}   # eta 0, k 1: reflectance 1 everywhere
 
