@@ -181,9 +181,9 @@ def main(argv=None) -> int:
     if args.command == "main":
         from .main_job import run
 
-        run(out_dir=args.out, spp=args.spp, resolution=args.resolution, film=args.film,
-            split_depth=args.split_depth, progress=not args.quiet)
-        return 0
+        report = run(out_dir=args.out, spp=args.spp, resolution=args.resolution,
+                     film=args.film, split_depth=args.split_depth, progress=not args.quiet)
+        return 1 if report["broken"] else 0
     if args.film is not None and args.scene not in scenes.SCENES:
         print("apit: --film applies to built-in scenes only (an XML file has its own film)",
               file=sys.stderr)

@@ -29,6 +29,12 @@ from .render import full_kernel_ops, render_progressive
 
 BACKEND_ORDER = ("mitsuba", "apit", "abuffer")
 
+#: The issue's bound on the fraction of pixels in which a custom backend may differ from
+#: ``mitsuba`` (ties at shared edges); the report says whether it is met.
+MAX_DIFFERING_FRACTION = 1e-4
+#: Beyond this fraction a backend is broken, not tied: ``apit main`` exits with status 1.
+BROKEN_FRACTION = 1e-2
+
 
 def _kernel_rows(resolution: int, film, backend: str = "apit") -> list[dict]:
     rows = []
@@ -71,6 +77,10 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
         images.write_png(img_dir / f"diff_{backend}.png", images.difference_image(img, ref))
 
     kernel_rows = _kernel_rows(resolution, film)
+    failed = [b for b in BACKEND_ORDER[1:]
+              if runs[b]["vs_mitsuba"]["differing_fraction"] > MAX_DIFFERING_FRACTION]
+    broken = [b for b in BACKEND_ORDER[1:]
+              if runs[b]["vs_mitsuba"]["differing_fraction"] > BROKEN_FRACTION]
     total_s = time.perf_counter() - t_start
     report = {
         "scene": "default", "film": list(film), "spp": spp, "resolution": resolution,
@@ -79,11 +89,19 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
         "machine": {"cpu": platform.processor() or platform.machine(),
                     "cores": os.cpu_count(), "python": platform.python_version()},
         "runs": runs, "kernels": kernel_rows, "total_s": total_s,
+        "max_differing_fraction": MAX_DIFFERING_FRACTION, "agreement_failed": failed,
+        "broken": broken,
     }
     (out_dir / "main_job.json").write_text(json.dumps(report, indent=2) + "\n")
     (out_dir / "main_job.md").write_text(_markdown(report))
     if progress:
         print(f"main job: {total_s:.1f} s; report in {out_dir / 'main_job.md'}")
+    if failed:
+        print(f"main job: {', '.join(failed)} differ from mitsuba in more than "
+              f"{MAX_DIFFERING_FRACTION:g} of the pixels (see the report)")
+    if broken:
+        print(f"main job: {', '.join(broken)} differ in more than {BROKEN_FRACTION:g} of the "
+              f"pixels: that backend is broken")
     return report
 
 
@@ -109,6 +127,13 @@ def _markdown(r: dict) -> str:
         f"first {r['split_depth']} vertices, one sampled after that (split_depth, the paper's "
         f"option); A-Buffer resolution {r['resolution']} pixels per cube face, centred on the "
         f"camera.",
+        "",
+        ("**Agreement with Embree: NOT MET** for " + ", ".join(f"`{b}`" for b in
+                                                             r["agreement_failed"]) +
+         f": more than {r['max_differing_fraction']:g} of the pixels differ."
+         if r["agreement_failed"] else
+         f"Agreement with Embree: met (at most {r['max_differing_fraction']:g} of the pixels "
+         f"differ for every custom backend)."),
         "",
         "## Time and difference from the `mitsuba` (Embree) backend",
         "",
