@@ -37,7 +37,7 @@ INF = float("inf")
 NONE = 0xFFFFFFFF
 FROM_PARENT, FROM_LEFT, FROM_RIGHT = 0, 1, 2
 #: Inner blocks as real branches (``dr.if_stmt``) instead of masked straight-line code.
-BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "0") == "1"
+BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "1") == "1"
 
 
 def _tri_vertices(data, tri, active):
@@ -84,7 +84,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             best_u = dr.select(hit, u, best_u)
             best_v = dr.select(hit, v, best_v)
             if any_hit:
-                active &= ~hit
+                active = active & (~hit)
             return k + 1, best_t, best_prim, best_u, best_v, active
 
         k, best_t, best_prim, best_u, best_v, active = dr.while_loop(
@@ -106,7 +106,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     pending_jump = has_ball & (tb0 > 0)
     q_start = dr.select(start_in_ball, dr.fma(d, tb1 - t_c, perp), q0)
     t_start = dr.select(start_in_ball, tb1, 0.0)
-    active &= t_start < best_t
+    active = active & (t_start < best_t)
 
     def frustum_exit(f, i, j, t_in):
         """(t_out, exit plane 0..3 or 4, z0, zd) of pixel (f, i, j)."""
@@ -164,6 +164,8 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         pad = data.pad_w_rel * dr.maximum(dr.abs(lo), dr.abs(hi)) + data.pad_w_abs
         return lo - pad, hi + pad
 
+    # No in-place operators (``a |= b``) inside branch functions: Dr.Jit arrays are
+    # mutated in place, which would leak into the masked-select form below.
     def if_(cond, fn, *args):
         """Symbolic branch: Dr.Jit's LLVM backend really skips it for SIMD packets whose
         lanes are all False (measured 20x faster than a masked select on a rare branch)."""
@@ -179,8 +181,8 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         t_next = dr.select(jump, tb1, t_out)
         # best_t starts at tmax, so this also stops at tmax.
         finished = (best_t <= t_next) | (~jump & ((m_out == 4) | (steps >= cap)))
-        capped |= ~jump & (m_out != 4) & (steps >= cap) & (best_t > t_next)
-        active &= ~finished
+        capped = capped | (~jump & (m_out != 4) & (steps >= cap) & (best_t > t_next))
+        active = active & (~finished)
         step = ~finished
         m = m_out
         inner = ~jump & dr.select(m == 0, i > 0, dr.select(m == 1, i < n - 1,
@@ -199,14 +201,14 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             return nf, ci, cj
 
         f, i, j = if_(step & ~inner, cross_face, f, i, j)
-        pending_jump &= ~(step & jump)
+        pending_jump = pending_jump & (~(step & jump))
         t_in = dr.select(step, t_next, t_in)
         n_t_out, n_m, n_z0, n_zd = frustum_exit(f, i, j, t_in)
         t_out = dr.select(step, n_t_out, t_out)
         m_out = dr.select(step, n_m, m_out)
         z0 = dr.select(step, n_z0, z0)
         zd = dr.select(step, n_zd, zd)
-        steps += dr.select(step, 1, 0)
+        steps = steps + (dr.select(step, 1, 0))
         pixel = (f * n + j) * n + i
         if pit:
             # Per-pixel depth bounds: skip the tree when nothing can overlap.
@@ -280,8 +282,8 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         fcur = dr.select(has, fcur + 1, fcur)
         if counters:
             cnt[0], cnt[1] = c0, c1
-            cnt[2] += dr.select(has, 1, 0)
-            cnt[3] += dr.select(test, 1, 0)
+            cnt[2] = cnt[2] + (dr.select(has, 1, 0))
+            cnt[3] = cnt[3] + (dr.select(test, 1, 0))
         return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
                 best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand, *cnt)
 
