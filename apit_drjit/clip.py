@@ -8,7 +8,8 @@ without branching (19 candidates per lane):
 1. triangle vertices inside the frustum (3),
 2. crossings of a triangle edge with a frustum plane that lie inside the other planes (12),
 3. crossings of a frustum edge (the ray from ``c`` through a corner ``(uc, vc, 1)``) with
-   the triangle (4), found with Plücker-style triple products.
+   the triangle (4), found with Plücker-style triple products,
+4. (face stage only) the apex ``c`` when the triangle passes through it.
 
 Depth ``z`` and the face coordinates are extremal at polygon vertices, so min/max over
 the valid candidates give the exact depth interval and face-coordinate box of the
@@ -95,4 +96,16 @@ def clip_triangle(V, u0, u1, v0, v1, want_uv: bool):
         lam = ng_v0 / dr.select(ng_d != 0, ng_d, 1.0)
         ok = inside & (ng_d != 0) & (lam > 0) & dr.isfinite(lam)
         add(ok, lam * uc, lam * vc, lam, uv=(uc, vc))
+
+    if want_uv:
+        # 4. The apex c itself, when the triangle passes through it (its plane contains c
+        # and c lies inside it): then the clipped polygon reaches depth 0, which marks the
+        # triangle for the near list. No corner ray finds this point (lam = 0).
+        ng_len = dr.sqrt(ng[0] * ng[0] + ng[1] * ng[1] + ng[2] * ng[2])
+        on_plane = dr.abs(ng_v0) <= _TOL * ng_len * smax
+        e = [ng[0] * p[0] + ng[1] * p[1] + ng[2] * p[2] for p in pl]
+        tol = _TOL * ng_len * smax * smax
+        inside = ((e[0] >= -tol) & (e[1] >= -tol) & (e[2] >= -tol)) | \
+                 ((e[0] <= tol) & (e[1] <= tol) & (e[2] <= tol))
+        add(on_plane & inside, T.Float(0.0), T.Float(0.0), T.Float(0.0), uv=(T.Float(0.0), T.Float(0.0)))
     return acc
