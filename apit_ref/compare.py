@@ -103,16 +103,18 @@ class Comparison:
                 lines.append(f"  [{k}] {self.describe(i)}")
         return "\n".join(lines)
 
-    def failures(self, fraction: float = 1e-4) -> list[str]:
-        """What is wrong by the suite's criteria (empty when the comparison passes)."""
+    def failures(self, fraction: float = 1e-4, marginal_fraction: float = 1e-3) -> list[str]:
+        """What is wrong by the suite's criteria (empty when the comparison passes):
+        at most ``fraction`` of the rays may disagree on hit / miss away from triangle edges,
+        and ``marginal_fraction`` at them (1.0 where a ray set touches edges by design)."""
         out = []
         hard = len(self.hit_mismatch) - len(self.marginal)
         if hard > self.allowed_mismatches(fraction):
             out.append(f"hit/miss agreement {self.agreement:.6f}: {hard} rays disagree away from "
                        f"triangle edges, {self.allowed_mismatches(fraction)} allowed")
-        if len(self.marginal) > self.allowed_mismatches(10 * fraction):
+        if len(self.marginal) > self.allowed_mismatches(marginal_fraction):
             out.append(f"{len(self.marginal)} rays disagree at triangle edges, "
-                       f"{self.allowed_mismatches(10 * fraction)} allowed")
+                       f"{self.allowed_mismatches(marginal_fraction)} allowed")
         for k in ("leaks", "t_off", "wrong_prim", "bad_uv", "bad_range"):
             if getattr(self, k):
                 out.append(f"{len(getattr(self, k))} {k}")

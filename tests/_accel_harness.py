@@ -13,10 +13,12 @@ The criteria (tolerances in :mod:`apit_ref.compare`):
 from __future__ import annotations
 
 import os
+import zlib
 
 import numpy as np
 
 from apit_ref import compare
+from apit_ref.brute import Hits
 
 #: Rays per family (``APIT_TEST_RAYS`` overrides).
 N_RAYS = int(os.environ.get("APIT_TEST_RAYS", 2000))
@@ -46,12 +48,13 @@ def run_intersect(accel, o, d, tmax=None):
     return compare.as_hits(h), capped
 
 
-def check_intersect(label, accel, scene, o, d, tmax, ref):
+def check_intersect(label, accel, scene, o, d, tmax, ref, marginal_fraction=1e-3):
     """Assert the core's ``intersect`` against reference hits ``ref``; the message names the
-    case and prints failing rays in full."""
+    case and prints failing rays in full. ``marginal_fraction``: see
+    :meth:`apit_ref.compare.Comparison.failures`."""
     got, capped = run_intersect(accel, o, d, tmax)
     c = compare.compare_hits(scene, o, d, got, ref, tmax)
-    problems = c.failures()
+    problems = c.failures(marginal_fraction=marginal_fraction)
     if capped.any():
         problems.append(f"{int(capped.sum())} rays hit the walk's step cap "
                         f"(first: {np.nonzero(capped)[0][:5].tolist()})")
@@ -76,18 +79,28 @@ def shadow_tmax(scene, o, d, ref, rng):
     return np.where(np.isfinite(ref.t), tm, miss_tmax).astype(np.float32)
 
 
-def check_occluded(label, accel, scene, rays, ref_intersect):
-    """``rays``: list of (family, o, d, tmax, ref_hits). For each family a tmax is chosen from
-    the reference hit (the family's own tmax for shadow rays); then
+def cut_hits(ref, tmax):
+    """The closest hit with ``t < tmax``, from the unbounded closest hit: it is the same hit
+    where ``t < tmax``, and a miss elsewhere (nothing nearer was there)."""
+    keep = ref.t < tmax
+    return Hits(np.where(keep, ref.t, np.inf), np.where(keep, ref.prim, -1).astype(np.int32),
+                np.where(keep, ref.u, 0.0), np.where(keep, ref.v, 0.0))
+
+
+def check_occluded(label, accel, scene, rays, touching=frozenset()):
+    """``rays``: list of (family, o, d, tmax, ref_hits), ``ref_hits`` the reference's closest
+    hits for that tmax (None: unbounded). Each family that has no tmax of its own gets one
+    from the reference hit (:func:`shadow_tmax`); then
 
     - ``occluded(o, d, tmax) == (t < tmax)`` with ``t`` from the core's ``intersect(o, d)``;
     - ``intersect(o, d, tmax)`` is exactly ``intersect(o, d)`` cut at ``tmax``;
-    - that cut closest hit passes :func:`check_intersect`'s criteria against
-      ``ref_intersect(o, d, tmax)`` (so occluded agrees with the reference too).
+    - that cut closest hit passes :func:`check_intersect`'s criteria against the reference
+      cut at ``tmax`` (so ``occluded`` agrees with the reference too); families named in
+      ``touching`` touch triangle edges by design, so marginal disagreements are not counted.
     """
-    rng = np.random.default_rng(7)
     problems = []
     for family, o, d, tmax, ref in rays:
+        rng = np.random.default_rng([7, zlib.crc32(family.encode())])
         tm = tmax if tmax is not None else shadow_tmax(scene, o, d, ref, rng)
         full, _ = run_intersect(accel, o, d, None)
         occ = np.asarray(accel.occluded(o, d, tm)).astype(bool).reshape(-1)
@@ -112,7 +125,8 @@ def check_occluded(label, accel, scene, rays, ref_intersect):
                 f"{len(bad)} rays; e.g. ray {i}: origin={tuple(o[i])!r} "
                 f"direction={tuple(d[i])!r} tmax={tm[i]!r}: cut t={cut.t[i]!r} "
                 f"prim={cut.prim[i]}, full t={full.t[i]!r} prim={full.prim[i]}")
-        c = compare.compare_hits(scene, o, d, cut, ref_intersect(o, d, tm), tm)
-        if c.failures():
-            problems.append(f"[{family}] with tmax: {'; '.join(c.failures())}\n{c.report()}")
+        c = compare.compare_hits(scene, o, d, cut, cut_hits(ref, tm), tm)
+        fails = c.failures(marginal_fraction=1.0 if family in touching else 1e-3)
+        if fails:
+            problems.append(f"[{family}] with tmax: {'; '.join(fails)}\n{c.report()}")
     assert not problems, f"{label}:\n" + "\n".join(problems)

@@ -79,6 +79,12 @@ CASES = ["triangle", "triangle_edge_on", "tetrahedron_inside", "tetrahedron_outs
          "sphere_inside", "sphere_outside", "soup", "big_triangles", "center_on_triangle",
          "center_on_edge", "center_on_vertex", "center_near_triangle"]
 
+#: (case, family) pairs whose rays touch a triangle edge or vertex by design: rays through a
+#: centre that lies on an edge / vertex graze the fold there (perturbing such a ray by 1e-4
+#: hits about half the time), so hit or miss are both right and only marginal disagreements
+#: are expected. Everything else (t, prim, leaks, non-marginal disagreements) is still checked.
+TOUCHING = {("center_on_edge", "through_center"), ("center_on_vertex", "through_center")}
+
 _SCENES: dict = {}
 _REFS: dict = {}
 _BUILDS = LastBuild()
@@ -122,17 +128,17 @@ def test_intersect_matches_brute(built, family):
     """Closest hits agree with brute force ray by ray."""
     name, method, resolution, scene, accel = built
     o, d, tmax, ref = rays_and_reference(name, family, resolution)
-    check_intersect(f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref)
+    check_intersect(f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref,
+                    marginal_fraction=1.0 if (name, family) in TOUCHING else 1e-3)
 
 
 def test_occluded_agrees_with_intersect(built):
     """occluded(o, d, tmax) == (t < tmax), intersect with tmax is the cut closest hit, and
     both agree with brute force, for every family (tmax chosen around the reference hit)."""
     name, method, resolution, scene, accel = built
-    v, f, _ = scene
     rays = [(fam, *rays_and_reference(name, fam, resolution)) for fam in raysets.FAMILIES]
     check_occluded(f"{name} {method} N={resolution}", accel, scene, rays,
-                   lambda o, d, tm: brute.intersect(v, f, o, d, tm))
+                   touching={fam for (case, fam) in TOUCHING if case == name})
 
 
 def test_stats_are_reported(built):

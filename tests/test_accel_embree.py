@@ -101,5 +101,4 @@ def test_occluded_agrees_with_intersect(built):
     every family, and both agree with Embree (tmax chosen away from Embree's hit)."""
     name, method, resolution, scene, accel = built
     rays = [(fam, *rays_and_reference(name, fam, resolution)) for fam in raysets.FAMILIES]
-    emb = embree_of(name)
-    check_occluded(f"{name} {method} N={resolution}", accel, scene, rays, emb.intersect)
+    check_occluded(f"{name} {method} N={resolution}", accel, scene, rays)
