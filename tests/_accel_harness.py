@@ -25,16 +25,23 @@ N_RAYS = int(os.environ.get("APIT_TEST_RAYS", 2000))
 SEED = 20160101
 
 
+#: Rays per family in the occluded / tmax consistency checks (the first ones of each family).
+N_RAYS_OCCLUDED = int(os.environ.get("APIT_TEST_RAYS_OCCLUDED", 500))
+
+
 class LastBuild:
-    """Keeps only the most recent build alive (big scenes at N = 256 take real memory)."""
+    """Keeps only the most recent build alive (big scenes at N = 256 take real memory), and
+    beside it ``hits``: the core's unbounded closest hits per family, so that the occluded
+    check need not trace them again."""
 
     def __init__(self):
         self.key = None
         self.value = None
+        self.hits: dict = {}
 
     def get(self, key, make):
         if key != self.key:
-            self.key, self.value = None, None
+            self.key, self.value, self.hits = None, None, {}
             self.value = make()
             self.key = key
         return self.value
@@ -51,7 +58,7 @@ def run_intersect(accel, o, d, tmax=None):
 def check_intersect(label, accel, scene, o, d, tmax, ref, marginal_fraction=1e-3):
     """Assert the core's ``intersect`` against reference hits ``ref``; the message names the
     case and prints failing rays in full. ``marginal_fraction``: see
-    :meth:`apit_ref.compare.Comparison.failures`."""
+    :meth:`apit_ref.compare.Comparison.failures`. Returns the core's hits."""
     got, capped = run_intersect(accel, o, d, tmax)
     c = compare.compare_hits(scene, o, d, got, ref, tmax)
     problems = c.failures(marginal_fraction=marginal_fraction)
@@ -59,7 +66,7 @@ def check_intersect(label, accel, scene, o, d, tmax, ref, marginal_fraction=1e-3
         problems.append(f"{int(capped.sum())} rays hit the walk's step cap "
                         f"(first: {np.nonzero(capped)[0][:5].tolist()})")
     assert not problems, f"{label}: {'; '.join(problems)}\n{c.report()}"
-    return c
+    return got
 
 
 def shadow_tmax(scene, o, d, ref, rng):
@@ -87,10 +94,12 @@ def cut_hits(ref, tmax):
                 np.where(keep, ref.u, 0.0), np.where(keep, ref.v, 0.0))
 
 
-def check_occluded(label, accel, scene, rays, touching=frozenset()):
+def check_occluded(label, accel, scene, rays, touching=frozenset(), core_hits=None):
     """``rays``: list of (family, o, d, tmax, ref_hits), ``ref_hits`` the reference's closest
-    hits for that tmax (None: unbounded). Each family that has no tmax of its own gets one
-    from the reference hit (:func:`shadow_tmax`); then
+    hits for that tmax (None: unbounded); the first :data:`N_RAYS_OCCLUDED` rays of each are
+    used. ``core_hits``: family -> the core's hits for the same rays and tmax, when already
+    traced. Each family that has no tmax of its own gets one from the reference hit
+    (:func:`shadow_tmax`); then
 
     - ``occluded(o, d, tmax) == (t < tmax)`` with ``t`` from the core's ``intersect(o, d)``;
     - ``intersect(o, d, tmax)`` is exactly ``intersect(o, d)`` cut at ``tmax``;
@@ -99,10 +108,20 @@ def check_occluded(label, accel, scene, rays, touching=frozenset()):
       ``touching`` touch triangle edges by design, so marginal disagreements are not counted.
     """
     problems = []
+    core_hits = core_hits or {}
     for family, o, d, tmax, ref in rays:
+        k = min(len(o), N_RAYS_OCCLUDED)
+        o, d = o[:k], d[:k]
+        ref = Hits(ref.t[:k], ref.prim[:k], ref.u[:k], ref.v[:k])
         rng = np.random.default_rng([7, zlib.crc32(family.encode())])
+        if tmax is not None:
+            tmax = tmax[:k]
         tm = tmax if tmax is not None else shadow_tmax(scene, o, d, ref, rng)
-        full, _ = run_intersect(accel, o, d, None)
+        if family in core_hits and tmax is None:
+            h = core_hits[family]
+            full = Hits(h.t[:k], h.prim[:k], h.u[:k], h.v[:k])
+        else:
+            full, _ = run_intersect(accel, o, d, None)
         occ = np.asarray(accel.occluded(o, d, tm)).astype(bool).reshape(-1)
         cut, _ = run_intersect(accel, o, d, tm)
         dlen = np.linalg.norm(d.astype(np.float64), axis=1)

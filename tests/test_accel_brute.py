@@ -128,8 +128,9 @@ def test_intersect_matches_brute(built, family):
     """Closest hits agree with brute force ray by ray."""
     name, method, resolution, scene, accel = built
     o, d, tmax, ref = rays_and_reference(name, family, resolution)
-    check_intersect(f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref,
-                    marginal_fraction=1.0 if (name, family) in TOUCHING else 1e-3)
+    _BUILDS.hits[family] = check_intersect(
+        f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref,
+        marginal_fraction=1.0 if (name, family) in TOUCHING else 1e-3)
 
 
 def test_occluded_agrees_with_intersect(built):
@@ -138,7 +139,8 @@ def test_occluded_agrees_with_intersect(built):
     name, method, resolution, scene, accel = built
     rays = [(fam, *rays_and_reference(name, fam, resolution)) for fam in raysets.FAMILIES]
     check_occluded(f"{name} {method} N={resolution}", accel, scene, rays,
-                   touching={fam for (case, fam) in TOUCHING if case == name})
+                   touching={fam for (case, fam) in TOUCHING if case == name},
+                   core_hits=_BUILDS.hits)
 
 
 def test_stats_are_reported(built):

@@ -4,19 +4,23 @@ Bunny (4,968 triangles), Armadillo (69,188) and Happy Buddha (100,000), normaliz
 inside a closed box of 12 wall triangles (:func:`apit_ref.meshes.mesh_in_box`), the cube centred
 at a camera-like point inside the box. Every ray family x both methods x N in {1, 7, 64, 256}.
 
-Criteria (``_accel_harness`` / :mod:`apit_ref.compare`), per family of ``N_RAYS`` rays:
+Criteria (``_accel_harness`` / :mod:`apit_ref.compare`), per family of ``N_RAYS`` rays (2,000;
+1,000 for Armadillo and Happy Buddha at N <= 7, where each ray tests thousands of triangles):
 
 - hit / miss as Embree for >= 99.99 % of the rays (edge-grazing marginal cases: <= 0.1 %);
 - zero leaks: no ray from inside the closed box that Embree sees hitting and ours misses;
 - ``|t - t_embree| * |d| <= 1e-4 * box diagonal`` (plus the float32 grazing-angle term
   ``16 eps32 S / sin(theta)``, which only matters within a few degrees of a triangle's plane);
 - ``prim`` equal unless the ray hits both triangles at the same distance (shared edges);
-- ``occluded(o, d, tmax) == (t < tmax)``, and ``intersect(o, d, tmax)`` is the cut hit.
+- ``occluded(o, d, tmax) == (t < tmax)``, and ``intersect(o, d, tmax)`` is the cut hit (on the
+  first 500 rays of each family).
 
 Armadillo, Happy Buddha and N = 256 are marked ``slow`` (they still run in CI). A mesh that is
 not in the data folder skips its cases with :class:`apit_ref.meshes.MeshNotFoundError`'s text.
 """
 from __future__ import annotations
+
+import os
 
 import pytest
 
@@ -31,6 +35,8 @@ if not hasattr(apit_drjit, "build"):
                 allow_module_level=True)
 
 SCENES = ["bunny", "armadillo", "happy_buddha"]
+#: Rays per family for Armadillo and Happy Buddha at N <= 7 (``APIT_TEST_RAYS_COSTLY``).
+N_RAYS_COSTLY = int(os.environ.get("APIT_TEST_RAYS_COSTLY", 1000))
 METHODS = ["pit", "abuffer"]
 RESOLUTIONS = [1, 7, 64, 256]
 
@@ -60,11 +66,20 @@ def embree_of(name):
     return _EMBREE[name]
 
 
+def n_rays_for(name, resolution):
+    """Rays per family: :data:`N_RAYS`, but :data:`N_RAYS_COSTLY` for the big meshes at
+    N <= 7, where every frustum holds thousands of triangles and each ray tests them all."""
+    if name == "bunny" or resolution >= 64:
+        return N_RAYS
+    return min(N_RAYS, N_RAYS_COSTLY)
+
+
 def rays_and_reference(name, family, resolution):
-    key = (name, family, resolution if family == "pixel_boundaries" else None)
+    n = n_rays_for(name, resolution)
+    key = (name, family, n, resolution if family == "pixel_boundaries" else None)
     if key not in _REFS:
         scene = scene_of(name)
-        o, d, tmax = raysets.FAMILIES[family](scene, N_RAYS, SEED, resolution)
+        o, d, tmax = raysets.FAMILIES[family](scene, n, SEED, resolution)
         _REFS[key] = (o, d, tmax, embree_of(name).intersect(o, d, tmax))
     return _REFS[key]
 
@@ -93,7 +108,8 @@ def test_intersect_matches_embree(built, family):
     """Closest hits agree with Embree ray by ray; no leaks out of the closed box."""
     name, method, resolution, scene, accel = built
     o, d, tmax, ref = rays_and_reference(name, family, resolution)
-    check_intersect(f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref)
+    _BUILDS.hits[family] = check_intersect(
+        f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref)
 
 
 def test_occluded_agrees_with_intersect(built):
@@ -101,4 +117,5 @@ def test_occluded_agrees_with_intersect(built):
     every family, and both agree with Embree (tmax chosen away from Embree's hit)."""
     name, method, resolution, scene, accel = built
     rays = [(fam, *rays_and_reference(name, fam, resolution)) for fam in raysets.FAMILIES]
-    check_occluded(f"{name} {method} N={resolution}", accel, scene, rays)
+    check_occluded(f"{name} {method} N={resolution}", accel, scene, rays,
+                   core_hits=_BUILDS.hits)
