@@ -108,10 +108,9 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     t_start = dr.select(start_in_ball, tb1, 0.0)
     active = active & (t_start < best_t)
 
-    def frustum_exit(f, i, j, t_in):
-        """(t_out, exit plane 0..3 or 4, z0, zd) of pixel (f, i, j)."""
-        x0, y0, z0 = to_face(q0, f)
-        xd, yd, zd = to_face(d, f)
+    def frustum_exit(i, j, t_in, x0, y0, z0, xd, yd, zd):
+        """(t_out, exit plane 0..3 or 4) of pixel (i, j) of the face in whose local
+        coordinates the ray is ``(x0, y0, z0) + t (xd, yd, zd)``."""
         u0, u1 = pixel_bounds(i, n)
         v0, v1 = pixel_bounds(j, n)
         P0 = pixel_planes(x0, y0, z0, u0, u1, v0, v1)
@@ -123,7 +122,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             better = tm < t_out
             t_out = dr.select(better, tm, t_out)
             m_out = dr.select(better, T.UInt32(m), m_out)
-        return dr.maximum(t_out, t_in), m_out, z0, zd
+        return dr.maximum(t_out, t_in), m_out
 
     def enter_point(q):
         f = dominant_face(q)
@@ -132,7 +131,9 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
 
     f, i, j = enter_point(q_start)
     t_in = T.Float(t_start)
-    t_out, m_out, z0, zd = frustum_exit(f, i, j, t_in)
+    x0, y0, z0 = to_face(q0, f)
+    xd, yd, zd = to_face(d, f)
+    t_out, m_out = frustum_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
     pixel = (f * n + j) * n + i
     if pit:
         node = dr.gather(T.Int32, data.entry, pixel, active)
@@ -152,8 +153,9 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
 
     cand = dr.full(T.UInt32, NONE, dr.width(best_t))
     state = [active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-             best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand] + cnt
-    NS = 21  # state entries before the counters
+             best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand,
+             x0, y0, xd, yd] + cnt
+    NS = 25  # state entries before the counters
 
     def depth_interval(t_in, t_out, best_t, z0, zd):
         t_hi = dr.minimum(t_out, best_t)
@@ -175,7 +177,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         return tuple(dr.select(cond, b, a) for a, b in zip(args, new))
 
     def next_frustum(active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-                     pending_jump, steps, capped, best_t, c0):
+                     pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd):
         """Lanes whose frustum is exhausted: stop, or step to the next frustum."""
         jump = pending_jump & (t_out >= tb0)
         t_next = dr.select(jump, tb1, t_out)
@@ -190,7 +192,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         i = dr.select(step & inner & (m == 0), i - 1, dr.select(step & inner & (m == 1), i + 1, i))
         j = dr.select(step & inner & (m == 2), j - 1, dr.select(step & inner & (m == 3), j + 1, j))
 
-        def cross_face(f, i, j):
+        def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
             # Adjacent face at a face border (or the far side of the centre ball).
             _, s_ax, t_ax, _ = face_axes(f)
             axis = dr.select(m < 2, s_ax, t_ax)
@@ -198,16 +200,17 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_out, q0))
             nf = dr.select(jump, dominant_face(q_e), nf)
             ci, cj = pixel_of_face(q_e, nf, n)
-            return nf, ci, cj
+            x0, y0, z0 = to_face(q0, nf)
+            xd, yd, zd = to_face(d, nf)
+            return nf, ci, cj, x0, y0, z0, xd, yd, zd
 
-        f, i, j = if_(step & ~inner, cross_face, f, i, j)
+        f, i, j, x0, y0, z0, xd, yd, zd = if_(step & ~inner, cross_face, f, i, j,
+                                              x0, y0, z0, xd, yd, zd)
         pending_jump = pending_jump & (~(step & jump))
         t_in = dr.select(step, t_next, t_in)
-        n_t_out, n_m, n_z0, n_zd = frustum_exit(f, i, j, t_in)
+        n_t_out, n_m = frustum_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
         t_out = dr.select(step, n_t_out, t_out)
         m_out = dr.select(step, n_m, m_out)
-        z0 = dr.select(step, n_z0, z0)
-        zd = dr.select(step, n_zd, zd)
         steps = steps + (dr.select(step, 1, 0))
         pixel = (f * n + j) * n + i
         if pit:
@@ -224,7 +227,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             fend = dr.select(step, b0 + dr.gather(T.UInt32, data.pix_count, pixel, step), fend)
         c0 = c0 + dr.select(step, 1, 0)
         return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-                pending_jump, steps, capped, best_t, c0)
+                pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd)
 
     def tree_step(node, from_, fcur, fend, lo, hi, c1):
         """One move of the stackless pre-order walk (parent links) of a pixel's PIT."""
@@ -252,7 +255,8 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     def find_body(*s):
         """Cheap inner step: frusta, tree and depth filter, until a triangle to test."""
         (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-         best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand) = s[:NS]
+         best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand,
+         x0, y0, xd, yd) = s[:NS]
         cnt = list(s[NS:])
         c0 = cnt[0] if counters else T.UInt32(0)
         c1 = cnt[1] if counters else T.UInt32(0)
@@ -260,9 +264,9 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         # --- 1. Next frustum, when this one has nothing left to examine ---
         idle = active & (cand == NONE) & (fcur >= fend) & (node < 0)
         (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend, pending_jump,
-         steps, capped, _, c0) = if_(idle, next_frustum, active, f, i, j, t_in, t_out, m_out, z0,
-                                      zd, node, from_, fcur, fend, pending_jump, steps, capped,
-                                      best_t, c0)
+         steps, capped, _, c0, x0, y0, xd, yd) = if_(
+            idle, next_frustum, active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur,
+            fend, pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd)
         lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
 
         # --- 2. One step of the pre-order walk of the pixel's tree (pit) ---
@@ -285,7 +289,8 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             cnt[2] = cnt[2] + (dr.select(has, 1, 0))
             cnt[3] = cnt[3] + (dr.select(test, 1, 0))
         return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-                best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand, *cnt)
+                best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand,
+                x0, y0, xd, yd, *cnt)
 
     def body(*s):
         # --- Find the next candidate triangle (cheap inner loop) ---
@@ -314,5 +319,5 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     miss = best_prim == NONE
     res = dict(t=dr.select(miss, INF, best_t), prim=best_prim, u=best_u, v=best_v, capped=capped)
     if counters:
-        res.update(frusta=out[21], nodes=out[22], fragments=out[23], tests=out[24])
+        res.update(frusta=out[NS], nodes=out[NS + 1], fragments=out[NS + 2], tests=out[NS + 3])
     return res
