@@ -96,7 +96,12 @@ def main(argv=None):
     ap.add_argument("--ray-sets", nargs="+", default=list(RAY_SETS))
     ap.add_argument("--out", default=str(REPORTS / "bench_queries.json"))
     ap.add_argument("--fresh", action="store_true", help="ignore earlier results")
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the .json")
     args = ap.parse_args(argv)
+    if args.markdown_only:
+        data = json.loads(Path(args.out).read_text())
+        write_markdown(Path(args.out).with_suffix(".md"), data["meta"], data["records"])
+        return
     mi.set_variant(ad.mitsuba_variant())
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -211,6 +216,20 @@ def write_markdown(path: Path, meta: dict, records: list):
                      f"{r['mrays_per_s']:.2f} | {fmt(r['build_ms'])} | {fmt(r['compile_ms'], '{:.0f}')} | "
                      f"{fmt(r['fragments'], '{:,}')} | {fmt(r['bytes'] and r['bytes'] / 1e6, '{:.1f}')} | "
                      f"{fmt(c.get('frusta'))} | {fmt(c.get('fragments'))} | {fmt(c.get('tests'))} |")
+    # Ratios, computed from the records above (same machine, same run).
+    idx = {(r["mesh"], r["ray_set"], r["method"], r["resolution"]): r["mrays_per_s"] for r in records}
+    lines += ["", "## Ratios (from the records above)", "",
+              "`pit / abuffer`: speed-up of the tree over the paper's A-Buffer baseline (target >= 2 "
+              "on incoherent rays); `pit / mitsuba`: fraction of Mitsuba's Embree throughput "
+              "(target >= 0.25 for the bunny box at N = 128, incoherent).", "",
+              "| mesh | rays | N | pit / abuffer | pit / mitsuba | abuffer / mitsuba |",
+              "|---|---|---:|---:|---:|---:|"]
+    for (mesh, rs, method, n), v in sorted(idx.items()):
+        if method != "pit":
+            continue
+        ab, ms = idx.get((mesh, rs, "abuffer", n)), idx.get((mesh, rs, "mitsuba", 0))
+        f = lambda a, b: f"{a / b:.3g}" if a and b else ""  # noqa: E731
+        lines.append(f"| {mesh} | {rs} | {n} | {f(v, ab)} | {f(v, ms)} | {f(ab, ms)} |")
     path.write_text("\n".join(lines) + "\n")
 
 

@@ -16,10 +16,6 @@ from apit_ref import brute, meshes, raysets
 
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
-if not hasattr(apit_drjit, "build"):
-    pytest.skip("apit_drjit.build does not exist yet (the core has not landed)",
-                allow_module_level=True)
-
 METHODS = ["pit", "abuffer"]
 RESOLUTIONS = [1, 7, 64]
 

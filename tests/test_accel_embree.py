@@ -30,10 +30,6 @@ from apit_ref.embree import EmbreeReference
 
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
-if not hasattr(apit_drjit, "build"):
-    pytest.skip("apit_drjit.build does not exist yet (the core has not landed)",
-                allow_module_level=True)
-
 SCENES = ["bunny", "armadillo", "happy_buddha"]
 #: Rays per family for Armadillo and Happy Buddha at N <= 7 (``APIT_TEST_RAYS_COSTLY``).
 N_RAYS_COSTLY = int(os.environ.get("APIT_TEST_RAYS_COSTLY", 1000))
