@@ -85,7 +85,7 @@ class Accel:
         if dr.width(o) != dr.width(d):
             raise ValueError(f"origins has {dr.width(o)} rays but directions has {dr.width(d)}")
         if isinstance(tmax, (int, float)):
-            tm = dr.full(T.Float, float(tmax), dr.width(o))
+            tm = dr.opaque(T.Float, float(tmax), dr.width(o))
         else:
             tm = T.Float(np.asarray(tmax, dtype=np.float32)) if isinstance(tmax, np.ndarray) else T.Float(tmax)
         return o, d, tm
@@ -227,7 +227,11 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
 
     # --- 1. pairs: (triangle, face) -> candidate pixel rectangles, near list ---
     t0 = time.perf_counter()
-    *pairs, near_mask = _frag.build_pairs(qx, qy, qz, ids, n, pad_uv, near_radius)
+    # Scene-dependent scalars enter kernels as opaque values, not literals, so the
+    # compiled kernels are reused by the next build (a new scene compiles nothing).
+    near_o = dr.opaque(T.Float, near_radius)
+    pad_abs_o = dr.opaque(T.Float, pad_w_abs)
+    *pairs, near_mask = _frag.build_pairs(qx, qy, qz, ids, n, pad_uv, near_o)
     near = dr.compress(near_mask)
     acc.near_tris = dr.gather(T.UInt32, ids, near) if dr.width(near) else dr.zeros(T.UInt32, 1)
     acc.near_count = int(dr.width(near))
@@ -247,7 +251,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     # --- 2+3. candidates -> exact clipped fragments, sorted by pixel ---
     t0 = time.perf_counter()
     (frag_tri, frag_pixel, wmin, wmax), _ = _frag.build_candidates(
-        qx, qy, qz, pairs, n, pad_uv, pad_w_rel, pad_w_abs)
+        qx, qy, qz, pairs, n, pad_uv, pad_w_rel, pad_abs_o)
     dr.sync_thread()
     phases["fragments"] = (time.perf_counter() - t0) * 1e3
     t0 = time.perf_counter()
@@ -257,8 +261,10 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     nfrag = int(dr.width(frag_tri))
     del qx, qy, qz
 
-    acc.near_radius = near_radius
-    acc.pad_w_rel, acc.pad_w_abs = pad_w_rel, pad_w_abs
+    acc.near_radius = near_o
+    acc.pad_w_rel, acc.pad_w_abs = pad_w_rel, pad_abs_o
+    acc.near_count_o = dr.opaque(T.UInt32, acc.near_count)
+    acc.center_o = T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c))
     stats = dict(method=method, resolution=n, triangles=nt, candidates=candidates,
                  fragments=nfrag, near_triangles=acc.near_count,
                  degenerate_triangles=int(degenerate.sum()), nonfinite_triangles=n_nonfinite,

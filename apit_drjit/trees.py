@@ -98,12 +98,13 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
         widx = dr.compress(won)
         k = dr.width(widx)
         if k:
-            new_id = nnodes + dr.arange(T.UInt32, k)
+            # Opaque: a literal would make every round compile a new kernel.
+            new_id = dr.opaque(T.UInt32, nnodes) + dr.arange(T.UInt32, k)
             wa = dr.gather(T.UInt32, act, widx)
             ws = dr.gather(T.UInt32, slot, widx)
             dr.scatter(disc, 0.5 * (dr.gather(T.Float, wmin, wa) + dr.gather(T.Float, wmax, wa)), new_id)
             dr.scatter(parent, ws >> 1, new_id)
-            dr.scatter(depth, T.UInt32(level), new_id)
+            dr.scatter(depth, dr.opaque(T.UInt32, level), new_id)
             dr.scatter(creator, wa, new_id)
             dr.scatter(child, new_id, ws)
             dr.scatter(node_of, new_id, wa)

@@ -59,7 +59,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     """
     n = data.resolution
     pit = data.method == "pit"
-    c = T.Array3f(*data.center)
+    c = data.center_o
     q0 = o - c
     dd = dr.squared_norm(d)
     valid = (dd > 0) & dr.isfinite(dd) & dr.all(dr.isfinite(q0)) & ~dr.isnan(tmax)
@@ -89,7 +89,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
 
         k, best_t, best_prim, best_u, best_v, active = dr.while_loop(
             (k, best_t, best_prim, best_u, best_v, active),
-            lambda k, bt, bp, bu, bv, a: a & (k < data.near_count), near_body)
+            lambda k, bt, bp, bu, bv, a: a & (k < data.near_count_o), near_body)
         active = T.Bool(valid) & (best_prim == NONE) if any_hit else T.Bool(valid)
 
     # --- The ball around the centre: where the walk starts or jumps ---
