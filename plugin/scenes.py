@@ -92,32 +92,10 @@ def box_walls(materials: dict) -> dict:
 
 def icosphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """A unit icosphere: vertices float32 ``(V, 3)`` on the sphere, faces int32 ``(F, 3)``
-    (20 * 4^subdivisions triangles, outward winding)."""
-    t = (1.0 + 5 ** 0.5) / 2
-    v = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t),
-         (0, 1, -t), (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
-    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
-         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8),
-         (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
-    verts = [np.array(p, np.float64) / np.linalg.norm(p) for p in v]
-    faces = list(f)
-    for _ in range(subdivisions):
-        cache: dict = {}
+    (20 * 4^subdivisions triangles, outward winding); the one in :mod:`apit_ref.meshes`."""
+    from apit_ref.meshes import icosphere as _icosphere
 
-        def mid(a, b):
-            key = (min(a, b), max(a, b))
-            if key not in cache:
-                m = verts[a] + verts[b]
-                verts.append(m / np.linalg.norm(m))
-                cache[key] = len(verts) - 1
-            return cache[key]
-
-        new = []
-        for a, b, c in faces:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-            new += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-        faces = new
-    return np.array(verts, np.float32), np.array(faces, np.int32)
+    return _icosphere(subdivisions)
 
 
 def mesh(name: str, vertices, faces, bsdf: dict, normals=None) -> mi.Mesh:
