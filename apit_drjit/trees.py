@@ -23,7 +23,6 @@ pixel: root node or -1).
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import drjit as dr
@@ -45,13 +44,10 @@ class PitTrees:
     depth: object
     entry: object
     order: object  # permutation: node-sorted position -> pixel-sorted fragment index
-    height: int
-    rounds_ms: float
 
 
 def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
     """Build every pixel's PIT from pixel-sorted fragments (see module docstring)."""
-    t0 = time.perf_counter()
     nf = dr.width(frag_pixel)
     g_all = dr.arange(T.UInt32, nf)
     # Round 0: the first fragment of each non-empty pixel creates the root.
@@ -63,16 +59,14 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
     child = dr.full(T.UInt32, NONE, 2 * cap)  # child[2*node + side], side 0 = left
     parent = dr.full(T.UInt32, NONE, cap)
     depth = dr.zeros(T.UInt32, cap)
-    creator = dr.zeros(T.UInt32, cap)  # fragment that created the node
     node_of = dr.full(T.UInt32, NONE, max(nf, 1))  # final node of each fragment
     entry = dr.full(T.UInt32, NONE, npix)
     if nroots:
         rid = dr.arange(T.UInt32, nroots)
         dr.scatter(disc, 0.5 * (dr.gather(T.Float, wmin, roots) + dr.gather(T.Float, wmax, roots)), rid)
-        dr.scatter(creator, roots, rid)
         dr.scatter(node_of, rid, roots)
         dr.scatter(entry, rid, dr.gather(T.UInt32, frag_pixel, roots))
-    dr.eval(disc, creator, node_of, entry)
+    dr.eval(disc, node_of, entry)
     nnodes = nroots
     # Active fragments: not yet placed, each with its current node.
     act = dr.compress(~first)
@@ -105,10 +99,9 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
             dr.scatter(disc, 0.5 * (dr.gather(T.Float, wmin, wa) + dr.gather(T.Float, wmax, wa)), new_id)
             dr.scatter(parent, ws >> 1, new_id)
             dr.scatter(depth, dr.opaque(T.UInt32, level), new_id)
-            dr.scatter(creator, wa, new_id)
             dr.scatter(child, new_id, ws)
             dr.scatter(node_of, new_id, wa)
-            dr.eval(disc, parent, depth, creator, child, node_of)
+            dr.eval(disc, parent, depth, child, node_of)
             nnodes += k
         # Fragments that moved on (not stored here, not a creator) step into the child.
         moving = go & ~won
@@ -117,7 +110,6 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
         act = dr.gather(T.UInt32, act, keep)
         cur = dr.gather(T.UInt32, nxt, keep)
         dr.eval(act, cur)
-    height = level + 1 if nroots else 0
     # Node-sorted fragment order (stable: insertion order inside each node).
     if nf:
         order = dr.argsort(node_of)
@@ -142,6 +134,4 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
     depth_n = dr.gather(T.UInt32, depth, ids)
     entry_i = dr.select(entry != NONE, T.Int32(entry), T.Int32(-1))
     dr.eval(order, fcount, fbegin, left, right, par, disc_n, depth_n, entry_i)
-    dr.sync_thread()
-    return PitTrees(disc_n, left, right, par, fbegin, fcount, depth_n, entry_i, order,
-                    height, (time.perf_counter() - t0) * 1e3)
+    return PitTrees(disc_n, left, right, par, fbegin, fcount, depth_n, entry_i, order)

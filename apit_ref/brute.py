@@ -86,26 +86,33 @@ def intersect(vertices, faces, origins, directions, tmax=None, tmin: float = 0.0
     best_v = np.zeros(n_r)
     if n_f == 0 or n_r == 0:
         return Hits(best_t, best_p.astype(np.int32), best_u, best_v)
+    for r0, rs, f0, (t, u, v) in _chunks(o, d, p0, e1, e2):
+        valid = (t >= tmin) & (t < tm[rs, None])  # nan compares False
+        t = np.where(valid, t, np.inf)
+        k = np.argmin(t, axis=1)  # first (lowest index) of equal minima
+        rows = np.arange(len(k))
+        tk = t[rows, k]
+        better = tk < best_t[rs]
+        idx = np.nonzero(better)[0]
+        gi = idx + r0
+        best_t[gi] = tk[idx]
+        best_p[gi] = k[idx] + f0
+        best_u[gi] = u[idx, k[idx]]
+        best_v[gi] = v[idx, k[idx]]
+    return Hits(best_t, best_p.astype(np.int32), best_u, best_v)
+
+
+def _chunks(o, d, p0, e1, e2):
+    """Yield ``(r0, ray slice, f0, _chunk_test(...))`` over ray x triangle blocks of at
+    most ``CHUNK_PAIRS`` pairs (the memory bound of the float64 brute force)."""
+    n_r, n_f = len(o), len(p0)
     tri_chunk = max(1, min(n_f, CHUNK_PAIRS // 64))
     ray_chunk = max(1, CHUNK_PAIRS // tri_chunk)
     for r0 in range(0, n_r, ray_chunk):
         rs = slice(r0, min(n_r, r0 + ray_chunk))
         for f0 in range(0, n_f, tri_chunk):
             fs = slice(f0, min(n_f, f0 + tri_chunk))
-            t, u, v = _chunk_test(o[rs], d[rs], p0[fs], e1[fs], e2[fs])
-            valid = (t >= tmin) & (t < tm[rs, None])  # nan compares False
-            t = np.where(valid, t, np.inf)
-            k = np.argmin(t, axis=1)  # first (lowest index) of equal minima
-            rows = np.arange(len(k))
-            tk = t[rows, k]
-            better = tk < best_t[rs]
-            idx = np.nonzero(better)[0]
-            gi = idx + r0
-            best_t[gi] = tk[idx]
-            best_p[gi] = k[idx] + f0
-            best_u[gi] = u[idx, k[idx]]
-            best_v[gi] = v[idx, k[idx]]
-    return Hits(best_t, best_p.astype(np.int32), best_u, best_v)
+            yield r0, rs, f0, _chunk_test(o[rs], d[rs], p0[fs], e1[fs], e2[fs])
 
 
 def occluded(vertices, faces, origins, directions, tmax=None, tmin: float = 0.0) -> np.ndarray:
@@ -116,14 +123,8 @@ def occluded(vertices, faces, origins, directions, tmax=None, tmin: float = 0.0)
     out = np.zeros(n_r, bool)
     if n_f == 0 or n_r == 0:
         return out
-    tri_chunk = max(1, min(n_f, CHUNK_PAIRS // 64))
-    ray_chunk = max(1, CHUNK_PAIRS // tri_chunk)
-    for r0 in range(0, n_r, ray_chunk):
-        rs = slice(r0, min(n_r, r0 + ray_chunk))
-        for f0 in range(0, n_f, tri_chunk):
-            fs = slice(f0, min(n_f, f0 + tri_chunk))
-            t, _, _ = _chunk_test(o[rs], d[rs], p0[fs], e1[fs], e2[fs])
-            out[rs] |= np.any((t >= tmin) & (t < tm[rs, None]), axis=1)
+    for _, rs, _, (t, _, _) in _chunks(o, d, p0, e1, e2):
+        out[rs] |= np.any((t >= tmin) & (t < tm[rs, None]), axis=1)
     return out
 
 
