@@ -9,11 +9,19 @@ image size comes from the scene's film.
 
 ``apit main`` runs the main job (:mod:`.main_job`): the built-in default scene with every
 backend, and a comparison report in ``reports/``.
+
+``apit compare A B [-o DIR] [--json]`` compares render A with the reference B (EXR or PNG;
+:mod:`.compare`): relMSE, RMSE, PSNR, CIEDE2000 mean / 95th percentile, FLIP, the fraction of
+differing pixels; with ``-o`` also an error map and an A/B/difference strip.
+
+``apit report [--reports DIR]`` gathers the experiments' Markdown in ``reports/`` into
+``reports/index.html`` and ``reports/README.md`` (:mod:`.report`).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -34,11 +42,12 @@ CLI_BACKENDS = ("mitsuba", "abuffer", "apit")
 def make_integrator(backend: str = "mitsuba", resolution: int = 128, max_depth: int = 8,
                     fresnel: str = "schlick", split_depth: int = 0, center=None,
                     specialize: bool = True, loop: str = "symbolic",
-                    hit_signature: bool = False):
+                    hit_signature: bool = False, complexity: bool = False):
     """An ``apit_whitted`` integrator with these settings (see its parameter table)."""
     d = {"type": "apit_whitted", "backend": backend, "resolution": int(resolution),
          "max_depth": int(max_depth), "fresnel": fresnel, "split_depth": int(split_depth),
-         "specialize": bool(specialize), "loop": loop, "hit_signature": bool(hit_signature)}
+         "specialize": bool(specialize), "loop": loop, "hit_signature": bool(hit_signature),
+         "complexity": bool(complexity)}
     if center is not None:
         d["center"] = mi.ScalarPoint3f(*[float(c) for c in center])
     return mi.load_dict(d)
@@ -132,10 +141,14 @@ def _film(text: str):
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="apit", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data-dir", default=None,
+                   help=f"folder holding the paper's .ply meshes (sets ${scenes.DATA_DIR_ENV}; "
+                        f"default: ${scenes.DATA_DIR_ENV}, else ../shared/data/meshes)")
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("render", help="render a built-in scene or an XML file")
-    r.add_argument("scene", help=f"built-in scene ({', '.join(scenes.SCENES)}) or XML file")
+    r.add_argument("scene", help=f"built-in scene ({', '.join(scenes.SCENES)}), paper scene "
+                   f"({', '.join(scenes.PAPER_SCENES)}) or XML file")
     r.add_argument("--backend", choices=sorted(set(CLI_BACKENDS) | set(BACKENDS)),
                    default="apit")
     r.add_argument("--resolution", type=int, default=128,
@@ -169,14 +182,81 @@ def parser() -> argparse.ArgumentParser:
     m.add_argument("--quiet", action="store_true")
 
     sub.add_parser("scenes", help="list the built-in scenes")
+
+    from .compare import FORMULAS, RTOL, TOLERANCE
+
+    c = sub.add_parser("compare", help="difference of two renders: numbers and pictures",
+                       description="Compare render A (under test) with B (the reference).",
+                       epilog=FORMULAS, formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("a", help="image under test (EXR linear, or PNG sRGB)")
+    c.add_argument("b", help="reference image (EXR linear, or PNG sRGB)")
+    c.add_argument("-o", "--out", default=None,
+                   help="folder for error_map.png, strip.png, the raw maps (EXR), "
+                        "compare.json and compare.md")
+    c.add_argument("--markdown", default=None,
+                   help="also write a report section here (e.g. reports/compare_x.md; "
+                        "needs --out), image links relative to it")
+    c.add_argument("--title", default=None, help="heading of that section")
+    c.add_argument("--json", action="store_true", help="print one JSON object")
+    c.add_argument("--tolerance", type=float, default=TOLERANCE,
+                   help=f"absolute part of the differing-pixel test (default {TOLERANCE:g})")
+    c.add_argument("--rtol", type=float, default=RTOL,
+                   help=f"relative part, times |B| (default {RTOL:g})")
+    c.add_argument("--label-a", default=None, help="name of A in pictures and tables")
+    c.add_argument("--label-b", default=None, help="name of B in pictures and tables")
+
+    rp = sub.add_parser("report", help="assemble reports/index.html and reports/README.md")
+    rp.add_argument("--reports", default="reports", help="report folder (default: reports)")
     return p
+
+
+def _compare_command(args) -> int:
+    from . import compare
+
+    if args.markdown and not args.out:
+        print("apit: --markdown needs --out (the folder its pictures go to)", file=sys.stderr)
+        return 2
+    try:
+        r = compare.compare(args.a, args.b, out_dir=args.out, tolerance=args.tolerance,
+                            rtol=args.rtol, label_a=args.label_a or Path(args.a).name,
+                            label_b=args.label_b or Path(args.b).name)
+    except (ValueError, OSError) as e:
+        print(f"apit: {e}", file=sys.stderr)
+        return 1
+    if args.markdown:
+        compare.write_markdown([r], args.markdown, title=args.title)
+        r["files"]["section"] = args.markdown
+    if args.json:
+        print(json.dumps(compare.to_json(r)))
+    else:
+        print(compare.summary(r))
+    return 0
 
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    if args.data_dir:
+        os.environ[scenes.DATA_DIR_ENV] = str(Path(args.data_dir).resolve())
     if args.command == "scenes":
         for name, fn in scenes.SCENES.items():
-            print(f"{name:10s} {(fn.__doc__ or '').strip().splitlines()[0]}")
+            print(f"{name:16s} {(fn.__doc__ or '').strip().splitlines()[0]}")
+        for name, file in scenes.PAPER_SCENES.items():
+            print(f"{name:16s} the paper's scene, scenes/{file} (needs its mesh in "
+                  f"${scenes.DATA_DIR_ENV})")
+        return 0
+    if args.command == "compare":
+        return _compare_command(args)
+    if args.command == "report":
+        from .report import build_report
+
+        rep = build_report(args.reports)
+        print(f"{rep['html']}, {rep['markdown']}: {len(rep['sections'])} sections "
+              f"({', '.join(rep['sections']) or 'none'}); not measured yet: "
+              f"{', '.join(rep['not_measured']) or 'nothing'}")
+        if rep["missing_files"]:
+            print(f"apit: missing files referenced by the report: "
+                  f"{', '.join(rep['missing_files'])}", file=sys.stderr)
+            return 1
         return 0
     if args.command == "main":
         from .main_job import run

@@ -14,6 +14,7 @@ report quote that same text.
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -45,10 +46,10 @@ i.e. what the PNG previews show.
   infinite (JSON `null`) for identical images.
 - **CIEDE2000**: per pixel, Delta E00 (CIE 2000, kL = kC = kH = 1) between Lab(T(B)) and
   Lab(T(A)), Lab from the sRGB-encoded value through sRGB's decoding curve, sRGB primaries to
-  XYZ (D65), XYZ to CIE L\\*a\\*b\\* with the D65 white (colour-science
+  XYZ (D65), XYZ to CIELAB with the D65 white (colour-science
   `RGB_to_XYZ(..., "sRGB", apply_cctf_decoding=True)`, `XYZ_to_Lab`, `delta_E(method="CIE
   2000")`); reported as the mean and the 95th percentile (linear interpolation) over pixels.
-- **FLIP**: mean of NVIDIA's LDR-FLIP map (`flip-evaluator`, default 67 pixels per degree)
+- **FLIP**: mean of NVIDIA's LDR-FLIP map (`flip-evaluator` 1.7, its default 67 pixels per degree)
   between T(B) (reference) and T(A), passed as sRGB-encoded floats.
 - **differing fraction** = (number of pixels where max_c |A - B| > tol + rtol |B|) / (H W),
   tol = {TOLERANCE:g}, rtol = {RTOL:g} unless stated (the main job's rule: below it is float
@@ -219,7 +220,7 @@ def compare(a, b, out_dir=None, tolerance: float = TOLERANCE, rtol: float = RTOL
         _strip_figure(out / files["strip"], A, B, diff, differing, result)
         result["files"] = {k: str(out / v) for k, v in files.items()}
         (out / files["json"]).write_text(json.dumps(to_json(result), indent=2) + "\n")
-        (out / files["markdown"]).write_text(markdown(result, out))
+        write_markdown(result, out / files["markdown"])
     return result
 
 
@@ -303,23 +304,44 @@ def table_rows(results: list[dict]) -> list[str]:
         lines.append(
             f"| {r['label_a']} | {r['label_b']} | {_num(r['relmse'], '.3e')} | "
             f"{_num(r['rmse'], '.3e')} | {_num(r['psnr'], '.2f')} | "
-            f"{_num(r['deltae2000_mean'], '.4f')} | {_num(r['deltae2000_p95'], '.4f')} | "
-            f"{_num(r['flip_mean'], '.4f')} | {r['differing_pixels']} / {r['pixels']} "
+            f"{_num(r['deltae2000_mean'], '.3g')} | {_num(r['deltae2000_p95'], '.3g')} | "
+            f"{_num(r['flip_mean'], '.3g')} | {r['differing_pixels']} / {r['pixels']} "
             f"({r['differing_fraction']:.2e}) |")
     return lines
 
 
-def markdown(result: dict, out_dir, title: str | None = None) -> str:
-    """A Markdown section on one comparison, image links relative to ``out_dir``."""
-    r = result
-    lines = [f"# {title or 'Comparison: ' + r['label_a'] + ' vs ' + r['label_b']}", "",
-             f"A = `{r['a']}`, B = `{r['b']}` (reference), {r['width']}x{r['height']} pixels; "
-             f"written by `apit compare` (`plugin/compare.py`).", ""]
-    lines += table_rows([r])
-    lines += ["", "![A | B | difference](strip.png)", "",
-              "![CIEDE2000 and FLIP error maps](error_map.png)", "",
-              "How measured:", "", FORMULAS]
+def markdown(results, md_dir, title: str | None = None, intro: str | None = None) -> str:
+    """A Markdown section on one or several comparisons (a table row and the two pictures
+    each), image links relative to ``md_dir``, the formulas at the end."""
+    results = [results] if isinstance(results, dict) else list(results)
+    first = results[0]
+    lines = [f"# {title or 'Comparison: ' + first['label_a'] + ' vs ' + first['label_b']}", ""]
+    if intro:
+        lines += [intro, ""]
+    for r in results:
+        lines.append(f"- {r['label_a']}: A = `{r['a']}`, B = `{r['b']}` (reference), "
+                     f"{r['width']}x{r['height']} pixels")
+    lines += ["", "Written by `apit compare` (`plugin/compare.py`).", ""]
+    lines += table_rows(results)
+    for r in results:
+        if not r["files"]:
+            continue
+        rel = {k: Path(os.path.relpath(v, md_dir)).as_posix() for k, v in r["files"].items()}
+        lines += ["", f"**{r['label_a']} vs {r['label_b']}**: A | B | difference, then the "
+                      f"CIEDE2000 and FLIP maps (raw maps: [{rel['deltae2000_exr']}]"
+                      f"({rel['deltae2000_exr']}), [{rel['flip_exr']}]({rel['flip_exr']})).", "",
+                  f"![{r['label_a']} | {r['label_b']} | difference]({rel['strip']})", "",
+                  f"![error maps {r['label_a']} vs {r['label_b']}]({rel['error_map']})"]
+    lines += ["", "How measured:", "", FORMULAS]
     return "\n".join(lines) + "\n"
+
+
+def write_markdown(results, path, title: str | None = None, intro: str | None = None) -> Path:
+    """Write :func:`markdown` of ``results`` to ``path`` (links relative to its folder)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(markdown(results, path.parent, title, intro))
+    return path
 
 
 def summary(result: dict) -> str:

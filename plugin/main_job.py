@@ -7,7 +7,12 @@ light; generated in code, no data needed) with the ``mitsuba`` (Embree), ``apit`
 
 - ``reports/main_job/<backend>.{exr,png,json}`` (see :func:`.cli.render_to_files`),
 - ``reports/main_job/diff_<backend>.png`` (difference from ``mitsuba``; red = differing pixel),
-- ``reports/main_job.json`` (everything in the tables) and ``reports/main_job.md``.
+- ``reports/main_job.json`` (everything in the tables) and ``reports/main_job.md``,
+- ``reports/compare_main_job.md`` (+ ``reports/compare_main_job/<backend>/``): every metric of
+  :mod:`.compare` for each custom backend against ``mitsuba``, error maps and strips,
+
+and at the end assembles the whole report (:mod:`.report`): ``reports/index.html`` and
+``reports/README.md``, from every section measured so far.
 
 It also measures what trace-time specialisation leaves out: the kernel's operation count on
 the ``default`` and the all-diffuse ``diffuse`` scene, against the full kernel.
@@ -94,8 +99,14 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
     }
     (out_dir / "main_job.json").write_text(json.dumps(report, indent=2) + "\n")
     (out_dir / "main_job.md").write_text(_markdown(report))
+    _compare_section(out_dir, img_dir)
+    from .report import build_report
+
+    built = build_report(out_dir)
+    report["report"] = {k: built[k] for k in ("html", "markdown", "sections", "missing_files")}
     if progress:
-        print(f"main job: {total_s:.1f} s; report in {out_dir / 'main_job.md'}")
+        print(f"main job: {total_s:.1f} s; report in {out_dir / 'main_job.md'}, all "
+              f"sections in {built['html']}")
     if failed:
         print(f"main job: {', '.join(failed)} differ from mitsuba in more than "
               f"{MAX_DIFFERING_FRACTION:g} of the pixels (see the report)")
@@ -103,6 +114,23 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
         print(f"main job: {', '.join(broken)} differ in more than {BROKEN_FRACTION:g} of the "
               f"pixels: that backend is broken")
     return report
+
+
+def _compare_section(out_dir: Path, img_dir: Path) -> None:
+    """``reports/compare_main_job.md``: the custom backends against ``mitsuba`` with every
+    metric of :mod:`.compare`, error maps and A/B/difference strips."""
+    from . import compare
+
+    results = [compare.compare(img_dir / f"{b}.exr", img_dir / "mitsuba.exr",
+                               out_dir=out_dir / "compare_main_job" / b, label_a=b,
+                               label_b="mitsuba")
+               for b in BACKEND_ORDER[1:]]
+    compare.write_markdown(
+        results, out_dir / "compare_main_job.md",
+        title="Main job: the custom backends against `mitsuba` (Embree), every metric",
+        intro="The main job's renders (`reports/main_job/*.exr`, same seed and samples; "
+              "settings in `reports/main_job.json`) compared by `apit compare` with the "
+              "`mitsuba` render as the reference.")
 
 
 def _fmt(x, nd=1):
