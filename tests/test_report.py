@@ -1,0 +1,181 @@
+"""``apit report``: sections in their order, "not measured yet" for the rest, and a page that
+headless Chromium displays with every image it references (naturalWidth > 0).
+
+The page marks each ``<img>`` with ``data-loaded`` / ``data-natural-width`` from an inline
+script once it has loaded; ``chromium --dump-dom`` prints the DOM after that script ran.
+Chromium is Debian's ``chromium`` package (``.ci/run`` installs it); without it these tests
+skip and say so.
+"""
+import apit_mitsuba  # noqa: F401  (first: libLLVM, variant)
+
+import os
+import re
+import shutil
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from apit_mitsuba import compare as cmp
+from apit_mitsuba import images
+from apit_mitsuba.cli import main as cli_main
+from apit_mitsuba.report import SECTIONS, build_report, local_targets
+
+REPO = Path(__file__).resolve().parents[1]
+CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
+
+
+def find_chromium():
+    env = os.environ.get("APIT_CHROMIUM")
+    if env:
+        return env if Path(env).is_file() else shutil.which(env)
+    for name in CHROMIUM_NAMES:
+        found = shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+CHROMIUM = find_chromium()
+needs_chromium = pytest.mark.skipif(
+    CHROMIUM is None, reason="no headless browser: none of " + ", ".join(CHROMIUM_NAMES) +
+    " is on PATH (and APIT_CHROMIUM is not set); install Debian's chromium package "
+    "(apt-get install chromium), as .ci/run does")
+
+
+class _Images(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.imgs, self.root = [], {}
+
+    def handle_starttag(self, tag, attrs):
+        if tag == "img":
+            self.imgs.append(dict(attrs))
+        elif tag == "html":
+            self.root = dict(attrs)
+
+
+def displayed_images(html_path: Path, profile: Path) -> tuple[dict, list[dict]]:
+    """Open ``html_path`` (file://) in headless Chromium; ``(html attrs, img attrs)``."""
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+           "--disable-extensions", f"--user-data-dir={profile}", "--virtual-time-budget=15000",
+           "--dump-dom", html_path.resolve().as_uri()]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    p = _Images()
+    p.feed(proc.stdout)
+    assert p.root.get("data-images-checked") is not None, (
+        "the page's image check did not run: " + proc.stdout[:500] + proc.stderr[-1000:])
+    return p.root, p.imgs
+
+
+def assert_every_image_displays(reports: Path, built: dict, profile: Path):
+    assert built["missing_files"] == []
+    html_text = Path(built["html"]).read_text()
+    srcs, hrefs = local_targets(html_text)
+    for u in srcs + hrefs:
+        assert (reports / u).exists(), u
+    # Nothing is fetched from the network: no remote src / href, no external script or style.
+    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", html_text)
+    root, imgs = displayed_images(Path(built["html"]), profile)
+    assert len(imgs) == len(srcs) == int(root["data-images-checked"])
+    bad = [(i.get("src"), i.get("data-natural-width")) for i in imgs
+           if i.get("data-loaded") != "yes" or int(i.get("data-natural-width", 0)) <= 0]
+    assert not bad, f"images that did not display: {bad}"
+    assert root["data-images-failed"] == "0"
+    return imgs
+
+
+def make_reports(d: Path) -> None:
+    """A small reports folder: two known sections (one with a table and an SVG plot), a
+    comparison written by ``apit compare``, and one unknown section."""
+    (d / "main_job").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    a = rng.random((24, 32, 3)).astype(np.float32)
+    b = np.clip(a + 0.02, 0, 1).astype(np.float32)
+    images.write_png(d / "main_job" / "a.png", a)
+    images.write_exr(d / "main_job" / "a.exr", a)
+    images.write_exr(d / "main_job" / "b.exr", b)
+    (d / "main_job.md").write_text(
+        "# Main job: a test\n\nHow measured: made up by the test.\n\n| x | y |\n|---|---|\n"
+        "| 1 | 2 |\n\n![render](main_job/a.png)\n\n[raw](main_job/a.exr)\n")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    (d / "accuracy").mkdir()
+    fig, ax = plt.subplots(figsize=(3, 2))
+    ax.loglog([1, 2, 4, 8], [1, 0.7, 0.5, 0.35], "o-")
+    fig.savefig(d / "accuracy" / "error_vs_time.svg")
+    fig.savefig(d / "accuracy" / "error_vs_time.png", dpi=50)
+    plt.close(fig)
+    (d / "accuracy.md").write_text(
+        "# Accuracy\n\nA plot.\n\n![plot](accuracy/error_vs_time.svg)\n\n"
+        "![plot png](accuracy/error_vs_time.png)\n\n```\n# not a heading\n```\n")
+    assert cli_main(["compare", str(d / "main_job" / "a.exr"), str(d / "main_job" / "b.exr"),
+                     "-o", str(d / "compare_ab"), "--markdown", str(d / "compare_ab.md"),
+                     "--json"]) == 0
+    (d / "zz_notes.md").write_text("# Notes\n\nAn extra section.\n")
+
+
+@needs_chromium
+def test_report_from_a_generated_folder_displays_every_image(tmp_path, capsys):
+    """Known sections first in their fixed order, then compare*.md, then the others; the
+    absent known sections listed as not measured; every image displayed in Chromium."""
+    reports = tmp_path / "reports"
+    make_reports(reports)
+    capsys.readouterr()
+    assert cli_main(["report", "--reports", str(reports)]) == 0
+    built = build_report(reports)
+    assert built["sections"] == ["main_job.md", "accuracy.md", "compare_ab.md", "zz_notes.md"]
+    assert set(built["not_measured"]) == {n for n, _, _ in SECTIONS} - {"main_job.md",
+                                                                       "accuracy.md"}
+    html_text = Path(built["html"]).read_text()
+    assert "not measured yet" in html_text.lower() and "table1.md" in html_text
+    assert "# not a heading" in html_text          # fenced code is not demoted or parsed
+    assert cmp.FORMULAS.splitlines()[0] in Path(reports / "compare_ab.md").read_text()
+    imgs = assert_every_image_displays(reports, built, tmp_path / "profile")
+    assert {i["src"] for i in imgs} == {"main_job/a.png", "accuracy/error_vs_time.svg",
+                                        "accuracy/error_vs_time.png", "compare_ab/strip.png",
+                                        "compare_ab/error_map.png"}
+    twin = Path(built["markdown"]).read_text()
+    for target in ("main_job/a.png", "accuracy/error_vs_time.svg", "compare_ab/strip.png"):
+        assert f"({target})" in twin
+
+
+@needs_chromium
+def test_a_missing_image_is_reported_and_seen_as_not_displayed(tmp_path):
+    """The check can fail: an image link without a file is listed in the report's header,
+    ``apit report`` exits 1, and Chromium marks that image data-loaded="no"."""
+    reports = tmp_path / "reports"
+    reports.mkdir()
+    images.write_png(reports / "ok.png", np.full((4, 4, 3), 0.5, np.float32))
+    (reports / "scenes.md").write_text("# Scenes\n\n![ok](ok.png) ![gone](gone.png)\n")
+    built = build_report(reports)
+    assert built["missing_files"] == ["gone.png"]
+    assert cli_main(["report", "--reports", str(reports)]) == 1
+    root, imgs = displayed_images(Path(built["html"]), tmp_path / "profile")
+    by_src = {i["src"]: i for i in imgs}
+    assert by_src["ok.png"]["data-loaded"] == "yes"
+    assert by_src["gone.png"]["data-loaded"] == "no"
+    assert root["data-images-failed"] == "1"
+
+
+@needs_chromium
+def test_report_on_the_real_reports_folder(tmp_path):
+    """The report built from the repository's ``reports/`` (in a linked copy, so the test
+    writes nothing there) references only files that exist, and every image displays."""
+    src = REPO / "reports"
+    if not any(src.glob("*.md")):
+        pytest.skip("reports/ holds no Markdown section yet")
+    dst = tmp_path / "reports"
+    shutil.copytree(src, dst, copy_function=os.symlink,
+                    ignore=lambda _d, names: [n for n in names if n in ("index.html",
+                                                                          "README.md")])
+    built = build_report(dst)
+    assert built["sections"], "no section taken"
+    assert_every_image_displays(dst, built, tmp_path / "profile")
