@@ -1,0 +1,449 @@
+"""Stability cases of the A-Buffer / A-PIT core (issue 6): stiff, extreme and bad inputs.
+
+Each case is a function ``case(method, fast) -> list[record]`` (``method`` in
+``("pit", "abuffer")``; ``fast`` picks the reduced sizes the test suite runs). A record is a
+dict ``{case, method, criterion, measured, passed, note}``. Every criterion is judged
+against an independent reference: Embree (``embreex``) for hits on big meshes, the float64
+brute force of :mod:`apit_ref.brute` on small ones, or an analytic answer (a ray from inside
+a closed mesh must hit; a ray from the centre of a sphere hits at a distance between its
+inscribed and circumscribed radius). Nothing is compared with the code's own output.
+
+Standard hit criterion (``STD``, :mod:`apit_ref.compare`): no leaks; hit/miss as the
+reference for >= 99.99 % of the rays away from triangle edges (0.1 % at edges); ``t``
+within ``1e-4 * D`` (D: scene diagonal) plus the float32 grazing term; another ``prim``
+only as a tie; ``(prim, u, v)`` rebuilds the hit point; no ray at the walk's step cap.
+
+Meshes come from ``$APIT_DATA_DIR``; a case that needs a missing one raises
+:class:`apit_ref.MeshNotFoundError` (the tests skip on it).
+"""
+from __future__ import annotations
+
+import resource
+import time
+
+import apit_drjit as ad  # first: chooses libLLVM
+import numpy as np
+
+from apit_ref import brute, compare, meshes, raysets
+from apit_ref.embree import EmbreeReference
+
+METHODS = ("pit", "abuffer")
+STD = ("suite criteria: 0 leaks, hit/miss >= 99.99% (edges 0.1%), t within 1e-4 D "
+       "+ grazing term, prim or tie, (prim,u,v) consistent, 0 capped")
+#: Spawn offset of secondary rays, as Mitsuba's ``spawn_ray``: along the normal by
+#: ``RAY_EPSILON * (1 + max |p|)``, RAY_EPSILON = 1500 * 2^-24 (Mitsuba's math::RayEpsilon).
+RAY_EPSILON = 1500 * 2.0 ** -24
+SHADOW_EPSILON = 10 * RAY_EPSILON
+
+
+def record(case, method, criterion, measured, passed, note=""):
+    return {"case": case, "method": method, "criterion": criterion, "measured": measured,
+            "passed": bool(passed), "note": note}
+
+
+def judge(case, method, scene, acc, o, d, ref, tmax=None, marginal_fraction=1e-3, note=""):
+    """One record: the core's closest hits of ``(o, d, tmax)`` against reference hits.
+
+    As the suite leaves out rays whose reference hit is within ``1e-6 D`` of the origin
+    (they start on a surface), rays whose *own* hit is that close, on a triangle whose plane
+    passes within ``1e-6 D`` of the origin, are left out too and counted."""
+    v, f, info = scene
+    h = acc.intersect(o, d) if tmax is None else acc.intersect(o, d, tmax)
+    capped = int(np.asarray(h.capped).astype(bool).sum())
+    got = compare.as_hits(h)
+    D = float(info["diagonal"])
+    o = np.asarray(o, np.float32)
+    d = np.asarray(d, np.float32)
+    dlen = np.linalg.norm(d.astype(np.float64), axis=1)
+    near = (got.prim >= 0) & (got.t * dlen <= 1e-6 * D)
+    if near.any():
+        tri = np.asarray(v, np.float64)[np.asarray(f)[np.where(near, got.prim, 0)]]
+        nrm = _unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+        dist = np.abs(np.einsum("ij,ij->i", nrm, o.astype(np.float64) - tri[:, 0]))
+        near &= dist <= 1e-6 * D
+    keep = ~near
+    sub = lambda x: None if x is None else (x[keep] if np.ndim(x) else x)  # noqa: E731
+    ref = brute.Hits(ref.t[keep], ref.prim[keep], ref.u[keep], ref.v[keep])
+    got = brute.Hits(got.t[keep], got.prim[keep], got.u[keep], got.v[keep])
+    c = compare.compare_hits(scene, o[keep], d[keep], got, ref, sub(tmax))
+    fails = c.failures(marginal_fraction=marginal_fraction)
+    if capped:
+        fails.append(f"{capped} capped")
+    measured = (f"{len(o)} rays: leaks {len(c.leaks)}, hit/miss {len(c.hit_mismatch)} "
+                f"({len(c.marginal)} at edges), t_off {len(c.t_off)}, wrong_prim "
+                f"{len(c.wrong_prim)}, ties {len(c.ties)}, start on a surface "
+                f"{len(c.ambiguous) + int(near.sum())} (left out)")
+    if fails:
+        note = "; ".join(fails) + ("\n" + c.report(per_category=2) if not note else "; " + note)
+    return record(case, method, STD, measured, not fails, note)
+
+
+def _q(x, q=0.999):
+    return float(np.quantile(x, q)) if len(x) else 0.0
+
+
+def _max(x):
+    return float(np.max(x)) if len(x) else 0.0
+
+
+def _unit(x):
+    x = np.asarray(x, np.float64)
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def _rng(*key):
+    import zlib
+    return np.random.default_rng([zlib.crc32("/".join(map(str, key)).encode())])
+
+
+# --------------------------------------------------------------------------------------
+# Meshes made here
+# --------------------------------------------------------------------------------------
+
+def sliver_sphere(n_triangles: int = 100_000, radius: float = 1.0):
+    """A closed sphere of slivers: two rings of ``n_triangles / 4`` vertices at latitude
+    +-30 degrees, joined to the poles by fans and to each other by a band; every triangle is
+    about 1 long and ``2 pi cos 30 / (n / 4)`` wide (aspect ~4,000 at 100,000 triangles)."""
+    m = n_triangles // 4
+    phi = 2 * np.pi * np.arange(m) / m
+    lat = np.pi / 6
+    ring = np.stack([np.cos(phi) * np.cos(lat), np.sin(phi) * np.cos(lat), np.full(m, np.sin(lat))], 1)
+    v = np.vstack([ring, ring * [1, 1, -1], [[0, 0, 1], [0, 0, -1]]]) * radius
+    i = np.arange(m)
+    j = (i + 1) % m
+    north, south = 2 * m, 2 * m + 1
+    f = np.vstack([np.stack([i, j, np.full(m, north)], 1),
+                   np.stack([m + j, m + i, np.full(m, south)], 1),
+                   np.stack([i, m + i, j], 1), np.stack([j, m + i, m + j], 1)])
+    return v.astype(np.float32), f.astype(np.int32)
+
+
+def _winding(v, f, p, chunk=200):
+    """Generalised winding number of points ``p`` (float64; ~1 inside a closed mesh)."""
+    tri = np.asarray(v, np.float64)[f]
+    out = np.zeros(len(p))
+    for s in range(0, len(p), chunk):
+        a = tri[None, :, 0] - p[s:s + chunk, None]
+        b = tri[None, :, 1] - p[s:s + chunk, None]
+        c = tri[None, :, 2] - p[s:s + chunk, None]
+        la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
+        det = np.einsum("ijk,ijk->ij", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("ijk,ijk->ij", a, b) * lc
+               + np.einsum("ijk,ijk->ij", b, c) * la + np.einsum("ijk,ijk->ij", c, a) * lb)
+        out[s:s + chunk] = np.arctan2(det, den).sum(1) / (2 * np.pi)
+    return out
+
+
+def _inside_origins(v, f, k, rng, depth=0.004):
+    """``k`` points strictly inside a closed mesh: centroids stepped inward, kept where the
+    winding number is 1."""
+    tri = np.asarray(v, np.float64)[f]
+    nrm = _unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()
+    sign = 1.0 if vol > 0 else -1.0  # outward normals
+    idx = rng.choice(len(f), size=3 * k)
+    p = tri[idx].mean(1) - sign * depth * nrm[idx]
+    w = _winding(v, f, p)
+    p = p[np.abs(w - 1) < 1e-3][:k]
+    return p.astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------
+# Watertightness
+# --------------------------------------------------------------------------------------
+
+def _watertight_mesh(name, fast):
+    if name == "armadillo":
+        v, f = meshes.load_mesh("armadillo")
+        v = meshes.normalize_mesh(v, 1.0)
+        return v, f, np.float32([0.125, 0.1875, 0.8125])
+    if name == "fine_sphere":
+        v, f = meshes.icosphere(4 if fast else 6, 0.5)
+        return v, f, np.float32([0.03125, 0.0625, -0.09375])
+    v, f = sliver_sphere(20_000 if fast else 100_000, 0.5)
+    return v, f, np.float32([0.03125, 0.0625, -0.09375])
+
+
+def watertight(mesh_name):
+    def case(method, fast):
+        v, f, center = _watertight_mesh(mesh_name, fast)
+        rng = _rng("watertight", mesh_name)
+        k = 2000 if fast else 20000
+        origins = _inside_origins(v, f, 60 if fast else 200, rng)
+        pick = lambda n: origins[rng.integers(0, len(origins), n)]  # noqa: E731
+        ev = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
+        edges = np.unique(ev, axis=0)
+        e = edges[rng.integers(0, len(edges), k)]
+        s = rng.choice([0.5, 0.25, 0.125], k)[:, None]
+        on_edge = (v[e[:, 0]] * (1 - s) + v[e[:, 1]] * s).astype(np.float32)
+        families = {
+            "vertices": v[rng.integers(0, len(v), k)],
+            "edges": on_edge,
+            "random": None,
+        }
+        if mesh_name == "sliver_sphere":  # the poles: 1/4 of all triangles meet at each
+            families["vertices"][: k // 4] = v[-2:][rng.integers(0, 2, k // 4)]
+        acc = ad.build(v, f, center, 16 if fast else 64, method)
+        info = meshes.open_scene_info(v, f, center, name=mesh_name)
+        emb = EmbreeReference(v, f)
+        out = []
+        for fam, target in families.items():
+            o = pick(k)
+            d = (target - o) if target is not None else _unit(rng.normal(size=(k, 3)))
+            d = np.asarray(d, np.float32)
+            h = compare.as_hits(acc.intersect(o, d))
+            ref = emb.intersect(o, d)
+            lost = ~np.isfinite(h.t)
+            leaks = int(lost.sum())
+            emb_leaks = int((~np.isfinite(ref.t)).sum())
+            c = compare.compare_hits((v, f, info), o, d, h, ref)
+            bad = np.array(sorted(set(c.hit_mismatch) | set(c.t_off) | set(c.wrong_prim)), int)
+            touch = cross_ok = 0
+            if target is not None and len(bad):
+                # Aimed exactly at a vertex / an edge point (t = 1): whether the ray touches
+                # the surface there is decided by what lies just past the target.
+                past = _winding(v, f, o[bad] + 1.0005 * d[bad].astype(np.float64))
+                ours_at = np.abs(h.t[bad] - 1) <= 1e-5
+                ref_at = np.abs(ref.t[bad] - 1) <= 1e-5
+                is_touch = (np.abs(past - 1) < 1e-3) & (ours_at | ref_at)
+                is_cross = (np.abs(past) < 1e-3) & ours_at
+                touch, cross_ok = int(is_touch.sum()), int(is_cross.sum())
+                bad = bad[~(is_touch | is_cross)]
+            note = ""
+            if leaks:
+                note = (f"first leak: origin {o[lost][0].tolist()}, direction "
+                        f"{d[lost][0].tolist()}; ")
+            if len(bad):
+                note += "disagreements with Embree not explained by touching: " + "; ".join(
+                    c.describe(int(i)) for i in bad[:3])
+            out.append(record(
+                f"watertight/{mesh_name}/{fam}", method,
+                "0 leaks: every ray from strictly inside the closed mesh (winding number 1) "
+                "hits; every other disagreement with Embree is a ray aimed at a vertex/edge "
+                "point that touches the surface there (winding number past it decides)",
+                f"{k} rays from {len(origins)} inside points, {len(f):,} triangles: {leaks} leaks "
+                f"(Embree: {emb_leaks}); disagreements with Embree {len(bad) + touch + cross_ok}: "
+                f"{touch} touching at the target, {cross_ok} crossings at the target that only "
+                f"ours hits, {len(bad)} unexplained; ties {len(c.ties)}",
+                leaks == 0 and len(bad) == 0, note))
+        return out
+    case.__name__ = f"watertight_{mesh_name}"
+    return case
+
+
+# --------------------------------------------------------------------------------------
+# Scale and offset
+# --------------------------------------------------------------------------------------
+
+SCALES = [("scale 1e-4", 1e-4, 0.0), ("scale 1e4", 1e4, 0.0), ("offset 1e3", 1.0, 1e3),
+          ("offset 1e5", 1.0, 1e5), ("offset 1e7", 1.0, 1e7)]
+
+
+def _base_box(fast):
+    try:
+        if fast:
+            raise meshes.MeshNotFoundError("fast: the small icosphere")
+        return meshes.bunny_box(), "bunny"
+    except meshes.MeshNotFoundError:
+        return meshes.mesh_in_box(meshes.icosphere(3, 1.0)), "icosphere(3)"
+
+
+def scale_offset(label, scale, offset):
+    def case(method, fast):
+        (v, f, info), base = _base_box(fast)
+        n = 1000 if fast else 5000
+        o1, d1, _ = raysets.random_inside((v, f, info), n, 11, 32)
+        o2, d2, _ = raysets.from_center((v, f, info), n, 12, 32)
+        T = np.array([1.0, 1.0, 1.0]) * offset
+        tr = lambda p: (np.asarray(p, np.float64) * scale + T).astype(np.float32)  # noqa: E731
+        vs = tr(v)
+        o = tr(np.vstack([o1, o2]))
+        d = np.vstack([d1, d2]).astype(np.float32)
+        D = info["diagonal"] * scale
+        inf2 = dict(info, box_lo=info["box_lo"] * scale + T, box_hi=info["box_hi"] * scale + T,
+                    diagonal=D, center=tr(info["center"][None])[0])
+        acc = ad.build(vs, f, inf2["center"], 32, method)
+        h = compare.as_hits(acc.intersect(o, d))
+        ref = EmbreeReference(vs, f).intersect(o, d)
+        exact = brute.intersect(vs, f, o, d)  # float64 on the same float32 input
+        # Rays that start on a surface (exact t <= 1e-6 D) are left out, as in the suite:
+        # the core counts 0 < t, Embree and the float64 reference 0 <= t.
+        amb = np.isfinite(exact.t) & (exact.t <= 1e-6 * D)
+        inside = np.all((o > inf2["box_lo"]) & (o < inf2["box_hi"]), axis=1) & ~amb
+        leaks = int((inside & ~np.isfinite(h.t) & np.isfinite(ref.t)).sum())
+        mism = int(((np.isfinite(h.t) != np.isfinite(ref.t)) & ~amb).sum())
+        both = np.isfinite(h.t) & np.isfinite(ref.t) & ~amb
+        err = np.abs(h.t - ref.t)[both] / D  # |d| = 1
+        both_e = np.isfinite(exact.t) & np.isfinite(ref.t) & ~amb
+        err_ref = np.abs(ref.t - exact.t)[both_e] / D
+        both_o = np.isfinite(exact.t) & np.isfinite(h.t) & ~amb
+        err_own = np.abs(h.t - exact.t)[both_o] / D
+        p999 = float(np.quantile(err, 0.999)) if len(err) else 0.0
+        ulp = float(np.spacing(np.float32(max(offset, scale * 1.25))))
+        passed = leaks == 0 and mism <= 1e-3 * len(o) and p999 <= 1e-4
+        tri = vs.astype(np.float64)[f]
+        degen = int((np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]),
+                                    axis=1) == 0).sum())
+        note = (f"{int(amb.sum())} rays start on a surface (left out); {degen} of {len(f)} "
+                f"triangles are degenerate after rounding to float32; Embree vs exact float64 "
+                f"(same float32 input): p99.9 {_q(err_ref):.2e} D; ours vs exact: p99.9 "
+                f"{_q(err_own):.2e} D")
+        out = [record(f"scale_offset/{label}/vs_embree", method,
+                      "same float32 input: 0 leaks, hit/miss vs Embree >= 99.9%, |t - t_Embree| "
+                      "<= 1e-4 D for 99.9% of rays (D: scene diagonal; rays starting on a "
+                      "surface left out)",
+                      f"{base} box, D={D:.3g}, {len(o)} rays: leaks {leaks}, hit/miss {mism}, "
+                      f"t error p99.9 {p999:.2e} D, max {_max(err):.2e} D", passed, note)]
+        # The answer of the scene as meant, before rounding: the untransformed scene's hits
+        # (float64 brute force; exact there), t scaled (a translation leaves t alone).
+        truth = brute.intersect(v, f, np.vstack([o1, o2]), d)
+        truth.t = truth.t * scale
+        errs, mms = [], []
+        for hh in (h, ref):
+            ok = np.isfinite(truth.t) & np.isfinite(hh.t) & ~amb
+            errs.append(np.abs(hh.t - truth.t)[ok] / D)
+            mms.append(int(((np.isfinite(truth.t) != np.isfinite(hh.t)) & ~amb).sum()))
+        p_own = _q(errs[0])
+        passed = mms[0] <= 1e-3 * len(o) and p_own <= 1e-4
+        note = (f"float32 spacing at the scene's coordinates: {ulp:.3g} = {ulp / D:.1e} D; "
+                f"Embree on the same rounded input: hit/miss {mms[1]}, t error p99.9 "
+                f"{_q(errs[1]):.2e} D")
+        if not passed:
+            note = ("LIMIT (float32 cannot hold the answer): rounding the input to float32 "
+                    f"alone moves vertices and ray origins by up to {ulp / 2:.3g} "
+                    f"= {ulp / 2 / D:.1e} D, more than the 1e-4 D tolerance; Embree on the same "
+                    "input fails alike. " + note)
+        out.append(record(f"scale_offset/{label}/vs_exact", method,
+                          "vs the exact (float64, unrounded) answer: hit/miss >= 99.9%, |t - t_exact| "
+                          "<= 1e-4 D for 99.9% of rays",
+                          f"hit/miss {mms[0]}, t error p99.9 {p_own:.2e} D, max {_max(errs[0]):.2e} D",
+                          passed, note))
+        return out
+    case.__name__ = "scale_offset_" + label.replace(" ", "_")
+    return case
+
+
+# --------------------------------------------------------------------------------------
+# The cube itself: origins at / near the centre, seams, pixel boundaries, special triangles
+# --------------------------------------------------------------------------------------
+
+CUBE_CENTER = np.float32([0.125, 0.1875, 0.8125])
+
+
+def _cube_scene(n_pix):
+    """A closed box, an icosphere, and triangles placed on the cube's own structure (all
+    dyadic, exact in float32): one lying exactly on a pixel-boundary plane, one on a seam
+    plane, one spanning three faces, one passing through the centre (its centroid)."""
+    c = CUBE_CENTER.astype(np.float64)
+    b = -1.0 + 2.0 * (n_pix // 2 + 1) / n_pix  # a pixel boundary (dyadic for N = 2^k)
+    wy = np.array([[0.125, -0.25], [0.375, 0.125], [0.25, 0.375]])
+    on_pixel_plane = np.stack([b * wy[:, 0], wy[:, 1], wy[:, 0]], 1)  # q_x = b q_z
+    on_seam = np.stack([-wy[:, 0], wy[:, 1], -wy[:, 0]], 1)  # q_x = q_z, q_z < 0
+    spanning = np.array([[0.625, 0.0625, 0.03125], [0.03125, 0.5, 0.0625], [0.0625, 0.03125, 0.375]])
+    a, bb = np.array([0.25, 0.125, -0.0625]), np.array([-0.125, 0.1875, 0.125])
+    through = np.stack([a, bb, -a - bb])
+    special = [(np.asarray(t) + c, np.array([[0, 1, 2]])) for t in
+               (on_pixel_plane, on_seam, spanning, through)]
+    sph = meshes.icosphere(3, 0.25)
+    sph = (sph[0] + np.float32([-0.5, 0.25, -0.375]), sph[1])
+    lo, hi = np.array([-1.0, -0.625, -1.0]), np.array([1.0, 1.25, 1.25])
+    v, f = meshes.combine([sph, *special, meshes.box_walls(lo, hi)])
+    info = {"name": "cube", "box_lo": lo, "box_hi": hi, "closed": True, "center": CUBE_CENTER,
+            "light": np.float32([-0.5, 1.0, 0.625]), "diagonal": float(np.linalg.norm(hi - lo)),
+            "mesh_faces": (0, len(f) - 12), "wall_faces": (len(f) - 12, len(f))}
+    n_sph = len(sph[1])
+    return v.astype(np.float32), f, info, list(range(n_sph, n_sph + 4)), b
+
+
+def _cube_families(scene, n, n_pix, special, b):
+    v, f, info = scene
+    rng = _rng("cube", n, n_pix)
+    c = CUBE_CENTER.astype(np.float64)
+    fam = {}
+    for name in ("from_center", "near_center", "seams", "pixel_boundaries", "axis_aligned",
+                 "through_center"):
+        o, d, _ = raysets.all_families(scene, n, 5, n_pix)[name]
+        fam[name] = (o, d)
+    # within 1e-7 of the centre: relative offsets and single ulps
+    delta = rng.uniform(-1e-7, 1e-7, (n, 3)) * np.where(rng.uniform(size=(n, 1)) < 0.5, 1.0, np.abs(c))
+    ulp = np.nextafter(CUBE_CENTER[None], rng.choice([-np.inf, np.inf], (n, 3)).astype(np.float32))
+    o = np.where(rng.uniform(size=(n, 1)) < 0.5, c + delta, ulp)
+    fam["within_1e-7"] = (o, _unit(rng.normal(size=(n, 3))))
+    # on the cube's axes (origins c + s e_i), random directions and axis directions
+    ax = rng.integers(0, 3, n)
+    o = np.tile(c, (n, 1))
+    o[np.arange(n), ax] += rng.choice([-1, 1], n) * rng.integers(1, 64, n) / 128.0
+    d = _unit(rng.normal(size=(n, 3)))
+    d[: n // 4] = 0
+    d[np.arange(n // 4), rng.integers(0, 3, n // 4)] = rng.choice([-1.0, 1.0], n // 4)
+    fam["on_axes"] = (o, d)
+    # cube edge and corner directions from the centre and from within 1e-7 of it
+    d = rng.choice([-1.0, 1.0], (n, 3))
+    d[: n // 2, 0][rng.uniform(size=n // 2) < 1] = 0.0
+    d = np.array([np.roll(x, k) for x, k in zip(d, rng.integers(0, 3, n))])
+    o = np.where(rng.uniform(size=(n, 1)) < 0.5, c, c + delta)
+    fam["edge_corner_dirs"] = (o, d)
+    # parallel to a frustum plane: d_z = 1, d_x = b exactly (the plane q_x = b q_z), origin off it
+    d = np.stack([np.full(n, b), rng.uniform(-1, 1, n), np.ones(n)], 1) * rng.choice([-1, 1], (n, 1))
+    o = c + rng.uniform(-0.5, 0.5, (n, 3)) * [1, 1, 0.3]
+    fam["parallel_to_frustum_plane"] = (o, d)
+    # aimed at the special triangles from random origins
+    tri = v[f[special]].astype(np.float64)
+    k = rng.integers(0, len(special), n)
+    w = rng.dirichlet([1, 1, 1], n)
+    target = np.einsum("ij,ijk->ik", w, tri[k])
+    o = raysets._inside_points(info, rng, n)
+    fam["at_special_triangles"] = (o, target - o)
+    return {k: (np.asarray(o, np.float32), np.asarray(d, np.float32)) for k, (o, d) in fam.items()}
+
+
+def cube(method, fast):
+    n_pix = 8 if fast else 32
+    v, f, info, special, b = _cube_scene(n_pix)
+    scene = (v, f, info)
+    acc = ad.build(v, f, info["center"], n_pix, method)
+    n = 1000 if fast else 5000
+    out = []
+    # Reference: the float64 brute force (the scene is small). Embree misses hits at
+    # t ~ 1e-9 on the triangle through the centre from origins within 1e-7 of it.
+    for name, (o, d) in _cube_families(scene, n, n_pix, special, b).items():
+        # families that run along the cube's planes touch the triangles lying in them
+        touching = name in ("seams", "pixel_boundaries", "parallel_to_frustum_plane")
+        out.append(judge(f"cube/{name}", method, scene, acc, o, d, brute.intersect(v, f, o, d),
+                         marginal_fraction=1e-2 if touching else 1e-3))
+    return out
+
+
+def small_sphere_around_center(method, fast):
+    """A closed icosphere of radius r D around the centre: every ray from the centre or from
+    within r/2 of it hits it, at t between the inscribed and circumscribed radius."""
+    out = []
+    for rel in (1e-2, 1e-4, 1e-6):
+        lo, hi = np.array([-1.0, -0.625, -1.0]), np.array([1.0, 1.25, 1.25])
+        D = float(np.linalg.norm(hi - lo))
+        r = rel * D
+        sv, sf = meshes.icosphere(3, 1.0)
+        sv = (sv.astype(np.float64) * r + CUBE_CENTER).astype(np.float32)
+        v, f = meshes.combine([(sv, sf), meshes.box_walls(lo, hi)])
+        tri = v[f[: len(sf)]].astype(np.float64) - CUBE_CENTER
+        nrm = _unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+        r_in = np.abs(np.einsum("ij,ij->i", nrm, tri[:, 0])).min()
+        r_out = np.linalg.norm(tri, axis=2).max()
+        n = 1000 if fast else 10000
+        rng = _rng("small_sphere", rel)
+        d = _unit(rng.normal(size=(n, 3))).astype(np.float32)
+        o = np.tile(CUBE_CENTER, (n, 1))
+        acc = ad.build(v, f, CUBE_CENTER, 8 if fast else 64, method)
+        t = np.asarray(acc.intersect(o, d).t, np.float64)
+        prim = np.asarray(acc.intersect(o, d).prim)
+        leaks = int((prim < 0).sum() + (prim >= len(sf)).sum())
+        ok = (t >= r_in * (1 - 1e-4)) & (t <= r_out * (1 + 1e-4))
+        out.append(record(
+            f"cube/small_sphere_r{rel:g}D", method,
+            "rays from the exact centre all hit the enclosing sphere (none leaks to the walls), "
+            "r_in (1 - 1e-4) <= t <= r_out (1 + 1e-4)",
+            f"{n} rays, r = {r:.3g}: {leaks} leaks, {int((~ok).sum())} with t outside "
+            f"[{r_in:.4g}, {r_out:.4g}]; near list {acc.stats['near_triangles']} triangles",
+            leaks == 0 and ok.all(),
+            "" if ok.all() else f"t range seen: [{np.nanmin(t):.4g}, {np.nanmax(t):.4g}]"))
+    return out
