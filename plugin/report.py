@@ -184,7 +184,7 @@ def build_report(reports_dir="reports") -> dict:
 
     missing_files = sorted({u for u in images + links if not (d / u).exists()})
     taken = ", ".join(f"`{p.name}` ({_stamp(p)})" for p in files) or "none"
-    not_measured = [f"`{n}`: {t} (written by {w})" for n, t, w in missing]
+    not_measured = [f"`{n}`: {t}; written by {w}" for n, t, w in missing]
 
     # --- HTML ---
     nav = "".join(f'<li><a href="#{sid}">{html.escape(h)}</a></li>' for sid, h, _ in bodies)
