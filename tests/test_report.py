@@ -40,9 +40,11 @@ def find_chromium():
 
 CHROMIUM = find_chromium()
 needs_chromium = pytest.mark.skipif(
-    CHROMIUM is None, reason="no headless browser: none of " + ", ".join(CHROMIUM_NAMES) +
-    " is on PATH (and APIT_CHROMIUM is not set); install Debian's chromium package "
-    "(apt-get install chromium), as .ci/run does")
+    CHROMIUM is None, reason=(
+        f"no headless browser: APIT_CHROMIUM={os.environ['APIT_CHROMIUM']!r} is not a program"
+        if os.environ.get("APIT_CHROMIUM") else
+        "no headless browser: none of " + ", ".join(CHROMIUM_NAMES) + " is on PATH") +
+    "; install Debian's chromium package (apt-get install chromium), as .ci/run does")
 
 
 class _Images(HTMLParser):
