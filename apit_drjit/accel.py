@@ -109,6 +109,14 @@ class Accel:
         r = query(self, o, d, tm, any_hit=True, counters=False)
         return r["prim"] != NONE
 
+    def occluded_counted(self, origins, directions, tmax=float("inf")):
+        """:meth:`occluded` plus its per-ray counters: ``(Bool, {frusta, nodes, fragments,
+        tests})``, the counters as in :meth:`intersect` (counted up to the first hit)."""
+        o, d, tm = self._rays(origins, directions, tmax)
+        r = query(self, o, d, tm, any_hit=True, counters=True)
+        cnt = {k: r[k] for k in ("frusta", "nodes", "fragments", "tests")}
+        return r["prim"] != NONE, cnt
+
     def __repr__(self):
         s = self.stats
         return (f"Accel(method={self.method!r}, resolution={self.resolution}, "

@@ -60,6 +60,17 @@ class IntersectionBackend:
         """True where anything is hit in ``(0, ray.maxt)`` (and ``active``)."""
         raise NotImplementedError
 
+    def intersect_cost(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
+                       coherent: bool = False):
+        """:meth:`intersect` plus the ray's cost in the paper's complexity measure (Figure 6):
+        ``(pi, UInt32 frusta crossed + fragments examined)``. Backends without such
+        counters (``mitsuba``, ``bruteforce``) report 0."""
+        return self.intersect(scene, ray, active, coherent), mi.UInt32(0)
+
+    def occluded_cost(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool):
+        """:meth:`occluded` plus its cost, as :meth:`intersect_cost`."""
+        return self.occluded(scene, ray, active), mi.UInt32(0)
+
     @property
     def stats(self) -> dict:
         """Structure statistics for reports (empty for backends without a structure)."""
@@ -210,6 +221,7 @@ class StructureBackend(IntersectionBackend):
         self._accel = accel
         self._intersect_active = "active" in _parameters(accel.intersect)
         self._occluded_active = "active" in _parameters(accel.occluded)
+        self._counted = hasattr(accel, "occluded_counted")
         self._prim_shape = mi.UInt32(tris["prim_shape"])
         self._prim_local = mi.UInt32(tris["prim_local"])
         self._triangles = len(tris["faces"])
@@ -234,6 +246,20 @@ class StructureBackend(IntersectionBackend):
             hits = self._accel.intersect(ray.o, ray.d, tmax, active=active)
         else:
             hits = self._accel.intersect(ray.o, ray.d, tmax)
+        return self._preliminary(scene, hits, active)
+
+    def intersect_cost(self, scene, ray, active, coherent=False):
+        self._require()
+        if not self._counted:
+            return super().intersect_cost(scene, ray, active, coherent)
+        active = mi.Bool(active)
+        tmax = dr.select(active, ray.maxt, 0.0)
+        hits = self._accel.intersect(ray.o, ray.d, tmax, counters=True)
+        cost = mi.UInt32(hits.counters["frusta"]) + mi.UInt32(hits.counters["fragments"])
+        return self._preliminary(scene, hits, active), dr.select(active, cost, 0)
+
+    def _preliminary(self, scene, hits, active):
+        """The structure's hits as Mitsuba's ``PreliminaryIntersection3f``."""
         prim = mi.Int32(hits.prim)
         valid = active & (prim >= 0) & dr.isfinite(mi.Float(hits.t))
         gprim = mi.UInt32(dr.select(valid, prim, 0))
@@ -257,6 +283,16 @@ class StructureBackend(IntersectionBackend):
         else:
             occ = self._accel.occluded(ray.o, ray.d, tmax)
         return active & mi.Bool(occ)
+
+    def occluded_cost(self, scene, ray, active):
+        self._require()
+        if not self._counted:
+            return super().occluded_cost(scene, ray, active)
+        active = mi.Bool(active)
+        tmax = dr.select(active, ray.maxt, 0.0)
+        occ, cnt = self._accel.occluded_counted(ray.o, ray.d, tmax)
+        cost = mi.UInt32(cnt["frusta"]) + mi.UInt32(cnt["fragments"])
+        return active & mi.Bool(occ), dr.select(active, cost, 0)
 
     # --- Reporting ----------------------------------------------------------------
 

@@ -95,8 +95,12 @@ class RenderResult:
     kernel: KernelInfo
     left_out: list
     stats: dict = field(default_factory=dict)
-    #: (H, W) per-pixel mean of the samples' hit signatures (``hit_signature=true``), else None
+    #: (H, W) uint64 per-pixel combination of every frame's hit signature (the film's mean
+    #: over that frame's samples), equal between two renders exactly where all hits agreed
+    #: (``hit_signature=true``), else None
     signature: np.ndarray | None = None
+    #: (H, W) per-pixel mean over samples of the paper's cost measure (``complexity=true``)
+    complexity: np.ndarray | None = None
 
 
 def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int = 1,
@@ -121,6 +125,10 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
     built_now = getattr(integrator.backend, "builds", 0) != builds_before
     build_ms = float(integrator.backend.build_ms) if built_now else 0.0
 
+    names = list(integrator.aov_names())
+    sig_channel = sig_acc = None
+    if "hit_signature" in names:
+        sig_channel = -len(names) + names.index("hit_signature")
     acc = None
     frame_ms = []
     kernel = KernelInfo()
@@ -141,6 +149,11 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
             dr.eval(acc)
         dr.sync_thread()
         frame_ms.append((time.perf_counter() - t0) * 1e3)
+        if sig_channel is not None:
+            # Combined per frame in 64-bit integers: a float32 sum of 24-bit hashes over
+            # frames would round away their low bits.
+            frame_sig = np.asarray(img, np.float64)[:, :, sig_channel].astype(np.uint64)
+            sig_acc = frame_sig if sig_acc is None else sig_acc * np.uint64(1000003) + frame_sig
         if progress is not None:
             progress(f + 1)
     render_ms = (time.perf_counter() - t_all) * 1e3
@@ -150,15 +163,19 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
         ms_per_frame = max(frame_ms[0] - kernel.compile_ms, 0.0)
     pixels = np.array(acc, dtype=np.float32)
     image = pixels[:, :, :3] / frames
-    signature = None
-    if getattr(integrator, "hit_signature", False):
-        names = list(integrator.aov_names())
-        signature = pixels[:, :, pixels.shape[2] - len(names) + names.index("hit_signature")]
+
+    def aov(name):
+        if name not in names:
+            return None
+        return pixels[:, :, pixels.shape[2] - len(names) + names.index(name)] / frames
+
+    signature = sig_acc
     return RenderResult(image=image, spp=spp, frames=frames, spp_per_frame=spp_per_frame,
                         seed=int(seed), build_ms=build_ms, compile_ms=kernel.compile_ms,
                         render_ms=render_ms, ms_per_frame=ms_per_frame, frame_ms=frame_ms,
                         kernel=kernel, left_out=integrator.left_out,
-                        stats=dict(integrator.backend.stats), signature=signature)
+                        stats=dict(integrator.backend.stats), signature=signature,
+                        complexity=aov("complexity"))
 
 
 def full_kernel_ops(scene: mi.Scene, integrator, sensor: int = 0) -> KernelInfo:

@@ -21,6 +21,7 @@ triangles only: the glass ball is an icosphere built here with NumPy.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Callable
 
@@ -147,14 +148,37 @@ def data_dir() -> Path:
     return Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "meshes"
 
 
+#: Where each of the paper's meshes comes from (the exact copies are listed, with commits and
+#: checksums, in ``SOURCES.md`` of the shared data folder).
+MESH_SOURCES = {
+    "bunny.ply": "the Stanford Bunny decimated to 4,968 triangles (GitHub nwtnni/photon, "
+                 "models/bunny.obj, converted to binary PLY)",
+    "armadillo.ply": "the Stanford Armadillo decimated to 69,188 triangles (from GitHub "
+                     "Profactor/continuous-remeshing, data/armadillo.obj)",
+    "happy_buddha.ply": "the Stanford Happy Buddha decimated to 100,000 triangles (from "
+                        "GitHub nshoang0808/CS373, buddha.obj)",
+}
+STANFORD_URL = "http://graphics.stanford.edu/data/3Dscanrep/"
+
+
+def missing_mesh_message(filename: str, folder: Path, needed_by: str = "") -> str:
+    """The error text for a mesh file that is not where it was looked for."""
+    what = MESH_SOURCES.get(filename, "a mesh of the Stanford 3D Scanning Repository")
+    by = f" (needed by {needed_by})" if needed_by else ""
+    origin = (f"${DATA_DIR_ENV}={os.environ[DATA_DIR_ENV]}" if os.environ.get(DATA_DIR_ENV)
+              else f"the default folder; ${DATA_DIR_ENV} is not set")
+    return (f"mesh {filename}{by} not found: looked for {folder / filename} ({origin}). "
+            f"It is {what}; the originals are at {STANFORD_URL}, and SOURCES.md in the shared "
+            f"data folder (../shared/data/meshes) lists the exact copy, its commit and sha256. "
+            f"Put the file there, or point ${DATA_DIR_ENV} (or `apit --data-dir`) at the folder "
+            f"that holds it; the built-in 'default' scene needs no data.")
+
+
 def mesh_path(name: str) -> Path:
     """Path of the paper's mesh ``name`` (``"bunny"`` -> ``<data_dir>/bunny.ply``)."""
     path = data_dir() / f"{name}.ply"
     if not path.is_file():
-        raise SceneDataError(
-            f"mesh {name!r} not found at {path}. Set {DATA_DIR_ENV} to the folder holding "
-            f"{name}.ply (the Stanford 3D Scanning Repository meshes; see SOURCES.md in the "
-            f"shared data folder), or use the built-in 'default' scene, which needs no data.")
+        raise SceneDataError(missing_mesh_message(f"{name}.ply", data_dir()))
     return path
 
 
@@ -265,25 +289,72 @@ def scene_dict(name: str, width: int | None = None, height: int | None = None) -
     return fn(**kwargs)
 
 
-def load_scene(scene: str, width: int | None = None, height: int | None = None) -> mi.Scene:
-    """Load a built-in scene by name, or a Mitsuba XML file by path.
+#: The paper's three scenes (docs/apit.md, section 7) as Mitsuba XML files in ``scenes/``.
+PAPER_SCENES = {"paper_bunny": "bunny.xml", "paper_armadillo": "armadillo.xml",
+                "paper_buddha": "happy_buddha.xml"}
 
-    An XML file keeps its own film; its integrator element (if any) is ignored by
-    :mod:`.render`, which always renders with ``apit_whitted``.
+
+def scenes_folder() -> Path:
+    """The repository's ``scenes/`` folder (the paper's scenes as XML)."""
+    return Path(__file__).resolve().parent.parent / "scenes"
+
+
+def scene_path(scene: str) -> Path | None:
+    """The XML file of ``scene``: a paper-scene name or a path; None for a built-in name."""
+    if scene in SCENES:
+        return None
+    if scene in PAPER_SCENES:
+        return scenes_folder() / PAPER_SCENES[scene]
+    return Path(scene)
+
+
+def xml_parameters(path: Path) -> set:
+    """Names of the ``<default name=...>`` parameters that an XML scene declares."""
+    return set(re.findall(r'<default\s+name="([^"]+)"', path.read_text(errors="replace")))
+
+
+def check_xml_meshes(path: Path, folder: Path) -> None:
+    """Raise :class:`SceneDataError` if a ``$data_dir/...`` file of ``path`` is missing."""
+    text = path.read_text(errors="replace")
+    for name in re.findall(r'value="\$data_dir/([^"]+)"', text):
+        if not (folder / name).is_file():
+            raise SceneDataError(missing_mesh_message(name, folder, needed_by=str(path)))
+
+
+def load_scene(scene: str, width: int | None = None, height: int | None = None,
+               **params) -> mi.Scene:
+    """Load a built-in scene by name, a paper scene by name (:data:`PAPER_SCENES`), or a
+    Mitsuba XML file by path.
+
+    For XML files, ``width`` / ``height`` set the ``resx`` / ``resy`` parameters and
+    ``params`` any other ``<default>`` parameter the file declares (e.g. ``backend``,
+    ``resolution``, ``max_depth``, ``spp``); ``data_dir`` defaults to :func:`data_dir`, and a
+    mesh missing from it is a :class:`SceneDataError` that names the file, the folder and
+    where to get it. :mod:`.render` renders with its own ``apit_whitted`` instance, whatever
+    the file's integrator element says.
     """
     if scene in SCENES:
+        if params:
+            raise ValueError(f"built-in scene {scene!r} takes no parameters "
+                             f"(got {sorted(params)})")
         return mi.load_dict(scene_dict(scene, width, height))
-    path = Path(scene)
+    path = scene_path(scene)
     if path.suffix.lower() == ".xml" or path.is_file():
         if not path.is_file():
             raise FileNotFoundError(f"scene file {path} does not exist")
+        declared = xml_parameters(path)
+        values = {k: str(v) for k, v in params.items()}
         if width is not None:
-            return mi.load_file(str(path), resx=int(width), resy=int(height or width)) \
-                if _has_params(path, ("resx", "resy")) else mi.load_file(str(path))
-        return mi.load_file(str(path))
-    raise ValueError(f"unknown scene {scene!r}: not a built-in ({sorted(SCENES)}) and not a file")
-
-
-def _has_params(path: Path, names) -> bool:
-    text = path.read_text(errors="replace")
-    return all(f'name="{n}"' in text for n in names)
+            values["resx"], values["resy"] = str(int(width)), str(int(height or width))
+        if "data_dir" in declared:
+            folder = Path(values.get("data_dir") or data_dir())
+            check_xml_meshes(path, folder)
+            values["data_dir"] = str(folder)
+        unknown = sorted(set(values) - declared - {"resx", "resy"})
+        if unknown:
+            raise ValueError(f"scene file {path} declares no parameter(s) {unknown}; it "
+                             f"declares {sorted(declared)}")
+        values = {k: v for k, v in values.items() if k in declared}
+        return mi.load_file(str(path), **values)
+    raise ValueError(f"unknown scene {scene!r}: not a built-in ({sorted(SCENES)}), not a paper "
+                     f"scene ({sorted(PAPER_SCENES)}) and not a file")

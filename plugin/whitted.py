@@ -291,6 +291,7 @@ class _Vertex:
     wo_t: object        # local refracted direction and its weight (dielectrics)
     w_t: object
     sig: object = None  # UInt32 hash of this vertex's hit and shadow answers (hit_signature)
+    cost: object = None  # UInt32 frusta + fragments of this vertex's rays (complexity)
 
 
 class WhittedIntegrator(mi.SamplingIntegrator):
@@ -343,6 +344,12 @@ class WhittedIntegrator(mi.SamplingIntegrator):
          path, averaged per pixel like the image. Two renders with the same seed have equal
          signatures exactly where all their rays found the same hits, which separates
          "a hit differs" from rounding. (Default: ``false``)
+     * - complexity
+       - |bool|
+       - Add an AOV channel ``complexity``: per sample the paper's cost measure (Figure 6),
+         frusta crossed plus fragments examined, summed over every ray of the path (camera,
+         bounce and shadow rays), averaged per pixel. 0 for backends without counters
+         (``mitsuba``). (Default: ``false``)
 
     Materials: ``diffuse`` (constant or textured reflectance), smooth ``conductor`` (a mirror,
     weighted by its Fresnel reflectance) and smooth ``dielectric``; lights: ``point`` and
@@ -383,6 +390,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         self.specialize = bool(props.get("specialize", True))
         self.loop = str(props.get("loop", "symbolic"))
         self.hit_signature = bool(props.get("hit_signature", False))
+        self.complexity = bool(props.get("complexity", False))
         if self.loop not in LOOP_MODES:
             raise ValueError(f"apit_whitted: loop must be one of {LOOP_MODES}")
         self.backend: IntersectionBackend = make_backend(
@@ -411,12 +419,20 @@ class WhittedIntegrator(mi.SamplingIntegrator):
                medium: mi.Medium = None, active: mi.Bool = True):
         """Radiance along ``ray``: one accumulative Whitted path (see the module docstring)."""
         plan = self.prepare(scene)
-        L, valid, sig = self._path(scene, plan, sampler, mi.Ray3f(ray), mi.Bool(active), 0)
+        L, valid, sig, cost = self._path(scene, plan, sampler, mi.Ray3f(ray), mi.Bool(active),
+                                         0)
         aovs = [mi.Float(sig >> 8)] if self.hit_signature else []
+        if self.complexity:
+            aovs.append(mi.Float(cost))
         return L, valid, aovs
 
     def aov_names(self):
-        return ["hit_signature"] if self.hit_signature else []
+        return (["hit_signature"] if self.hit_signature else []) + \
+            (["complexity"] if self.complexity else [])
+
+    def _add_cost(self, cost, value):
+        """``cost + value`` when the complexity AOV is on (else stays None)."""
+        return cost + value if self.complexity else cost
 
     def _mix(self, sig, value):
         """FNV-style mixing of ``value`` (UInt32) into the path signature ``sig``."""
@@ -431,45 +447,49 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         v = self._vertex(scene, plan, ray, active, depth, coherent=depth == 0)
         L = mi.Color3f(v.L)
         sig = self._mix(mi.UInt32(2166136261), v.sig)
+        cost = v.cost if self.complexity else mi.UInt32(0)
         if not plan.bounce or depth + 2 >= self.max_depth:
-            return L, v.hit, sig
+            return L, v.hit, sig, cost
 
         # --- The paper's split: both branches for the first split_depth vertices ---
         if plan.split and depth < self.split_depth:
             ray_r = v.si.spawn_ray(v.si.to_world(v.wo_r))
-            L_r, _, sig_r = self._path(scene, plan, sampler, ray_r, v.specular & (v.R > 0),
-                                       depth + 1)
+            L_r, _, sig_r, cost_r = self._path(scene, plan, sampler, ray_r,
+                                               v.specular & (v.R > 0), depth + 1)
             L += v.R * v.w_r * L_r
             sig = self._mix(sig, sig_r)
+            cost = cost + cost_r
             if plan.refraction:
                 ray_t = v.si.spawn_ray(v.si.to_world(v.wo_t))
-                L_t, _, sig_t = self._path(scene, plan, sampler, ray_t,
-                                           v.specular & (v.R < 1), depth + 1)
+                L_t, _, sig_t, cost_t = self._path(scene, plan, sampler, ray_t,
+                                                   v.specular & (v.R < 1), depth + 1)
                 L += (1.0 - v.R) * v.w_t * L_t
                 sig = self._mix(sig, sig_t)
-            return L, v.hit, sig
+                cost = cost + cost_t
+            return L, v.hit, sig, cost
 
         # --- One sampled branch per vertex from here on ---
         ray_n, beta, cont, reflect = self._choose(plan, sampler, v, mi.Color3f(1.0))
         sig = self._mix(sig, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)))
         depth_n = mi.UInt32(depth + 1)
 
-        def cond(sampler, ray, beta, L, depth, sig, active):
+        def cond(sampler, ray, beta, L, depth, sig, cost, active):
             return active
 
-        def body(sampler, ray, beta, L, depth, sig, active):
+        def body(sampler, ray, beta, L, depth, sig, cost, active):
             v = self._vertex(scene, plan, ray, active, depth, coherent=False)
             L = L + beta * v.L
             sig = self._mix(sig, v.sig)
+            cost = self._add_cost(cost, v.cost)
             ray, beta, cont, reflect = self._choose(plan, sampler, v, beta)
             sig = self._mix(sig, dr.select(cont, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)),
                                                 mi.UInt32(0)))
             cont &= depth + 2 < self.max_depth
-            return sampler, ray, beta, L, depth + 1, sig, cont
+            return sampler, ray, beta, L, depth + 1, sig, cost, cont
 
-        state = dr.while_loop((sampler, ray_n, beta, L, depth_n, sig, cont), cond, body,
+        state = dr.while_loop((sampler, ray_n, beta, L, depth_n, sig, cost, cont), cond, body,
                               mode=self.loop, label="apit_whitted bounces")
-        return state[3], v.hit, state[5]
+        return state[3], v.hit, state[5], state[6]
 
     def _choose(self, plan, sampler, v: _Vertex, beta):
         """Next ray of a sampled path: reflect with probability R, else refract."""
@@ -488,7 +508,11 @@ class WhittedIntegrator(mi.SamplingIntegrator):
     def _vertex(self, scene, plan: ScenePlan, ray, active, depth, coherent) -> _Vertex:
         """Intersect ``ray``, then the direct light and specular branches at its hit."""
         # --- Intersection (the backend) and Mitsuba's shared surface interaction ---
-        pi = self.backend.intersect(scene, ray, active, coherent=coherent)
+        cost = None
+        if self.complexity:
+            pi, cost = self.backend.intersect_cost(scene, ray, active, coherent=coherent)
+        else:
+            pi = self.backend.intersect(scene, ray, active, coherent=coherent)
         si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
         hit = active & si.is_valid()
         reg = dr.reinterpret_array(mi.UInt32, si.shape)
@@ -514,7 +538,11 @@ class WhittedIntegrator(mi.SamplingIntegrator):
                 ds, Li = light.sample_direction(si, mi.Point2f(0.5, 0.5), diffuse)
                 cos_o = mi.Frame3f.cos_theta(si.to_local(ds.d))
                 lit = diffuse & (cos_i > 0) & (cos_o > 0) & (ds.pdf > 0)
-                blocked = self.backend.occluded(scene, si.spawn_ray_to(ds.p), lit)
+                if self.complexity:
+                    blocked, c = self.backend.occluded_cost(scene, si.spawn_ray_to(ds.p), lit)
+                    cost = cost + c
+                else:
+                    blocked = self.backend.occluded(scene, si.spawn_ray_to(ds.p), lit)
                 if self.hit_signature:
                     sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
                                               mi.UInt32(0))
@@ -545,7 +573,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
                 w_t = dr.select(glass, dr.gather(mi.Color3f, plan.spec_t, mat, glass), w_t)
                 wo_t = mi.refract(si.wi, cos_t, eta_ti)
                 specular = specular | glass
-        return _Vertex(si, hit, L, specular, R, wo_r, w_r, wo_t, w_t, sig)
+        return _Vertex(si, hit, L, specular, R, wo_r, w_r, wo_t, w_t, sig, cost)
 
     def to_string(self):
         return (f"WhittedIntegrator[backend={self.backend_name}, resolution={self.resolution}, "

@@ -1,0 +1,88 @@
+"""What every study script shares: the machine's description and a resumable record file.
+
+:class:`Records` is a JSON list of result records (one dict per measured cell) that is
+rewritten atomically after every cell, so an interrupted sweep resumes where it stopped:
+a script asks :meth:`Records.done` for each cell's key before measuring it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+REPORTS = Path(__file__).resolve().parents[1] / "reports"
+
+
+def cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine(variant: str) -> dict:
+    """The machine and software a figure was measured with (for every report header)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    info = {"cpu": cpu_model(), "threads": os.cpu_count(),
+            "os": f"{platform.system()} {platform.release()}",
+            "variant": variant, "drjit": dr.__version__, "mitsuba": mi.__version__,
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    if variant.startswith("cuda"):
+        try:
+            import subprocess
+            gpu = subprocess.run(["nvidia-smi", "--query-gpu=name,driver_version",
+                                  "--format=csv,noheader"], capture_output=True, text=True,
+                                 timeout=20).stdout.strip()
+            info["gpu"] = gpu or "unknown GPU"
+        except Exception as e:   # the report still says that it was a CUDA run
+            info["gpu"] = f"unknown GPU ({e})"
+    return info
+
+
+def machine_line(m: dict) -> str:
+    gpu = f"; GPU {m['gpu']}" if m.get("gpu") else ""
+    return (f"{m['cpu']}, {m['threads']} threads, {m['os']}{gpu}; Mitsuba {m['mitsuba']} "
+            f"variant `{m['variant']}`, Dr.Jit {m['drjit']}; measured {m['date']}")
+
+
+class Records:
+    """A JSON list of result dicts in ``path``, saved after every :meth:`add`.
+
+    ``key_fields`` name the fields that identify a cell (e.g. scene, backend, resolution);
+    ``fresh=True`` starts over (the old file is replaced at the first save).
+    """
+
+    def __init__(self, path: Path, key_fields: tuple, fresh: bool = False):
+        self.path = Path(path)
+        self.key_fields = tuple(key_fields)
+        self.items: list = []
+        if self.path.is_file() and not fresh:
+            self.items = json.loads(self.path.read_text())
+
+    def key(self, rec: dict) -> tuple:
+        return tuple(rec.get(k) for k in self.key_fields)
+
+    def done(self, **key) -> dict | None:
+        k = tuple(key.get(f) for f in self.key_fields)
+        for rec in self.items:
+            if self.key(rec) == k:
+                return rec
+        return None
+
+    def add(self, rec: dict) -> None:
+        k = self.key(rec)
+        self.items = [r for r in self.items if self.key(r) != k] + [rec]
+        self.save()
+
+    def save(self) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(self.path.suffix + ".tmp")
+        tmp.write_text(json.dumps(self.items, indent=1) + "\n")
+        os.replace(tmp, self.path)
