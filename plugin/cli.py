@@ -253,9 +253,12 @@ def main(argv=None) -> int:
         print(f"{rep['html']}, {rep['markdown']}: {len(rep['sections'])} sections "
               f"({', '.join(rep['sections']) or 'none'}); not measured yet: "
               f"{', '.join(rep['not_measured']) or 'nothing'}")
-        if rep["missing_files"]:
-            print(f"apit: missing files referenced by the report: "
-                  f"{', '.join(rep['missing_files'])}", file=sys.stderr)
+        if rep["missing_links"]:
+            print(f"apit: warning: linked files that do not exist: "
+                  f"{', '.join(rep['missing_links'])}", file=sys.stderr)
+        if rep["missing_images"]:
+            print(f"apit: images referenced by the report that do not exist: "
+                  f"{', '.join(rep['missing_images'])}", file=sys.stderr)
             return 1
         return 0
     if args.command == "main":

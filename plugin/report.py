@@ -155,7 +155,8 @@ def build_report(reports_dir="reports") -> dict:
 
     :returns: ``html``, ``markdown`` (paths written), ``sections`` (file names taken),
         ``not_measured`` (known sections absent), ``images`` (local image paths referenced),
-        ``missing_files`` (referenced images or linked files that do not exist).
+        ``missing_images`` (referenced images that do not exist), ``missing_links`` (linked
+        local files that do not exist), ``missing_files`` (both).
     """
     import markdown as md_lib
 
@@ -182,7 +183,9 @@ def build_report(reports_dir="reports") -> dict:
         md_parts.append(f"<a id=\"{sid}\"></a>\n\n*Source: [reports/{p.name}]({p.name}), "
                         f"written {_stamp(p)}.*\n\n{demoted}")
 
-    missing_files = sorted({u for u in images + links if not (d / u).exists()})
+    missing_images = sorted({u for u in images if not (d / u).exists()})
+    missing_links = sorted({u for u in links if not (d / u).exists()} - set(missing_images))
+    missing_files = sorted(set(missing_images) | set(missing_links))
     taken = ", ".join(f"`{p.name}` ({_stamp(p)})" for p in files) or "none"
     not_measured = [f"`{n}`: {t}; written by {w}" for n, t, w in missing]
 
@@ -233,7 +236,8 @@ def build_report(reports_dir="reports") -> dict:
 
     return {"html": str(html_path), "markdown": str(md_path),
             "sections": [p.name for p in files], "not_measured": [n for n, _, _ in missing],
-            "images": sorted(set(images)), "missing_files": missing_files,
+            "images": sorted(set(images)), "missing_images": missing_images,
+            "missing_links": missing_links, "missing_files": missing_files,
             "assembled": assembled}
 
 

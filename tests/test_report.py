@@ -12,6 +12,7 @@ import os
 import re
 import shutil
 import subprocess
+import warnings
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -73,12 +74,21 @@ def displayed_images(html_path: Path, profile: Path) -> tuple[dict, list[dict]]:
     return p.root, p.imgs
 
 
-def assert_every_image_displays(reports: Path, built: dict, profile: Path):
-    assert built["missing_files"] == []
+def assert_every_image_displays(reports: Path, built: dict, profile: Path,
+                                links_too: bool = True):
+    """Every referenced image exists and displays (and, with ``links_too``, every linked
+    local file exists; otherwise a missing link is a warning)."""
+    assert built["missing_images"] == []
     html_text = Path(built["html"]).read_text()
     srcs, hrefs = local_targets(html_text)
-    for u in srcs + hrefs:
+    for u in srcs:
         assert (reports / u).exists(), u
+    gone = [u for u in hrefs if not (reports / u).exists()]
+    assert gone == built["missing_links"] or sorted(set(gone)) == built["missing_links"]
+    if links_too:
+        assert gone == []
+    elif gone:
+        warnings.warn(f"reports/ links to files that do not exist: {gone}")
     # Nothing is fetched from the network: no remote src / href, no external script or style.
     assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", html_text)
     root, imgs = displayed_images(Path(built["html"]), profile)
@@ -158,7 +168,7 @@ def test_a_missing_image_is_reported_and_seen_as_not_displayed(tmp_path):
     images.write_png(reports / "ok.png", np.full((4, 4, 3), 0.5, np.float32))
     (reports / "scenes.md").write_text("# Scenes\n\n![ok](ok.png) ![gone](gone.png)\n")
     built = build_report(reports)
-    assert built["missing_files"] == ["gone.png"]
+    assert built["missing_images"] == built["missing_files"] == ["gone.png"]
     assert cli_main(["report", "--reports", str(reports)]) == 1
     root, imgs = displayed_images(Path(built["html"]), tmp_path / "profile")
     by_src = {i["src"]: i for i in imgs}
@@ -170,7 +180,8 @@ def test_a_missing_image_is_reported_and_seen_as_not_displayed(tmp_path):
 @needs_chromium
 def test_report_on_the_real_reports_folder(tmp_path):
     """The report built from the repository's ``reports/`` (in a linked copy, so the test
-    writes nothing there) references only files that exist, and every image displays."""
+    writes nothing there) references only images that exist, and every one displays (a link
+    to a missing non-image file, e.g. raw data kept out of git, is only a warning)."""
     src = REPO / "reports"
     if not any(src.glob("*.md")):
         pytest.skip("reports/ holds no Markdown section yet")
@@ -180,4 +191,4 @@ def test_report_on_the_real_reports_folder(tmp_path):
                                                                           "README.md")])
     built = build_report(dst)
     assert built["sections"], "no section taken"
-    assert_every_image_displays(dst, built, tmp_path / "profile")
+    assert_every_image_displays(dst, built, tmp_path / "profile", links_too=False)
