@@ -28,11 +28,12 @@ SECTIONS = (
     ("main_job.md", "Main job: the built-in scene with every backend", "`apit main`"),
     ("table1.md", "Paper Table 1: build and render times", "the Table 1 experiment "
                                                            "(`experiments/table1.py`)"),
-    ("figure6.md", "Paper Figure 6: complexity images", "the Figure 6 experiment"),
-    ("scenes.md", "The paper's scenes, rendered", "the scenes experiment"),
+    ("figure6.md", "Paper Figure 6: complexity images", "`experiments/figure6.py`"),
+    ("scenes.md", "The paper's scenes, rendered", "`experiments/paper_scenes.py`"),
     ("accuracy.md", "Accuracy: error against time, hit agreement, side by side with `path`",
      "the accuracy experiment"),
-    ("stability.md", "Stability: hard cases for the structure", "the stability experiment"),
+    ("stability.md", "Stability: hard cases for the structure",
+     "`experiments/stability_cases.py`"),
     ("bench_queries.md", "Ray query benchmark", "`experiments/bench_queries.py`"),
 )
 #: Files in ``reports/`` that the report writes itself, never sections.
@@ -96,9 +97,16 @@ def section_files(reports_dir) -> tuple[list[Path], list[tuple[str, str, str]]]:
     for p in sorted(d.glob("compare*.md")):
         present.append(p)
         seen.add(p.name)
+    taken_text = [p.read_text(encoding="utf-8", errors="replace") for p in present]
     for p in sorted(d.glob("*.md")):
-        if p.name not in seen and p.name not in OUTPUTS:
-            present.append(p)
+        if p.name in seen or p.name in OUTPUTS:
+            continue
+        # A file that a section already contains whole (table1.py appends
+        # table1_discussion.md to table1.md) would appear twice.
+        text = p.read_text(encoding="utf-8", errors="replace").strip()
+        if text and any(text in t for t in taken_text):
+            continue
+        present.append(p)
     return present, missing
 
 

@@ -132,6 +132,8 @@ def make_reports(d: Path) -> None:
                      "-o", str(d / "compare_ab"), "--markdown", str(d / "compare_ab.md"),
                      "--json"]) == 0
     (d / "zz_notes.md").write_text("# Notes\n\nAn extra section.\n")
+    # Already inside main_job.md (as table1.py appends its discussion): not taken twice.
+    (d / "main_job_discussion.md").write_text("How measured: made up by the test.\n")
 
 
 @needs_chromium
