@@ -315,6 +315,13 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
                      mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
                      insertion_order="increasing triangle index within each pixel")
         nbytes = nfrag * 12 + npix * 12 + nnodes * 24
+    # Dr.Jit refuses a gather from an empty array even in masked-off lanes: an empty scene
+    # (or one with no fragments) gets one entry that no pixel or near list refers to.
+    for name, fill in (("px", 0.0), ("py", 0.0), ("pz", 0.0), ("frag_tri", 0),
+                       ("frag_wmin", float("inf")), ("frag_wmax", -float("inf"))):
+        a = getattr(acc, name)
+        if dr.width(a) == 0:
+            setattr(acc, name, dr.full(type(a), fill, 1))
     nbytes += nt * 36 + acc.near_count * 4
     stats["bytes"] = int(nbytes)
     phases["total"] = (time.perf_counter() - t_all) * 1e3

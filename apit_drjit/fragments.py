@@ -57,6 +57,9 @@ def build_pairs(qx, qy, qz, tri_ids, n: int, pad_uv: float, near_radius: float):
     ``(pair_tri, pair_face, i0, j0, width, count)`` for pairs with count > 0, and the
     mask of near triangles per entry of ``tri_ids``."""
     nt = dr.width(tri_ids)
+    if nt == 0:  # empty scene (or every triangle left out): no pairs, no near list
+        z = dr.zeros(T.UInt32, 0)
+        return (z, z, z, z, z, z, dr.zeros(T.Bool, 0))
     lane = dr.arange(T.UInt32, nt * 6)
     slot = lane // 6
     f = lane - slot * 6

@@ -45,8 +45,8 @@ def judge(case, method, scene, acc, o, d, ref, tmax=None, marginal_fraction=1e-3
     """One record: the core's closest hits of ``(o, d, tmax)`` against reference hits.
 
     As the suite leaves out rays whose reference hit is within ``1e-6 D`` of the origin
-    (they start on a surface), rays whose *own* hit is that close, on a triangle whose plane
-    passes within ``1e-6 D`` of the origin, are left out too and counted."""
+    (they start on a surface), rays whose *own* hit lies on a triangle whose plane stays
+    within ``1e-6 D`` of the ray from its origin to the hit are left out too and counted."""
     v, f, info = scene
     h = acc.intersect(o, d) if tmax is None else acc.intersect(o, d, tmax)
     capped = int(np.asarray(h.capped).astype(bool).sum())
@@ -55,12 +55,18 @@ def judge(case, method, scene, acc, o, d, ref, tmax=None, marginal_fraction=1e-3
     o = np.asarray(o, np.float32)
     d = np.asarray(d, np.float32)
     dlen = np.linalg.norm(d.astype(np.float64), axis=1)
-    near = (got.prim >= 0) & (got.t * dlen <= 1e-6 * D)
+    # Left out: the segment from the origin to our hit stays within 1e-6 D of the plane of
+    # the triangle hit (the ray starts on it, or runs along it): not decidable in float32.
+    near = got.prim >= 0
     if near.any():
         tri = np.asarray(v, np.float64)[np.asarray(f)[np.where(near, got.prim, 0)]]
         nrm = _unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-        dist = np.abs(np.einsum("ij,ij->i", nrm, o.astype(np.float64) - tri[:, 0]))
-        near &= dist <= 1e-6 * D
+        o64 = o.astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            end = o64 + np.where(near, got.t, 0)[:, None] * d
+            d0 = np.abs(np.einsum("ij,ij->i", nrm, o64 - tri[:, 0]))
+            d1 = np.abs(np.einsum("ij,ij->i", nrm, end - tri[:, 0]))
+        near &= (d0 <= 1e-6 * D) & (d1 <= 1e-6 * D)
     keep = ~near
     sub = lambda x: None if x is None else (x[keep] if np.ndim(x) else x)  # noqa: E731
     ref = brute.Hits(ref.t[keep], ref.prim[keep], ref.u[keep], ref.v[keep])
@@ -447,3 +453,376 @@ def small_sphere_around_center(method, fast):
             leaks == 0 and ok.all(),
             "" if ok.all() else f"t range seen: [{np.nanmin(t):.4g}, {np.nanmax(t):.4g}]"))
     return out
+
+
+# --------------------------------------------------------------------------------------
+# Degenerate geometry
+# --------------------------------------------------------------------------------------
+
+def _degenerate_scene(fast):
+    """A soup with zero-area, collinear and needle triangles, exact duplicates (same corners,
+    the copy later in the list) and coplanar overlapping copies (shifted within their plane),
+    inside a closed box. Returns the scene and the index pairs of the duplicates."""
+    rng = _rng("degenerate")
+    n = 200 if fast else 1000
+    v, f = meshes.triangle_soup(n, seed=3, degenerate=True)  # + a repeated-vertex and a collinear one
+    tri = v[f].astype(np.float64)
+    p = rng.uniform(-0.8, 0.8, (40, 3))
+    e = _unit(rng.normal(size=(40, 3)))
+    s = _unit(np.cross(e, rng.normal(size=(40, 3))))
+    needles = np.stack([p, p + 0.6 * e, p + 0.3 * e + 1e-6 * s], 1)  # aspect 6e5
+    zero = np.stack([p, p, p], 1)[:10]
+    k = rng.choice(n, 30, replace=False)
+    dup = tri[k]
+    shift = tri[k] + 0.3 * (tri[k][:, 1:2] - tri[k][:, 0:1])  # same plane, overlapping
+    all_tri = np.concatenate([tri, needles, zero, dup, shift]).astype(np.float32)
+    fv = all_tri.reshape(-1, 3)
+    ff = np.arange(len(fv)).reshape(-1, 3)
+    dup_first = len(tri) + len(needles) + len(zero)
+    pairs = np.stack([k, dup_first + np.arange(len(k))], 1)
+    walls = meshes.box_walls((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
+    vv, fff = meshes.combine([(fv, ff), walls])
+    info = {"name": "degenerate", "box_lo": np.full(3, -1.5), "box_hi": np.full(3, 1.5),
+            "closed": True, "center": np.float32([0.0625, -0.125, 0.1875]),
+            "diagonal": float(np.sqrt(27) * 1.5 * 2 / 3 * 1.5)}
+    info["diagonal"] = float(np.linalg.norm([3.0, 3.0, 3.0]))
+    return (vv, fff, info), pairs, needles.astype(np.float32), len(zero) + 2
+
+
+def degenerate(method, fast):
+    scene, pairs, needles, n_zero = _degenerate_scene(fast)
+    v, f, info = scene
+    acc = ad.build(v, f, info["center"], 16 if fast else 64, method)
+    rng = _rng("degenerate/rays")
+    n = 2000 if fast else 20000
+    out = []
+    o, d, _ = raysets.random_inside(scene, n, 1, 16)
+    out.append(judge("degenerate/random", method, scene, acc, o, d, brute.intersect(v, f, o, d)))
+    # aimed at needles (along their long axis' middle) and at the duplicated triangles
+    w = rng.dirichlet([1, 1, 1], n)
+    tri = v[f[pairs[rng.integers(0, len(pairs), n), 0]]].astype(np.float64)
+    target = np.einsum("ij,ijk->ik", w, tri)
+    o = raysets._inside_points(info, rng, n)
+    od, dd = o.astype(np.float32), (target - o).astype(np.float32)
+    out.append(judge("degenerate/at_duplicates", method, scene, acc, od, dd,
+                     brute.intersect(v, f, od, dd)))
+    nt = needles[rng.integers(0, len(needles), n)].astype(np.float64)
+    target = nt[:, 0] + rng.uniform(0.05, 0.95, (n, 1)) * (nt[:, 2] - nt[:, 0]) * [[1]]
+    o = raysets._inside_points(info, rng, n)
+    on, dn = o.astype(np.float32), (target - o).astype(np.float32)
+    ref = brute.intersect(v, f, on, dn)
+    counts = []
+    for hh in (compare.as_hits(acc.intersect(on, dn)), EmbreeReference(v, f).intersect(on, dn)):
+        c = compare.compare_hits(scene, on, dn, hh, ref)
+        counts.append((len(c.leaks), len(c.hit_mismatch) + len(c.t_off) + len(c.wrong_prim),
+                       len(c.bad_uv)))
+    out.append(record(
+        "degenerate/at_needles", method,
+        "needles (0.6 long, 1e-6 wide) vs the float64 brute force: 0 leaks, and no more "
+        "disagreements (hit/miss, t beyond the suite tolerance, prim) than Embree on the same rays",
+        f"{n} rays: ours leaks {counts[0][0]}, disagreements {counts[0][1]}, bad (u,v) "
+        f"{counts[0][2]}; Embree: leaks {counts[1][0]}, disagreements {counts[1][1]}, bad (u,v) "
+        f"{counts[1][2]}", counts[0][0] == 0 and counts[0][1] <= counts[1][1],
+        "LIMIT of float32 (both intersectors): across a needle the barycentrics are "
+        "ill-conditioned, so t along its 0.6 length is only known to ~0.6 x their relative "
+        "error; the ray still hits something there (no leak)"))
+    # ties between exact duplicates: the same prim whatever the batch order, and which one
+    h = compare.as_hits(acc.intersect(od, dd))
+    perm = rng.permutation(n)
+    h2 = compare.as_hits(acc.intersect(od[perm], dd[perm]))
+    same = np.array_equal(h.prim[perm], h2.prim) and np.array_equal(h.t[perm], h2.t)
+    lo, hi = set(pairs[:, 0].tolist()), set(pairs[:, 1].tolist())
+    on_pair = np.isin(h.prim, pairs.ravel())
+    n_lo = int(np.isin(h.prim[on_pair], list(lo)).sum())
+    out.append(record(
+        "degenerate/duplicate_tie_rule", method,
+        "nearest of a tie reported consistently: a ray's result does not depend on its place "
+        "in the batch; of an exact duplicate pair the lower index is reported",
+        f"{int(on_pair.sum())} rays hit a duplicated triangle: {n_lo} report the lower index, "
+        f"{int(on_pair.sum()) - n_lo} the higher; permuted batch identical: {same}",
+        same and n_lo == int(on_pair.sum()),
+        "the walk keeps a hit only if strictly nearer (t < best_t) and tests fragments in "
+        "triangle order within a pixel / tree node"))
+    deg = acc.stats["degenerate_triangles"]
+    out.append(record("degenerate/zero_area_counted", method,
+                      "zero-area and collinear triangles are left out and counted",
+                      f"stats degenerate_triangles = {deg}, built with {n_zero}", deg == n_zero))
+    return out
+
+
+def nonfinite(method, fast):
+    v, f = meshes.icosphere(2, 1.0)
+    n = len(v)
+    v = np.concatenate([v, [[np.nan, 0, 0], [0, np.inf, 0], [1, 1, -np.inf]]]).astype(np.float32)
+    f2 = np.concatenate([f, [[n, 1, 2], [3, n + 1, 4], [5, 6, n + 2]]])
+    c = np.float32([0.1, 0.05, 0.0])
+    try:
+        ad.build(v, f2, c, 8, method)
+        msg, ok1 = "no error", False
+    except ValueError as e:
+        msg, ok1 = str(e), f"face {len(f)}" in str(e) and "nonfinite='exclude'" in str(e)
+    out = [record("degenerate/nonfinite_error", method,
+                  "NaN / inf vertices: by default a ValueError naming the first face and the "
+                  "way out", msg[:160], ok1)]
+    acc = ad.build(v, f2, c, 8, method, nonfinite="exclude")
+    rng = _rng("nonfinite")
+    d = _unit(rng.normal(size=(2000, 3))).astype(np.float32)
+    o = np.tile(c, (2000, 1))
+    h = compare.as_hits(acc.intersect(o, d))
+    ref = brute.intersect(v[: n], f, o, d)
+    cnt = acc.stats["nonfinite_triangles"]
+    bad = int((h.prim != ref.prim).sum() - 0)
+    t_ok = np.allclose(h.t, ref.t, rtol=1e-5, atol=0)
+    out.append(record("degenerate/nonfinite_exclude", method,
+                      "nonfinite='exclude': the 3 bad triangles counted in stats; every other "
+                      "hit equals the brute force on the mesh without them",
+                      f"nonfinite_triangles = {cnt}; {bad} prims differ (ties included), "
+                      f"t within 1e-5 rel: {t_ok}", cnt == 3 and t_ok))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Deep pixels
+# --------------------------------------------------------------------------------------
+
+def _edge_on_stack(m):
+    """``m`` quads in the planes y = y_k, x in [1, 2], |z| <= 0.01: seen edge-on from the
+    origin they all fall into the same two pixels of the +x face (N = 64), every depth
+    interval [1, 2]."""
+    y = 0.001 + 0.014 * np.arange(m) / m
+    quad = np.array([[1, 0, -0.01], [2, 0, -0.01], [2, 0, 0.01], [1, 0, 0.01]])
+    v = np.repeat(quad[None], m, 0)
+    v[:, :, 1] = y[:, None]
+    base = 4 * np.arange(m)[:, None]
+    f = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]])
+    return v.reshape(-1, 3).astype(np.float32), f.astype(np.int32)
+
+
+def _cube_shells(m, order):
+    """``m`` concentric axis-aligned cube shells (12 triangles each) of half-sides 1 .. 2
+    around (0.01, 0.02, 0.03), near the cube's centre (0, 0, 0): in every pixel frustum a
+    shell's face has a near-constant depth, so the depth intervals are disjoint. ``order``
+    "sorted" (innermost first: the insertion order that makes the paper's online tree a
+    chain) or "shuffled"."""
+    rng = _rng("shells")
+    bv, bf = meshes.box_walls((-1, -1, -1), (1, 1, 1))
+    r = 1 + np.arange(m) / m
+    if order == "shuffled":
+        r = rng.permutation(r)
+    v = (r[:, None, None] * np.asarray(bv, np.float64)[None] + [0.01, 0.02, 0.03]).reshape(-1, 3)
+    f = (np.asarray(bf)[None] + len(bv) * np.arange(m)[:, None, None]).reshape(-1, 3)
+    return v.astype(np.float32), f.astype(np.int32)
+
+
+def deep_pixels(kind):
+    def case(method, fast):
+        m = (2000 if fast else 10000)
+        rng = _rng("deep", kind)
+        center = np.float32([0, 0, 0])
+        if kind == "edge_on_stack":
+            v, f = _edge_on_stack(m // 2 if not fast else m // 4)
+            n_pix = 64
+            k = 2000
+            d = np.stack([np.ones(k), rng.uniform(0.0005, 0.016, k), rng.uniform(-0.01, 0.01, k)], 1)
+            o = np.zeros((k, 3))
+            o[k // 2:] = [[1.5, -0.01, 0.0]]  # across the stack: many planes, few frusta
+            d[k // 2:] = _unit(np.stack([rng.uniform(-0.3, 0.3, k - k // 2), np.ones(k - k // 2),
+                                         rng.uniform(-0.1, 0.1, k - k // 2)], 1))
+        else:
+            v, f = _cube_shells(500 if fast else 2000, kind.split("_")[1])  # 6 fragments per shell and pixel
+            n_pix = 4
+            k = 1000
+            d_in = _unit(rng.normal(size=(k, 3)))
+            o = np.vstack([np.tile(center, (k // 2, 1)), 4.0 * d_in[k // 2:]])
+            tgt = rng.uniform(-0.2, 0.2, (k - k // 2, 3))
+            d = np.vstack([d_in[: k // 2], tgt - o[k // 2:]])
+        o, d = o.astype(np.float32), d.astype(np.float32)
+        t0 = time.perf_counter()
+        acc = ad.build(v, f, center, n_pix, method)
+        build_s = time.perf_counter() - t0
+        info = meshes.open_scene_info(v, f, center, name=kind)
+        ref = EmbreeReference(v, f).intersect(o, d)
+        rec = judge(f"deep/{kind}", method, (v, f, info), acc, o, d, ref)
+        h = acc.intersect(o, d, counters=True)
+        cnt = {c: float(np.mean(np.asarray(h.counters[c]))) for c in h.counters}
+        st = acc.stats
+        rec["measured"] += (f"; {len(f):,} triangles, max {st['max_fragments_per_pixel']:,} "
+                            f"fragments in a pixel; tree height max {st['max_height']}, mean "
+                            f"{st['mean_height']:.1f}; per ray: " + ", ".join(
+                                f"{c} {x:.1f}" for c, x in cnt.items())
+                            + f"; build {build_s:.1f} s")
+        rec["note"] = (rec["note"] + "; " if rec["note"] else "") + (
+            "cost figures: Accel.intersect(counters=True), mean over the rays; compare the "
+            "pit and abuffer rows")
+        return [rec]
+    case.__name__ = f"deep_{kind}"
+    return case
+
+
+# --------------------------------------------------------------------------------------
+# Self-intersection of spawned rays
+# --------------------------------------------------------------------------------------
+
+def spawn_origin(p, n, d, eps=None):
+    """Mitsuba's ``spawn_ray`` offset: ``p + n * eps * (1 + max|p|)`` on the side ``d`` goes."""
+    eps = RAY_EPSILON if eps is None else eps
+    p = np.asarray(p, np.float64)
+    mag = eps * (1 + np.abs(p).max(1, keepdims=True))
+    side = np.sign(np.einsum("ij,ij->i", n, d))[:, None]
+    return (p + side * mag * n).astype(np.float32)
+
+
+SELF_CASES = {  # name -> (triangle corners (float64), camera position)
+    "large": (np.array([[-5e3, -5e3, 0.0], [5e3, -4e3, 1.0], [0.0, 5e3, -1.0]]), (1.0, 2.0, 3e3)),
+    "small": (np.array([[0.3, 0.2, 0.1], [0.3001, 0.2, 0.1], [0.3, 0.2001, 0.10001]]),
+              (0.30003, 0.20004, 0.1003)),
+    "far": (np.array([[1e5, 1e5, 1e5], [1e5 + 1, 1e5, 1e5], [1e5, 1e5 + 1, 1e5 + 0.5]]),
+            (1e5 + 0.25, 1e5 + 0.25, 1e5 + 20.0)),
+}
+
+
+def self_intersection(size):
+    def case(method, fast):
+        tri, cam = SELF_CASES[size]
+        nrm = _unit(np.cross(tri[1] - tri[0], tri[2] - tri[0]))
+        if np.dot(nrm, np.asarray(cam) - tri[0]) < 0:
+            nrm = -nrm
+        pmax = np.abs(tri).max()
+        gap = 4 * RAY_EPSILON * (1 + pmax)  # the close neighbour: 4 spawn offsets below
+        below = tri - gap * nrm
+        v = np.vstack([tri, below]).astype(np.float32)
+        f = np.array([[0, 1, 2], [3, 4, 5]])
+        n = 2000 if fast else 20000
+        rng = _rng("self", size)
+        w = rng.dirichlet([1, 1, 1], n) * 0.9 + 0.1 / 3  # away from the edges
+        target = (w @ v[:3].astype(np.float64))
+        cam32 = np.float32(cam)
+        o = np.tile(cam32, (n, 1))
+        d = (target - o).astype(np.float32)
+        acc = ad.build(v, f, cam32, 16, method)
+        emb = EmbreeReference(v, f)
+        h = compare.as_hits(acc.intersect(o, d))
+        prim_hit = h.prim == 0
+        # the hit point as a renderer rebuilds it (float32 barycentric interpolation)
+        u, vv = h.u.astype(np.float32)[:, None], h.v.astype(np.float32)[:, None]
+        p32 = v[:3]
+        p = ((1 - u - vv) * p32[0] + u * p32[1] + vv * p32[2]).astype(np.float32)
+        nn = np.tile(nrm, (n, 1))
+        dd = d.astype(np.float64)
+        refl = (dd - 2 * np.einsum("ij,ij->i", dd, nn)[:, None] * nn).astype(np.float32)
+        hemi = _unit(rng.normal(size=(n, 3)))
+        hemi = np.where(np.einsum("ij,ij->i", hemi, nn)[:, None] > 0, hemi, -hemi)
+        trans = -hemi  # into the other side, where the close neighbour is
+        light = np.float32(cam) + np.float32(nrm * 10 * (1 + pmax) * 1e-3)
+        rows = []
+        self_hits = missed = 0
+        for name, dirs in (("reflect", refl), ("hemisphere", hemi), ("transmit", trans)):
+            dirs = np.asarray(dirs, np.float32)
+            os_ = spawn_origin(p, nn, dirs)
+            hs = compare.as_hits(acc.intersect(os_, dirs))
+            ref = emb.intersect(os_, dirs)
+            sh = int(((hs.prim == 0) & prim_hit).sum())
+            self_hits += sh
+            if name == "transmit":
+                missed += int(((ref.prim == 1) & (hs.prim != 1) & prim_hit).sum())
+            rows.append(f"{name}: {sh} self-hits")
+        ls = spawn_origin(p, nn, light - p)
+        occ = np.asarray(acc.occluded(ls, (light - ls).astype(np.float32), 1 - SHADOW_EPSILON)).astype(bool)
+        false_occ = int((occ & prim_hit).sum())
+        return [record(
+            f"self_intersection/{size}", method,
+            "rays spawned from hit points (Mitsuba's spawn offset RayEpsilon (1 + max|p|)) along "
+            "the reflection, the hemisphere above and below, and shadow rays to a light: 0 hits "
+            "on the source triangle, 0 false occlusions, and every ray below hits the parallel "
+            "neighbour 4 offsets away whenever Embree does",
+            f"{int(prim_hit.sum())} primary hits on the triangle (size {np.ptp(tri, 0).max():.3g}, "
+            f"|p| {pmax:.3g}, offset {RAY_EPSILON * (1 + pmax):.3g}); " + ", ".join(rows)
+            + f"; shadow: {false_occ} false occlusions; close neighbour missed {missed}",
+            self_hits == 0 and false_occ == 0 and missed == 0 and prim_hit.sum() > 0.9 * n)]
+    case.__name__ = f"self_intersection_{size}"
+    return case
+
+
+# --------------------------------------------------------------------------------------
+# Sizes and resources
+# --------------------------------------------------------------------------------------
+
+def resolution_extremes(method, fast):
+    (v, f, info), base = _base_box(fast)
+    out = []
+    for n_pix in (1, 512 if fast else 2048):
+        o, d, _ = raysets.random_inside((v, f, info), 1000 if fast else 5000, 21, n_pix)
+        t0 = time.perf_counter()
+        acc = ad.build(v, f, info["center"], n_pix, method)
+        bs = time.perf_counter() - t0
+        r = judge(f"sizes/resolution_{n_pix}", method, (v, f, info), acc, o, d,
+                  EmbreeReference(v, f).intersect(o, d))
+        r["measured"] += (f"; {base} box, {acc.stats['fragments']:,} fragments, "
+                          f"{acc.stats['bytes'] / 2**20:.0f} MiB, build {bs:.1f} s")
+        out.append(r)
+        del acc
+    return out
+
+
+def tiny_scenes(method, fast):
+    out = []
+    rng = _rng("tiny")
+    o = rng.uniform(-2, 2, (1000, 3)).astype(np.float32)
+    d = _unit(rng.normal(size=(1000, 3))).astype(np.float32)
+    try:
+        acc = ad.build(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), (0, 0, 0), 8, method)
+        h = compare.as_hits(acc.intersect(o, d))
+        occ = np.asarray(acc.occluded(o, d)).astype(bool)
+        ok, m = bool((h.prim < 0).all() and np.isinf(h.t).all() and not occ.any()), \
+            f"{int((h.prim >= 0).sum())} hits, {int(occ.sum())} occluded of 1000"
+    except Exception as e:  # an error is a failure here: an empty scene is valid input
+        ok, m = False, f"{type(e).__name__}: {e}"
+    out.append(record("sizes/empty_scene", method, "an empty scene builds; every ray misses",
+                      m, ok))
+    v, f = meshes.single_triangle()
+    acc = ad.build(v, f, (0.2, 0.2, 1.0), 8, method)
+    info = meshes.open_scene_info(v, f, (0.2, 0.2, 1.0))
+    o2 = np.vstack([np.tile(np.float32([0.2, 0.2, 1.0]), (500, 1)), o[:500]])
+    out.append(judge("sizes/one_triangle", method, (v, f, info), acc, o2, d,
+                     brute.intersect(v, f, o2, d)))
+    # camera inside a closed mesh: the centre inside an icosphere; every ray from it hits
+    sv, sf = meshes.icosphere(3, 1.0)
+    c = np.float32([0.1, -0.2, 0.05])
+    acc = ad.build(sv, sf, c, 16, method)
+    oc = np.tile(c, (2000, 1))
+    dc = _unit(rng.normal(size=(2000, 3))).astype(np.float32)
+    t = np.asarray(acc.intersect(oc, dc).t)
+    ref = brute.intersect(sv, sf, oc, dc)
+    out.append(record("sizes/camera_inside_mesh", method,
+                      "centre inside a closed sphere: every ray from it hits, t = brute force "
+                      "within 1e-6 relative",
+                      f"2000 rays: {int((~np.isfinite(t)).sum())} leaks, max rel t error "
+                      f"{np.max(np.abs(t - ref.t) / ref.t):.2e}",
+                      np.isfinite(t).all() and np.allclose(t, ref.t, rtol=1e-6)))
+    return out
+
+
+def budget_refusal(method, fast):
+    v, f = meshes.icosphere(3, 1.0)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    try:
+        ad.build(v, f, (0.1, 0.2, 0.3), 4096, method, max_bytes=256 << 20)
+        msg, ok = "no error", False
+    except ad.BudgetError as e:
+        msg, ok = str(e), "max_bytes=0.25 GiB" in str(e) and "resolution=4096" in str(e)
+    dt = time.perf_counter() - t0
+    grew = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    return [record("sizes/budget_refusal", method,
+                   "a resolution whose estimate exceeds max_bytes: BudgetError naming the "
+                   "estimate and the budget, before the big stage (peak RSS grows < 64 MiB)",
+                   f"{msg[:200]} (after {dt * 1e3:.0f} ms; peak RSS grew {grew:.0f} MiB)",
+                   ok and grew < 64)]
+
+
+CASES = ([watertight(m) for m in ("armadillo", "fine_sphere", "sliver_sphere")]
+         + [scale_offset(*s) for s in SCALES]
+         + [cube, small_sphere_around_center, degenerate, nonfinite]
+         + [deep_pixels(k) for k in ("edge_on_stack", "shells_sorted", "shells_shuffled")]
+         + [self_intersection(s) for s in SELF_CASES]
+         + [resolution_extremes, tiny_scenes, budget_refusal])
