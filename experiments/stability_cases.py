@@ -803,21 +803,31 @@ def tiny_scenes(method, fast):
 
 
 def budget_refusal(method, fast):
-    v, f = meshes.icosphere(3, 1.0)
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    t0 = time.perf_counter()
-    try:
-        ad.build(v, f, (0.1, 0.2, 0.3), 4096, method, max_bytes=256 << 20)
-        msg, ok = "no error", False
-    except ad.BudgetError as e:
-        msg, ok = str(e), "max_bytes=0.25 GiB" in str(e) and "resolution=4096" in str(e)
-    dt = time.perf_counter() - t0
-    grew = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
-    return [record("sizes/budget_refusal", method,
-                   "a resolution whose estimate exceeds max_bytes: BudgetError naming the "
-                   "estimate and the budget, before the big stage (peak RSS grows < 64 MiB)",
-                   f"{msg[:200]} (after {dt * 1e3:.0f} ms; peak RSS grew {grew:.0f} MiB)",
-                   ok and grew < 64)]
+    """Two stages: the per-pixel arrays (checked before any upload) and the candidate
+    (triangle, pixel) pairs, the fragment estimate (checked before the big stage)."""
+    out = []
+    for stage, (v, f), n_pix, budget, what in (
+            ("pixel_arrays", meshes.icosphere(3, 1.0), 4096, 256 << 20, "per-pixel arrays"),
+            ("fragment_estimate", meshes.box_walls((-1, -1, -1), (1, 1, 1)), 1024, 128 << 20,
+             "candidate (triangle, pixel) pairs")):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        t0 = time.perf_counter()
+        try:
+            ad.build(v, f, (0.1, 0.2, 0.3), n_pix, method, max_bytes=budget)
+            msg, ok = "no error", False
+        except ad.BudgetError as e:
+            msg = str(e)
+            ok = (f"max_bytes={budget / 2**30:.2f} GiB" in msg and f"resolution={n_pix}" in msg
+                  and what in msg)
+        dt = time.perf_counter() - t0
+        grew = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+        out.append(record(
+            f"sizes/budget_refusal_{stage}", method,
+            "an estimate over max_bytes: BudgetError naming the estimate, the budget and the "
+            "stage, raised before that stage allocates (peak RSS grows < 64 MiB)",
+            f"{msg[:220]} (after {dt * 1e3:.0f} ms; peak RSS grew {grew:.0f} MiB)",
+            ok and grew < 64))
+    return out
 
 
 CASES = ([watertight(m) for m in ("armadillo", "fine_sphere", "sliver_sphere")]
