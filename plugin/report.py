@@ -84,29 +84,37 @@ window.addEventListener('load', apitMarkImages);
 # --------------------------------------------------------------------------------------
 
 def section_files(reports_dir) -> tuple[list[Path], list[tuple[str, str, str]]]:
-    """``(files present in report order, known sections missing)``."""
+    """``(files present in report order, known sections missing)``: :data:`SECTIONS` in
+    order, each ``X.md`` followed by its variants ``X_*.md``; then ``compare*.md``; then
+    every other ``*.md`` by name. A known section counts as missing when neither ``X.md``
+    nor a variant exists."""
     d = Path(reports_dir)
-    present, missing, seen = [], [], set()
-    for name, title, writer in SECTIONS:
-        p = d / name
-        if p.is_file():
-            present.append(p)
-            seen.add(name)
-        else:
-            missing.append((name, title, writer))
-    for p in sorted(d.glob("compare*.md")):
-        present.append(p)
-        seen.add(p.name)
-    taken_text = [p.read_text(encoding="utf-8", errors="replace") for p in present]
-    for p in sorted(d.glob("*.md")):
-        if p.name in seen or p.name in OUTPUTS:
-            continue
+    present, missing = [], []
+
+    def contained(p: Path) -> bool:
         # A file that a section already contains whole (table1.py appends
         # table1_discussion.md to table1.md) would appear twice.
         text = p.read_text(encoding="utf-8", errors="replace").strip()
-        if text and any(text in t for t in taken_text):
-            continue
-        present.append(p)
+        return bool(text) and any(text in q.read_text(encoding="utf-8", errors="replace")
+                                  for q in present)
+
+    def take(paths) -> int:
+        n = 0
+        for p in paths:
+            if p.name not in OUTPUTS and p not in present and not contained(p):
+                present.append(p)
+                n += 1
+        return n
+
+    for name, title, writer in SECTIONS:
+        stem = name[:-3]
+        # X.md, then its variants X_*.md (stability_fast.md) right after it.
+        found = take([d / name] if (d / name).is_file() else [])
+        found += take(sorted(d.glob(f"{stem}_*.md")))
+        if not found:
+            missing.append((name, title, writer))
+    take(sorted(d.glob("compare*.md")))
+    take(sorted(d.glob("*.md")))
     return present, missing
 
 

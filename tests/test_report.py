@@ -132,22 +132,25 @@ def make_reports(d: Path) -> None:
                      "-o", str(d / "compare_ab"), "--markdown", str(d / "compare_ab.md"),
                      "--json"]) == 0
     (d / "zz_notes.md").write_text("# Notes\n\nAn extra section.\n")
+    (d / "stability_fast.md").write_text("# Stability, fast sizes\n\nA variant.\n")
     # Already inside main_job.md (as table1.py appends its discussion): not taken twice.
     (d / "main_job_discussion.md").write_text("How measured: made up by the test.\n")
 
 
 @needs_chromium
 def test_report_from_a_generated_folder_displays_every_image(tmp_path, capsys):
-    """Known sections first in their fixed order, then compare*.md, then the others; the
-    absent known sections listed as not measured; every image displayed in Chromium."""
+    """Known sections first in their fixed order (a variant X_*.md right after X), then
+    compare*.md, then the others; the absent known sections listed as not measured; every
+    image displayed in Chromium."""
     reports = tmp_path / "reports"
     make_reports(reports)
     capsys.readouterr()
     assert cli_main(["report", "--reports", str(reports)]) == 0
     built = build_report(reports)
-    assert built["sections"] == ["main_job.md", "accuracy.md", "compare_ab.md", "zz_notes.md"]
-    assert set(built["not_measured"]) == {n for n, _, _ in SECTIONS} - {"main_job.md",
-                                                                       "accuracy.md"}
+    assert built["sections"] == ["main_job.md", "accuracy.md", "stability_fast.md",
+                                 "compare_ab.md", "zz_notes.md"]
+    assert set(built["not_measured"]) == {n for n, _, _ in SECTIONS} - {
+        "main_job.md", "accuracy.md", "stability.md"}
     html_text = Path(built["html"]).read_text()
     assert "not measured yet" in html_text.lower() and "table1.md" in html_text
     assert "# not a heading" in html_text          # fenced code is not demoted or parsed
