@@ -124,7 +124,7 @@ def sliver_sphere(n_triangles: int = 100_000, radius: float = 1.0):
     return v.astype(np.float32), f.astype(np.int32)
 
 
-def _winding(v, f, p, chunk=200):
+def _winding(v, f, p, chunk=64):
     """Generalised winding number of points ``p`` (float64; ~1 inside a closed mesh)."""
     tri = np.asarray(v, np.float64)[f]
     out = np.zeros(len(p))
