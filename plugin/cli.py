@@ -42,12 +42,13 @@ CLI_BACKENDS = ("mitsuba", "abuffer", "apit")
 def make_integrator(backend: str = "mitsuba", resolution: int = 128, max_depth: int = 8,
                     fresnel: str = "schlick", split_depth: int = 0, center=None,
                     specialize: bool = True, loop: str = "symbolic",
-                    hit_signature: bool = False, complexity: bool = False):
+                    hit_signature: bool = False, complexity: bool = False,
+                    cutoff: float = 0.0):
     """An ``apit_whitted`` integrator with these settings (see its parameter table)."""
     d = {"type": "apit_whitted", "backend": backend, "resolution": int(resolution),
          "max_depth": int(max_depth), "fresnel": fresnel, "split_depth": int(split_depth),
          "specialize": bool(specialize), "loop": loop, "hit_signature": bool(hit_signature),
-         "complexity": bool(complexity)}
+         "complexity": bool(complexity), "cutoff": float(cutoff)}
     if center is not None:
         d["center"] = mi.ScalarPoint3f(*[float(c) for c in center])
     return mi.load_dict(d)

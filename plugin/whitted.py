@@ -344,6 +344,13 @@ class WhittedIntegrator(mi.SamplingIntegrator):
          path, averaged per pixel like the image. Two renders with the same seed have equal
          signatures exactly where all their rays found the same hits, which separates
          "a hit differs" from rounding. (Default: ``false``)
+     * - cutoff
+       - |float|
+       - The paper's cut-off: a closest-hit ray (camera or bounce) stops looking for a hit
+         farther than this distance from its origin (world units; ``ray.maxt`` is clamped),
+         on the premise that light from so far is negligible; the ray then counts as a
+         miss. Shadow rays are not cut. Applies to every backend alike. ``0`` (default)
+         turns it off.
      * - complexity
        - |bool|
        - Add an AOV channel ``complexity``: per sample the paper's cost measure (Figure 6),
@@ -391,6 +398,9 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         self.loop = str(props.get("loop", "symbolic"))
         self.hit_signature = bool(props.get("hit_signature", False))
         self.complexity = bool(props.get("complexity", False))
+        self.cutoff = float(props.get("cutoff", 0.0))
+        if not self.cutoff >= 0.0:
+            raise ValueError("apit_whitted: cutoff must be >= 0 (0 turns it off)")
         if self.loop not in LOOP_MODES:
             raise ValueError(f"apit_whitted: loop must be one of {LOOP_MODES}")
         self.backend: IntersectionBackend = make_backend(
@@ -509,6 +519,9 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         """Intersect ``ray``, then the direct light and specular branches at its hit."""
         # --- Intersection (the backend) and Mitsuba's shared surface interaction ---
         cost = None
+        if self.cutoff > 0.0:
+            ray = mi.Ray3f(ray)
+            ray.maxt = dr.minimum(ray.maxt, self.cutoff)
         if self.complexity:
             pi, cost = self.backend.intersect_cost(scene, ray, active, coherent=coherent)
         else:
@@ -578,7 +591,8 @@ class WhittedIntegrator(mi.SamplingIntegrator):
     def to_string(self):
         return (f"WhittedIntegrator[backend={self.backend_name}, resolution={self.resolution}, "
                 f"max_depth={self.max_depth}, fresnel={self.fresnel}, "
-                f"split_depth={self.split_depth}, specialize={self.specialize}]")
+                f"split_depth={self.split_depth}, specialize={self.specialize}, "
+                f"cutoff={self.cutoff}]")
 
 
 def register() -> None:
