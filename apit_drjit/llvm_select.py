@@ -92,8 +92,9 @@ def ensure_libllvm() -> str:
     """Set ``DRJIT_LIBLLVM_PATH`` to a working libLLVM and return it.
 
     An existing ``DRJIT_LIBLLVM_PATH`` is kept if it exists and is not a known-bad
-    version. Raises :class:`LibLLVMError` when no candidate is usable, and also when
-    Dr.Jit was already imported without a usable library (too late to choose).
+    version. Raises :class:`LibLLVMError` when no candidate is usable (unless
+    ``APIT_VARIANT=cuda``, which needs none: then it returns ``""``), and also when Dr.Jit
+    was already imported without a usable library (too late to choose).
     """
     requested = os.environ.get("DRJIT_LIBLLVM_PATH")
     if requested:
@@ -112,6 +113,10 @@ def ensure_libllvm() -> str:
             "which crashes. Import apit_drjit (or apit_mitsuba) first, or set "
             "DRJIT_LIBLLVM_PATH.\n" + INSTALL_HINT)
     cands = candidates()
+    if not cands and os.environ.get("APIT_VARIANT", "llvm").lower() == "cuda":
+        # The CUDA backend needs no libLLVM; Dr.Jit's LLVM backend then stays unavailable
+        # (what it would load by itself on such a machine is never used by apit).
+        return ""
     if not cands:
         raise LibLLVMError(
             "No libLLVM of version >= %d found (Dr.Jit 1.5 crashes on the system's 14/15).\n%s"

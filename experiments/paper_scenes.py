@@ -68,14 +68,17 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--out", default=None)
     p.add_argument("--fresh", action="store_true")
+    p.add_argument("--tag", default="", help="suffix of the output names (scenes_<tag>.json, "
+                   "scenes_<tag>/, scenes_<tag>.md), e.g. cuda for the GPU run")
     args = p.parse_args(argv)
     out = Path(args.out) if args.out else REPORTS
-    recs = Records(out / "scenes.json", ("scene", "backend"), fresh=args.fresh)
+    stem = f"scenes_{args.tag}" if args.tag else "scenes"
+    recs = Records(out / f"{stem}.json", ("scene", "backend"), fresh=args.fresh)
     m = machine(apit_drjit.mitsuba_variant())
     print(machine_line(m), flush=True)
     for name in args.scenes:
         if all(recs.done(scene=name, backend=b) for b in BACKENDS) and \
-                (out / "scenes" / f"{name}_mitsuba.png").is_file():
+                (out / stem / f"{name}_mitsuba.png").is_file():
             print(f"{name}: already rendered", flush=True)
             continue
         scene = load_scene(name, args.film, args.film)
@@ -83,7 +86,7 @@ def main(argv=None):
         for b in BACKENDS:
             t0 = time.perf_counter()
             res = run_one(scene, name, b, args)
-            images.write_png(out / "scenes" / f"{name}_{b}.png", res.image)
+            images.write_png(out / stem / f"{name}_{b}.png", res.image)
             if b == "mitsuba":
                 ref = res
                 cmp = {"differing_fraction": 0.0, "differing_pixels": 0}
@@ -91,7 +94,7 @@ def main(argv=None):
             else:
                 cmp = images.compare(res.image, ref.image)
                 hits = res.signature != ref.signature
-                images.write_png(out / "scenes" / f"diff_{name}_{b}.png",
+                images.write_png(out / stem / f"diff_{name}_{b}.png",
                                  images.difference_image(res.image, ref.image))
             differ = images.differing_mask(res.image, ref.image)
             # Rounding (Embree's and the watertight test's hit points differ by ~1e-7)
@@ -117,16 +120,16 @@ def main(argv=None):
                   f"({rec['differing_fraction']:.2e}), hits differ in {rec['hits_differ_pixels']}, "
                   f"unexplained {rec['unexplained_pixels']} ({time.perf_counter() - t0:.1f} s)",
                   flush=True)
-        write_markdown(out, recs.items)
-    write_markdown(out, recs.items)
+        write_markdown(out, recs.items, stem)
+    write_markdown(out, recs.items, stem)
 
 
-def write_markdown(out: Path, items: list):
+def write_markdown(out: Path, items: list, stem: str = "scenes"):
     if not items:
         return
     m = items[0]["machine"]
     r0 = items[0]
-    lines = ["# The paper's scenes, rendered by every backend", "",
+    lines = [f"# The paper's scenes, rendered by every backend ({m['variant']})", "",
              f"What: each scene of `scenes/` rendered at {r0['film']} x {r0['film']}, "
              f"{r0['spp']} samples per pixel, seed {r0['seed']}, `apit_whitted` max_depth "
              f"{r0['max_depth']}, by `mitsuba` (Embree), `abuffer` and `apit` (A-Buffer "
@@ -146,7 +149,7 @@ def write_markdown(out: Path, items: list):
         if not rows:
             continue
         lines += [f"## {name}", "", DESCRIPTION.get(name, ""), "",
-                  " ".join(f"![{name} {r['backend']}](scenes/{name}_{r['backend']}.png)"
+                  " ".join(f"![{name} {r['backend']}]({stem}/{name}_{r['backend']}.png)"
                            for r in rows), "",
                   "| backend | differing pixels | fraction | hits differ (pixels) | "
                   "rounding | unexplained | max diff where hits agree | finite |",
@@ -159,9 +162,9 @@ def write_markdown(out: Path, items: list):
         diffs = [r for r in rows if r["backend"] != "mitsuba"]
         if diffs:
             lines += ["", " ".join(f"![difference {name} {r['backend']}]"
-                                   f"(scenes/diff_{name}_{r['backend']}.png)" for r in diffs)]
+                                   f"({stem}/diff_{name}_{r['backend']}.png)" for r in diffs)]
         lines.append("")
-    (out / "scenes.md").write_text("\n".join(lines) + "\n")
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

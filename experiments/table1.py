@@ -182,7 +182,8 @@ def structure_table(recs) -> list:
         if r["backend"] == "mitsuba":
             continue
         st = r.get("structure", {})
-        h = (f"{st['max_height']} / {st['mean_height']:.2f}" if "max_height" in st else "-")
+        h = (f"{st['max_height']} / {st['mean_height']:.2f}"
+             if "max_height" in st and r["backend"] == "apit" else "-")
         lines.append(f"| {TITLES.get(r['scene'], r['scene'])} | {r['backend']} | "
                      f"{r['resolution']} | {st.get('fragments', '-'):,} | {h} | "
                      f"{st.get('max_fragments_per_pixel', '-')} | "
