@@ -124,6 +124,10 @@ def sliver_sphere(n_triangles: int = 100_000, radius: float = 1.0):
     return v.astype(np.float32), f.astype(np.int32)
 
 
+def ref_sub(h, idx):
+    return brute.Hits(h.t[idx], h.prim[idx], h.u[idx], h.v[idx])
+
+
 def _winding(v, f, p, chunk=64):
     """Generalised winding number of points ``p`` (float64; ~1 inside a closed mesh)."""
     tri = np.asarray(v, np.float64)[f]
@@ -140,16 +144,31 @@ def _winding(v, f, p, chunk=64):
     return out
 
 
-def _inside_origins(v, f, k, rng, depth=0.004):
+def _convex_inside(v, f, p, chunk=256):
+    """For a closed convex mesh: 1.0 where ``p`` is strictly inside every face plane, else
+    0.0 (the winding number of a convex mesh, at a fraction of its cost)."""
+    tri = np.asarray(v, np.float64)[f]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    cen = tri.mean((0, 1))
+    nrm *= np.sign(np.einsum("ij,ij->i", nrm, tri[:, 0] - cen))[:, None]  # outward
+    off = np.einsum("ij,ij->i", nrm, tri[:, 0])
+    out = np.zeros(len(p))
+    for s in range(0, len(p), chunk):
+        out[s:s + chunk] = ((np.asarray(p[s:s + chunk], np.float64) @ nrm.T - off).max(1) < 0)
+    return out
+
+
+def _inside_origins(v, f, k, rng, depth=0.004, winding=None):
     """``k`` points strictly inside a closed mesh: centroids stepped inward, kept where the
     winding number is 1."""
+    winding = winding or _winding
     tri = np.asarray(v, np.float64)[f]
     nrm = _unit(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
     vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()
     sign = 1.0 if vol > 0 else -1.0  # outward normals
     idx = rng.choice(len(f), size=3 * k)
     p = tri[idx].mean(1) - sign * depth * nrm[idx]
-    w = _winding(v, f, p)
+    w = winding(v, f, p)
     p = p[np.abs(w - 1) < 1e-3][:k]
     return p.astype(np.float32)
 
@@ -173,27 +192,30 @@ def _watertight_mesh(name, fast):
 def watertight(mesh_name):
     def case(method, fast):
         v, f, center = _watertight_mesh(mesh_name, fast)
+        # the spheres are convex: their winding number is a plane test
+        winding = _winding if mesh_name == "armadillo" else _convex_inside
         rng = _rng("watertight", mesh_name)
         k = 2000 if fast else 20000
-        origins = _inside_origins(v, f, 60 if fast else 200, rng)
+        origins = _inside_origins(v, f, 60 if fast else 200, rng, winding=winding)
         pick = lambda n: origins[rng.integers(0, len(origins), n)]  # noqa: E731
         ev = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), 1)
         edges = np.unique(ev, axis=0)
         e = edges[rng.integers(0, len(edges), k)]
         s = rng.choice([0.5, 0.25, 0.125], k)[:, None]
         on_edge = (v[e[:, 0]] * (1 - s) + v[e[:, 1]] * s).astype(np.float32)
-        families = {
-            "vertices": v[rng.integers(0, len(v), k)],
-            "edges": on_edge,
-            "random": None,
-        }
+        vid = rng.integers(0, len(v), k)
         if mesh_name == "sliver_sphere":  # the poles: 1/4 of all triangles meet at each
-            families["vertices"][: k // 4] = v[-2:][rng.integers(0, 2, k // 4)]
+            vid[: k // 4] = len(v) - 1 - rng.integers(0, 2, k // 4)
+        families = {  # name -> (target points, the mesh vertices that define each target)
+            "vertices": (v[vid], np.stack([vid, vid], 1)),
+            "edges": (on_edge, e),
+            "random": (None, None),
+        }
         acc = ad.build(v, f, center, 16 if fast else 64, method)
         info = meshes.open_scene_info(v, f, center, name=mesh_name)
         emb = EmbreeReference(v, f)
         out = []
-        for fam, target in families.items():
+        for fam, (target, ids) in families.items():
             o = pick(k)
             d = (target - o) if target is not None else _unit(rng.normal(size=(k, 3)))
             d = np.asarray(d, np.float32)
@@ -204,17 +226,27 @@ def watertight(mesh_name):
             emb_leaks = int((~np.isfinite(ref.t)).sum())
             c = compare.compare_hits((v, f, info), o, d, h, ref)
             bad = np.array(sorted(set(c.hit_mismatch) | set(c.t_off) | set(c.wrong_prim)), int)
-            touch = cross_ok = 0
+            touch = cross_ok = shared = 0
             if target is not None and len(bad):
                 # Aimed exactly at a vertex / an edge point (t = 1): whether the ray touches
                 # the surface there is decided by what lies just past the target.
-                past = _winding(v, f, o[bad] + 1.0005 * d[bad].astype(np.float64))
+                past = winding(v, f, o[bad] + 1.0005 * d[bad].astype(np.float64))
                 ours_at = np.abs(h.t[bad] - 1) <= 1e-5
                 ref_at = np.abs(ref.t[bad] - 1) <= 1e-5
                 is_touch = (np.abs(past - 1) < 1e-3) & (ours_at | ref_at)
                 is_cross = (np.abs(past) < 1e-3) & ours_at
+                # Either triangle that shares the aimed-at edge / vertex, at the same t (the
+                # suite's tolerance): whose side of the shared edge the crossing falls on is
+                # below float32 resolution for slivers (barycentrics of 1e-4 are 1e-8 wide).
+                tol = compare.ray_tolerance((v, f, info), o[bad], d[bad], ref_sub(ref, bad))
+                fo = f[np.maximum(h.prim[bad], 0)]
+                shares = (h.prim[bad] >= 0) & np.all(
+                    (fo[:, :, None] == ids[bad][:, None, :]).any(1), axis=1)
+                same_t = np.abs(h.t[bad] - ref.t[bad]) * np.linalg.norm(d[bad], axis=1) <= tol
+                is_share = shares & same_t & ~(is_touch | is_cross)
                 touch, cross_ok = int(is_touch.sum()), int(is_cross.sum())
-                bad = bad[~(is_touch | is_cross)]
+                shared = int(is_share.sum())
+                bad = bad[~(is_touch | is_cross | is_share)]
             note = ""
             if leaks:
                 note = (f"first leak: origin {o[lost][0].tolist()}, direction "
@@ -226,11 +258,13 @@ def watertight(mesh_name):
                 f"watertight/{mesh_name}/{fam}", method,
                 "0 leaks: every ray from strictly inside the closed mesh (winding number 1) "
                 "hits; every other disagreement with Embree is a ray aimed at a vertex/edge "
-                "point that touches the surface there (winding number past it decides)",
+                "point: touching the surface there (winding number past it decides), or the "
+                "other triangle sharing it at the same t",
                 f"{k} rays from {len(origins)} inside points, {len(f):,} triangles: {leaks} leaks "
-                f"(Embree: {emb_leaks}); disagreements with Embree {len(bad) + touch + cross_ok}: "
-                f"{touch} touching at the target, {cross_ok} crossings at the target that only "
-                f"ours hits, {len(bad)} unexplained; ties {len(c.ties)}",
+                f"(Embree: {emb_leaks}); disagreements with Embree {len(bad) + touch + cross_ok + shared}: "
+                f"{touch} touching at the target, {cross_ok} crossing the surface at the target "
+                f"where ours hits it, {shared} on the other triangle sharing the aimed-at edge/vertex at "
+                f"the same t, {len(bad)} unexplained; ties {len(c.ties)}",
                 leaks == 0 and len(bad) == 0, note))
         return out
     case.__name__ = f"watertight_{mesh_name}"
