@@ -864,9 +864,61 @@ def budget_refusal(method, fast):
     return out
 
 
+def pixel_boundary_plate(method, fast):
+    """A watertight plate in front of the centre whose grid edges lie exactly (in real
+    arithmetic) on the pixel-boundary planes of face +z (vertex q = (b_i w, b_j w, w), w
+    varying), so float32 rounding puts them a hair to either side; rays aimed at points of
+    its interior edges and at its vertices (pixel corners), from the centre and from in
+    front of it: every one must hit the plate (no leak through a shared edge). This is what
+    the pixel padding ``pad_uv`` protects: a triangle whose edge is rounded to the wrong side
+    of a pixel boundary must still have a fragment in the pixel beyond it."""
+    n_pix = 16
+    c = CUBE_CENTER.astype(np.float64)
+    b = -1.0 + 2.0 * np.arange(n_pix + 1) / n_pix
+    i, j = np.meshgrid(np.arange(n_pix + 1), np.arange(n_pix + 1), indexing="ij")
+    w = 0.3 * (1 + 0.1 * np.sin(1.7 * i + 2.3 * j + 0.4))
+    q = np.stack([b[i] * w, b[j] * w, w], -1).reshape(-1, 3)
+    v = (q + c).astype(np.float32)
+    idx = (i * (n_pix + 1) + j)
+    a, bb, cc, dd = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    f = np.concatenate([np.stack([a, bb, cc], -1).reshape(-1, 3),
+                        np.stack([a, cc, dd], -1).reshape(-1, 3)]).astype(np.int32)
+    rng = _rng("plate")
+    n = 2000 if fast else 20000
+    # interior grid edges (on boundary planes) and interior vertices (pixel corners)
+    ii = rng.integers(1, n_pix, n)
+    jj = rng.integers(0, n_pix, n)
+    along_i = rng.uniform(size=n) < 0.5
+    p0 = np.where(along_i, ii * (n_pix + 1) + jj, jj * (n_pix + 1) + ii)
+    p1 = np.where(along_i, p0 + 1, p0 + n_pix + 1)
+    s = rng.uniform(0.02, 0.98, (n, 1))
+    target = v[p0] * (1 - s) + v[p1] * s
+    corner = rng.uniform(size=n) < 0.2
+    vi = rng.integers(1, n_pix, (n, 2))
+    target[corner] = v[vi[corner, 0] * (n_pix + 1) + vi[corner, 1]]
+    from_c = rng.uniform(size=n) < 0.5
+    o = np.where(from_c[:, None], c, c + rng.uniform(-0.05, 0.05, (n, 3)) * [1, 1, 0.5])
+    o, d = o.astype(np.float32), (target - o).astype(np.float32)
+    acc = ad.build(v, f, CUBE_CENTER, n_pix, method)
+    h = compare.as_hits(acc.intersect(o, d))
+    ref = brute.intersect(v, f, o, d)
+    leaks = ~np.isfinite(h.t)
+    info = meshes.open_scene_info(v, f, CUBE_CENTER, name="plate")
+    cmp_ = compare.compare_hits((v, f, info), o, d, h, ref)
+    note = "" if not leaks.any() else (
+        f"first leak: origin {o[leaks][0].tolist()} direction {d[leaks][0].tolist()}; "
+        f"brute force hits {int(np.isfinite(ref.t[leaks]).sum())} of the leaking rays")
+    return [record("cube/pixel_boundary_plate", method,
+                   "rays aimed at interior edges / vertices of a watertight plate whose edges "
+                   "lie on pixel-boundary planes: 0 leaks; t as the float64 brute force",
+                   f"{n} rays ({int(corner.sum())} at pixel corners, {int(from_c.sum())} from "
+                   f"the centre): {int(leaks.sum())} leaks; t_off {len(cmp_.t_off)}, ties "
+                   f"{len(cmp_.ties)}", not leaks.any() and not cmp_.t_off, note)]
+
+
 CASES = ([watertight(m) for m in ("armadillo", "fine_sphere", "sliver_sphere")]
          + [scale_offset(*s) for s in SCALES]
-         + [cube, small_sphere_around_center, degenerate, nonfinite]
+         + [cube, pixel_boundary_plate, small_sphere_around_center, degenerate, nonfinite]
          + [deep_pixels(k) for k in ("edge_on_stack", "shells_sorted", "shells_shuffled")]
          + [self_intersection(s) for s in SELF_CASES]
          + [resolution_extremes, tiny_scenes, budget_refusal])

@@ -73,6 +73,13 @@ def test_cube_centre_seams_pixel_boundaries_and_special_triangles(method):
 
 
 @pytest.mark.parametrize("method", METHODS)
+def test_no_leak_through_edges_on_pixel_boundaries(method):
+    """A watertight plate whose edges lie on pixel-boundary planes, rays aimed at its edges
+    and vertices (pixel corners): no leak (fails with pad_uv=0: 50 / 11 leaks)."""
+    run(sc.pixel_boundary_plate, method)
+
+
+@pytest.mark.parametrize("method", METHODS)
 def test_small_sphere_around_the_centre(method):
     """Spheres of radius 1e-2, 1e-4 and 1e-6 of the scene around the centre: every ray from
     the centre hits at the analytic distance (the near list at work)."""
