@@ -163,13 +163,17 @@ def _validate(vertices, faces, center, resolution, method):
 
 def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *,
           max_bytes: int | None = None, nonfinite: str = "error", pad_uv: float = 2e-5,
-          pad_w_rel: float = 1e-5, near_rel: float = 1e-4) -> Accel:
+          pad_w_rel: float = 1e-5, near_rel: float = 1e-4, linear_below: int = 0) -> Accel:
     """Build the A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
 
     :param vertices: float32 (V, 3) world positions.
     :param faces: int (F, 3) vertex indices; ``prim`` in query results is a row of it.
     :param center: the cube's centre ``c`` (the observer), world units.
     :param resolution: N, pixels per cube-face side (6 N^2 frusta in all).
+    :param linear_below: ``pit`` only: pixels holding at most this many fragments are
+        scanned as a plain list (each fragment through the depth filter) instead of walking
+        their tree, whose node visits cost more than they save in shallow pixels. ``0``
+        (default) is the paper's A-PIT: every pixel walks its tree.
     :param max_bytes: memory budget of the build; the estimate is checked before each
         large allocation and :class:`BudgetError` names both figures. Default:
         :func:`default_max_bytes`.
@@ -186,6 +190,11 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     t_all = time.perf_counter()
     phases = {}
     v, f, c = _validate(vertices, faces, center, resolution, method)
+    if not (isinstance(linear_below, (int, np.integer)) and 0 <= int(linear_below) < 2**31):
+        raise ValueError(f"linear_below: expected an integer >= 0, got {linear_below!r}")
+    if linear_below and method != "pit":
+        raise ValueError(f"linear_below={linear_below} applies to method 'pit' only, "
+                         f"not {method!r}")
     n = int(resolution)
     max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
     nt = len(f)
@@ -223,6 +232,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
 
     acc = Accel()
     acc.method, acc.resolution = method, n
+    acc.linear_below = int(linear_below)
     acc.center = tuple(float(x) for x in c)
     flat = tri.reshape(-1, 3)
     acc.px, acc.py, acc.pz = (T.Float(np.ascontiguousarray(flat[:, k])) for k in range(3))
@@ -293,6 +303,9 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         acc.frag_wmax = dr.gather(T.Float, wmax, o)
         acc.entry, acc.disc, acc.left, acc.right, acc.parent = tr.entry, tr.disc, tr.left, tr.right, tr.parent
         acc.node_begin, acc.node_count, acc.node_depth = tr.frag_begin, tr.frag_count, tr.depth
+        # The node-sorted arrays are pixel-contiguous too (trees.py), so the A-Buffer's
+        # per-pixel ranges also index them: the walk scans small pixels as lists.
+        acc.pix_count, acc.pix_offset = count, offset
         # Per-pixel depth bounds (an addition to the paper): the walk skips a pixel's
         # tree when the ray's depth interval there misses [pix_wlo, pix_whi].
         acc.pix_wlo = dr.full(T.Float, float("inf"), npix)
@@ -313,7 +326,8 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         nonempty = npix - stats["empty_pixels"]
         stats.update(nodes=nnodes, max_height=int(dr.max(heights)[0]) if nnodes else 0,
                      mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
-                     insertion_order="increasing triangle index within each pixel")
+                     insertion_order="increasing triangle index within each pixel",
+                     linear_below=int(linear_below))
         nbytes = nfrag * 12 + npix * 12 + nnodes * 24
     # Dr.Jit refuses a gather from an empty array even in masked-off lanes: an empty scene
     # (or one with no fragments) gets one entry that no pixel or near list refers to.

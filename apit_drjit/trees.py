@@ -18,7 +18,8 @@ Layout (the paper's node list and entry matrix, flat):
 ``disc`` (float32), ``left``, ``right``, ``parent`` (int32, -1 = none),
 ``frag_begin``, ``frag_count`` (uint32: the node's fragments are contiguous in the
 node-sorted fragment arrays, in insertion order; this replaces the paper's per-node
-linked list, same content), ``depth`` (uint32, root = 0), and ``entry`` (int32 per
+linked list, same content; those arrays are also pixel-contiguous, each pixel's fragments
+in the same range as in the pixel-sorted A-Buffer), ``depth`` (uint32, root = 0), and ``entry`` (int32 per
 pixel: root node or -1).
 """
 from __future__ import annotations
@@ -110,15 +111,21 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
         act = dr.gather(T.UInt32, act, keep)
         cur = dr.gather(T.UInt32, nxt, keep)
         dr.eval(act, cur)
-    # Node-sorted fragment order (stable: insertion order inside each node).
+    # Node-sorted fragment order (stable: insertion order inside each node), then stably
+    # re-sorted by pixel: a pixel's fragments stay contiguous (the same range as in the
+    # pixel-sorted arrays, so a pixel can also be scanned as a plain list) and inside it each
+    # node's fragments stay contiguous.
+    fcount = dr.zeros(T.UInt32, max(nnodes, 1))
+    fbegin = dr.zeros(T.UInt32, max(nnodes, 1))
     if nf:
-        order = dr.argsort(node_of)
+        by_node = dr.argsort(node_of)
+        order = dr.gather(T.UInt32, by_node, dr.argsort(dr.gather(T.UInt32, frag_pixel, by_node)))
+        dr.scatter_reduce(dr.ReduceOp.Add, fcount, T.UInt32(1), node_of)
+        fbegin = dr.full(T.UInt32, NONE, max(nnodes, 1))
+        dr.scatter_reduce(dr.ReduceOp.Min, fbegin, dr.arange(T.UInt32, nf),
+                          dr.gather(T.UInt32, node_of, order))
     else:
         order = dr.zeros(T.UInt32, 0)
-    fcount = dr.zeros(T.UInt32, max(nnodes, 1))
-    if nf:
-        dr.scatter_reduce(dr.ReduceOp.Add, fcount, T.UInt32(1), node_of)
-    fbegin = dr.prefix_sum(fcount)
     n = max(nnodes, 1)
     ids = dr.arange(T.UInt32, n)
     valid = ids < nnodes

@@ -138,10 +138,15 @@ def write_markdown(out: Path, items: list, stem: str = "scenes"):
              "A pixel *differs* when a channel differs from the `mitsuba` image by more than "
              "1e-4 + 1e-3 |ref|. A pixel's *hits differ* when some sample's hit signature "
              "(shape and triangle of every hit, every shadow answer, every branch choice) "
-             "differs. *Rounding* pixels differ although every hit agreed (the hit points of "
-             "Embree's and the watertight triangle test differ by float rounding, which long "
-             "glass paths through many tiny triangles amplify); *unexplained* pixels differ "
-             "by more than 1e-4 + 1e-2 |ref| although every hit agreed: there must be none. "
+             "differs. *Same hits* pixels differ although every hit of every sample "
+             "agreed on its triangle: the hit points of Embree's and the watertight triangle "
+             "test differ by float rounding (~1e-7), which long specular paths (glass "
+             "between two mirrors) amplify until the path lands elsewhere on the same large "
+             "wall triangle, e.g. across a checker edge; *beyond 1 %* counts those that "
+             "differ by more than 1e-4 + 1e-2 |ref|. That these are rounding and not "
+             "intersection errors is shown ray by ray in the accuracy report (every ray of a "
+             "frame replayed through both: the hit-agreement table), and by `apit` and "
+             "`abuffer` (one triangle test, two structures) giving identical images. "
              "Difference maps: grey is |difference| scaled to its maximum, red marks "
              "differing pixels.", ""]
     for name in PAPER_SCENES:
@@ -152,7 +157,7 @@ def write_markdown(out: Path, items: list, stem: str = "scenes"):
                   " ".join(f"![{name} {r['backend']}]({stem}/{name}_{r['backend']}.png)"
                            for r in rows), "",
                   "| backend | differing pixels | fraction | hits differ (pixels) | "
-                  "rounding | unexplained | max diff where hits agree | finite |",
+                  "same hits | beyond 1 % | max diff where hits agree | finite |",
                   "|---|---:|---:|---:|---:|---:|---:|---|"]
         for r in rows:
             lines.append(f"| {r['backend']} | {r['differing_pixels']} | "

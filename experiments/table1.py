@@ -34,7 +34,8 @@ def _args(argv=None):
     p.add_argument("--scenes", nargs="+", default=["paper_bunny", "paper_armadillo",
                                                    "paper_buddha"])
     p.add_argument("--resolutions", nargs="+", type=int, default=[64, 128, 256])
-    p.add_argument("--backends", nargs="+", default=["mitsuba", "abuffer", "apit"])
+    p.add_argument("--backends", nargs="+",
+                   default=["mitsuba", "abuffer", "apit", "apit_hybrid"])
     p.add_argument("--frames", type=int, default=5, help="timed frames per cell")
     p.add_argument("--warmup", type=int, default=1, help="untimed frames per cell")
     p.add_argument("--film", type=int, default=512, help="image width = height")
@@ -154,8 +155,8 @@ def table(recs, title: str) -> list:
     lines = [f"### {title}", "",
              "| scene | N | A-Buffer ms | A-PIT ms | A-PIT / A-Buffer speed-up | A-PIT saves | "
              "mitsuba ms | A-Buffer / mitsuba | A-PIT / mitsuba | paper A-Buffer / A-PIT ms | "
-             "paper speed-up |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "paper speed-up | A-PIT hybrid ms | hybrid / A-Buffer speed-up |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for s in PAPER:
         mit = _cell(recs, s, "mitsuba", None)
         for n in (64, 128, 256):
@@ -168,8 +169,12 @@ def table(recs, title: str) -> list:
                 speed = save = "not measured"
             rat = [f"{x['ms_per_frame_median'] / mit['ms_per_frame_median']:.1f}x"
                    if (x and mit) else "not measured" for x in (ab, ap)]
+            hy = _cell(recs, s, "apit_hybrid", n)
+            hsp = (f"{ab['ms_per_frame_median'] / hy['ms_per_frame_median']:.2f}x"
+                   if (ab and hy) else "not measured")
             lines.append(f"| {TITLES[s]} | {n} | {_ms(ab)} | {_ms(ap)} | {speed} | {save} | "
-                         f"{_ms(mit)} | {rat[0]} | {rat[1]} | {pa} / {pp} | {pa / pp:.2f}x |")
+                         f"{_ms(mit)} | {rat[0]} | {rat[1]} | {pa} / {pp} | {pa / pp:.2f}x | "
+                         f"{_ms(hy)} | {hsp} |")
     return lines + [""]
 
 
@@ -183,7 +188,7 @@ def structure_table(recs) -> list:
             continue
         st = r.get("structure", {})
         h = (f"{st['max_height']} / {st['mean_height']:.2f}"
-             if "max_height" in st and r["backend"] == "apit" else "-")
+             if "max_height" in st and r["backend"] != "abuffer" else "-")
         lines.append(f"| {TITLES.get(r['scene'], r['scene'])} | {r['backend']} | "
                      f"{r['resolution']} | {st.get('fragments', '-'):,} | {h} | "
                      f"{st.get('max_fragments_per_pixel', '-')} | "
@@ -203,7 +208,10 @@ def write_markdown(out: Path):
              "(min-max). How: `experiments/table1.py` (each frame synchronised with "
              "`dr.sync_thread()`; the first frame compiles and is not timed; compile and "
              "build times are in the structure table). The paper's numbers are on a GeForce "
-             "GTX 690 (HLSL, DirectX 11) and are shown for their ratio, not their magnitude.", ""]
+             "GTX 690 (HLSL, DirectX 11) and are shown for their ratio, not their magnitude. "
+             "`A-PIT hybrid` (backend `apit_hybrid`) is this project's variant beyond the "
+             "paper: pixels of at most 16 fragments are scanned as depth-filtered lists, the "
+             "rest walk their trees.", ""]
     for recs, name, path in ((llvm, "CPU, LLVM", "table1"), (cuda, "GPU, CUDA", "table1_cuda")):
         mp = out / f"{path}_machine.json"
         if recs:

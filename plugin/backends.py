@@ -13,6 +13,9 @@ Backends (:data:`BACKENDS`, :func:`make_backend`):
   ``scene.ray_test``): Embree on LLVM variants, OptiX on CUDA variants.
 - ``apit`` and ``abuffer``: the A-PIT structure of :mod:`apit_drjit` (methods ``"pit"`` and
   ``"abuffer"``), built from the scene's triangle meshes.
+- ``apit_hybrid``: the A-PIT whose shallow pixels (at most :data:`HYBRID_LINEAR_BELOW`
+  fragments) are scanned as depth-filtered lists instead of trees (a variant beyond the
+  paper).
 - ``bruteforce``: every ray against every triangle (:mod:`.bruteforce`); a reference for tests
   on small scenes, and a proof that a backend is one class here and no shading code.
 
@@ -166,7 +169,13 @@ def geometry_key(scene: mi.Scene) -> tuple:
     return tuple(key)
 
 
-def _core_build(method: str) -> Callable:
+#: ``apit_hybrid``: pixels holding at most this many fragments are scanned as lists, the
+#: rest walk their tree (``apit_drjit.build(..., linear_below=...)``); picked from 4 / 8 / 16 /
+#: 32 / 64 on the paper's scenes (experiments/table1.py reports it beside the paper's A-PIT).
+HYBRID_LINEAR_BELOW = 16
+
+
+def _core_build(method: str, **options) -> Callable:
     def build(vertices, faces, center, resolution):
         import apit_drjit
 
@@ -174,7 +183,8 @@ def _core_build(method: str) -> Callable:
             raise BackendError(
                 "apit_drjit.build is not available yet (the core A-PIT structure has not "
                 "landed in this checkout); use --backend mitsuba")
-        return apit_drjit.build(vertices, faces, center, resolution=resolution, method=method)
+        return apit_drjit.build(vertices, faces, center, resolution=resolution, method=method,
+                                **options)
 
     return build
 
@@ -351,6 +361,8 @@ BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
         "apit", _core_build("pit"), resolution, center),
     "abuffer": lambda resolution=128, center=None: StructureBackend(
         "abuffer", _core_build("abuffer"), resolution, center),
+    "apit_hybrid": lambda resolution=128, center=None: StructureBackend(
+        "apit_hybrid", _core_build("pit", linear_below=HYBRID_LINEAR_BELOW), resolution, center),
     "bruteforce": lambda resolution=128, center=None: StructureBackend(
         "bruteforce", _bruteforce_build, resolution, center),
 }

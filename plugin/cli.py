@@ -36,7 +36,7 @@ from .backends import BACKENDS  # noqa: E402
 from .render import full_kernel_ops, render_progressive  # noqa: E402
 
 #: Backends offered on the command line (``bruteforce`` is for tests on tiny scenes).
-CLI_BACKENDS = ("mitsuba", "abuffer", "apit")
+CLI_BACKENDS = ("mitsuba", "abuffer", "apit", "apit_hybrid")
 
 
 def make_integrator(backend: str = "mitsuba", resolution: int = 128, max_depth: int = 8,

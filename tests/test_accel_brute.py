@@ -16,7 +16,11 @@ from apit_ref import brute, meshes, raysets
 
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
-METHODS = ["pit", "abuffer"]
+METHODS = ["pit", "abuffer", "pit_linear4"]
+#: build() arguments of each tested method ("pit_linear4": the A-PIT with pixels of at most
+#: 4 fragments scanned as lists instead of trees).
+BUILD_ARGS = {"pit": {"method": "pit"}, "abuffer": {"method": "abuffer"},
+              "pit_linear4": {"method": "pit", "linear_below": 4}}
 RESOLUTIONS = [1, 7, 64]
 
 
@@ -115,7 +119,7 @@ def built(request):
     scene = scene_of(name)
     v, f, info = scene
     accel = _BUILDS.get(request.param, lambda: apit_drjit.build(
-        v, f, info["center"], resolution=resolution, method=method))
+        v, f, info["center"], resolution=resolution, **BUILD_ARGS[method]))
     return name, method, resolution, scene, accel
 
 
@@ -149,7 +153,7 @@ def test_stats_are_reported(built):
     assert isinstance(s["build_ms"], dict) and all(v >= 0 for v in s["build_ms"].values())
     assert s["fragments"] >= 1 and s["bytes"] > 0
     assert 0 <= s["empty_pixels"] <= 6 * resolution ** 2
-    if method == "pit":
+    if method.startswith("pit"):
         assert s["nodes"] >= 1 and s["max_height"] >= 1
         assert 1 <= s["mean_height"] <= s["max_height"]
     if name == "soup":
@@ -163,7 +167,7 @@ def test_drjit_arrays_and_counters(method):
     """Dr.Jit Array3f rays give the same hits as NumPy ones, and counters=True changes no hit."""
     scene = scene_of("sphere_outside")
     v, f, info = scene
-    accel = apit_drjit.build(v, f, info["center"], resolution=7, method=method)
+    accel = apit_drjit.build(v, f, info["center"], resolution=7, **BUILD_ARGS[method])
     o, d, _ = raysets.random_inside(scene, 500, SEED, 7)
     Array3f = apit_drjit.types().Array3f
     h_np = accel.intersect(o, d)

@@ -88,3 +88,14 @@ def test_known_bad_llvm_is_refused_before_drjit_loads():
     assert r.returncode != 0
     assert "Cannot select" in r.stderr and "karellen-llvm-core" in r.stderr
     assert "LLVM ERROR" not in r.stderr
+
+
+def test_linear_below_is_checked():
+    import apit_drjit
+    from apit_ref import meshes
+
+    v, f = meshes.tetrahedron()
+    with pytest.raises(ValueError, match="linear_below"):
+        apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "pit", linear_below=-1)
+    with pytest.raises(ValueError, match="linear_below=4 applies to method 'pit' only"):
+        apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "abuffer", linear_below=4)

@@ -175,3 +175,20 @@ def test_integrator_parameters_from_xml():
     assert np.allclose(integ.center, [0.1, 0.2, 0.3])
     assert integ.max_depth == 5 and integ.fresnel == "exact" and integ.split_depth == 1
     assert integ.backend.name == "abuffer" and np.allclose(integ.backend.center, [0.1, 0.2, 0.3])
+
+
+def test_hybrid_backend_is_the_pit_with_list_scans():
+    """``apit_hybrid`` builds the A-PIT with ``linear_below`` set and renders like Embree."""
+    from apit_mitsuba import images, scenes
+    from apit_mitsuba.backends import HYBRID_LINEAR_BELOW, make_backend
+    from apit_mitsuba.cli import make_integrator
+    from apit_mitsuba.render import render_progressive
+
+    scene = scenes.load_scene("default", 48)
+    b = make_backend("apit_hybrid", resolution=32)
+    b.prepare(scene)
+    assert b.stats["method"] == "pit" and b.stats["linear_below"] == HYBRID_LINEAR_BELOW > 0
+    ref = render_progressive(scene, make_integrator("mitsuba", max_depth=4), 2, 1, seed=2)
+    got = render_progressive(scene, make_integrator("apit_hybrid", resolution=32, max_depth=4),
+                             2, 1, seed=2)
+    assert images.compare(got.image, ref.image)["differing_fraction"] <= 2 / 48 ** 2
