@@ -82,6 +82,8 @@ def _cell(x) -> str:
 
 
 def write_reports(records, base: Path, fast: bool):
+    order = {name: k for k, (name, _) in enumerate(GROUPS)}
+    records.sort(key=lambda r: order.get(r.get("group"), len(order)))  # stable: rows keep their order
     base.with_suffix(".json").write_text(json.dumps(records, indent=1) + "\n")
     n_pass = sum(r["passed"] for r in records)
     fails = [r for r in records if not r["passed"]]
@@ -151,6 +153,8 @@ def main(argv=None):
                   f"{len(rows) - len(bad)} pass ({dt:.1f} s)" + (f"; FAIL: {', '.join(bad)}" if bad else ""),
                   flush=True)
             dr.flush_malloc_cache()
+    if records:
+        write_reports(records, base, args.fast)
     n_pass = sum(r["passed"] for r in records)
     print(f"{len(records)} rows, {n_pass} pass, {len(records) - n_pass} fail -> {base}.md / .json")
 
