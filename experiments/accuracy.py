@@ -464,7 +464,12 @@ def write_markdown(items, args):
               "scene's diagonal), shadow rays when the answer is the same. Classes: "
               + ", ".join(f"`{c}`" for c in agreement.CLASSES) + " (see "
               "`apit_mitsuba/agreement.py`). Pictures: red where some hit of the pixel's "
-              "path differs (hit signatures, same seed).", "",
+              "path differs (hit signatures, same seed). That column comes from two "
+              "independent renders, each backend tracing its own paths: there a hit point "
+              "that differs by float rounding (the same triangle, Embree's against the "
+              "watertight test's arithmetic) can send the next glass or mirror ray elsewhere, "
+              "so more pixels differ than replayed rays do; given the same rays, the "
+              "answers agree to the counts in the table.", "",
               "| scene | rays | closest | shadow | differ | agreement | classes | pixels "
               "whose hits differ |", "|---|---:|---:|---:|---:|---:|---|---:|"]
         for r in ag:
