@@ -47,16 +47,12 @@ RAY_SETS = {  # name in the report -> (family, query)
 
 
 def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    """CPU model, thread count and OS (the same line for every study report)."""
     import os
-    return f"{cpu}, {os.cpu_count()} threads, {platform.system()} {platform.release()}"
+    import platform
+
+    from _study import cpu_model
+    return f"{cpu_model()}, {os.cpu_count()} threads, {platform.system()} {platform.release()}"
 
 
 def timed(fn, repeats):

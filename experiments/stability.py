@@ -56,15 +56,12 @@ float32 or an approximation cannot do there."""
 
 
 def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} threads, {platform.system()} {platform.release()}"
+    """CPU model, thread count and OS (the same line for every study report)."""
+    import os
+    import platform
+
+    from _study import cpu_model
+    return f"{cpu_model()}, {os.cpu_count()} threads, {platform.system()} {platform.release()}"
 
 
 def versions() -> str:

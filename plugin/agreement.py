@@ -36,7 +36,7 @@ CLASSES = ("tie_shared_edge", "tie_same_distance", "edge_graze", "endpoint_tie",
            "unexplained")
 
 
-class _Recorder(backends.IntersectionBackend):
+class RecordingBackend(backends.IntersectionBackend):
     """Passes queries to ``inner`` and keeps every ray batch it was asked about."""
 
     def __init__(self, inner):
@@ -65,7 +65,7 @@ def record_rays(scene: mi.Scene, backend: str = "mitsuba", max_depth: int = 8, s
 
     integ = make_integrator(backend, max_depth=max_depth, loop="evaluated")
     integ.prepare(scene)
-    rec = _Recorder(integ.backend)
+    rec = RecordingBackend(integ.backend)
     integ.backend = rec
     img = mi.render(scene, integrator=integ, spp=spp, seed=seed)
     dr.eval(img)

@@ -117,24 +117,8 @@ def test_complexity_aov_sums_the_rays_of_each_path():
     res = render_progressive(scene, integ, 1, 1, seed=5)
     assert res.complexity is not None and res.complexity.shape == (16, 16)
 
-    # Replay: the camera rays of that frame (pixel centres are not used: take the rays that
-    # Mitsuba generated, recorded by a backend wrapper).
-    from apit_mitsuba import backends
-
-    class Recorder(backends.IntersectionBackend):
-        def __init__(self, inner):
-            self.inner, self.calls = inner, []
-
-        def prepare(self, scene):
-            self.inner.prepare(scene)
-
-        def intersect(self, scene, ray, active, coherent=False):
-            self.calls.append(("closest", mi.Ray3f(ray), mi.Bool(active)))
-            return self.inner.intersect(scene, ray, active, coherent)
-
-        def occluded(self, scene, ray, active):
-            self.calls.append(("shadow", mi.Ray3f(ray), mi.Bool(active)))
-            return self.inner.occluded(scene, ray, active)
+    # Replay: every ray batch of the same frame, recorded by a backend wrapper.
+    from apit_mitsuba.agreement import RecordingBackend as Recorder
 
     rec_integ = make_integrator("apit", resolution=16, max_depth=2, loop="evaluated")
     rec_integ.prepare(scene)

@@ -83,22 +83,7 @@ def test_custom_backends_render_what_embree_renders(scene_name, max_depth):
         assert res.stats["builds"] == 1       # built once, reused by every frame
 
 
-class RecordingBackend(backends.IntersectionBackend):
-    """Passes queries to ``inner`` and keeps every ray batch it was asked about."""
-
-    def __init__(self, inner):
-        self.inner, self.calls = inner, []
-
-    def prepare(self, scene):
-        self.inner.prepare(scene)
-
-    def intersect(self, scene, ray, active, coherent=False):
-        self.calls.append(("closest", mi.Ray3f(ray), mi.Bool(active)))
-        return self.inner.intersect(scene, ray, active, coherent)
-
-    def occluded(self, scene, ray, active):
-        self.calls.append(("shadow", mi.Ray3f(ray), mi.Bool(active)))
-        return self.inner.occluded(scene, ray, active)
+from apit_mitsuba.agreement import RecordingBackend  # noqa: E402  (keeps every ray batch)
 
 
 @needs_core
