@@ -166,7 +166,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--center", type=_center, default=None,
                    help="A-PIT cube centre x,y,z (default: the camera position)")
     r.add_argument("--film", type=_film, default=None,
-                   help="film size WxH for built-in scenes (default: the scene's, 256x256)")
+                   help="film size WxH for built-in scenes and XML files with resx/resy "
+                        "parameters (default: the scene's)")
     r.add_argument("--no-specialize", action="store_true",
                    help="trace the full kernel (nothing left out)")
     r.add_argument("--no-full-kernel", action="store_true",
@@ -268,8 +269,12 @@ def main(argv=None) -> int:
         report = run(out_dir=args.out, spp=args.spp, resolution=args.resolution,
                      film=args.film, split_depth=args.split_depth, progress=not args.quiet)
         return 1 if report["broken"] else 0
-    if args.film is not None and args.scene not in scenes.SCENES:
-        print("apit: --film applies to built-in scenes only (an XML file has its own film)",
+    xml = scenes.scene_path(args.scene)
+    resizable = args.scene in scenes.SCENES or (
+        xml is not None and xml.is_file() and {"resx", "resy"} <= scenes.xml_parameters(xml))
+    if args.film is not None and not resizable:
+        print("apit: --film applies to built-in scenes and to XML files that declare the "
+              "parameters resx and resy (the paper's scenes do); this file has its own film",
               file=sys.stderr)
         return 2
     try:

@@ -149,3 +149,15 @@ def test_complexity_aov_sums_the_rays_of_each_path():
     zero = render_progressive(scene, make_integrator("mitsuba", max_depth=2, complexity=True),
                               1, 1, seed=5)
     assert (zero.complexity == 0).all()
+
+
+@pytest.mark.parametrize("name", PAPER[:1])
+def test_cli_renders_a_paper_scene_at_a_chosen_film(name, tmp_path):
+    """``apit render paper_bunny --film 40x32`` resizes the XML scene (its resx / resy)."""
+    from apit_mitsuba.cli import main
+
+    out = tmp_path / "b.exr"
+    assert main(["render", name, "--backend", "apit", "--resolution", "16", "--spp", "1",
+                 "--film", "40x32", "--quiet", "--no-full-kernel", "-o", str(out)]) == 0
+    img = images.read_image(out)
+    assert img.shape[:2] == (32, 40) and np.isfinite(img).all() and img.max() > 0
