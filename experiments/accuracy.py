@@ -400,6 +400,9 @@ def write_markdown(items, args):
     if not items:
         return
     m = next((r["machine"] for r in items if "machine" in r), _MACHINE.get("m"))
+    dates = sorted({r["machine"]["date"] for r in items if "machine" in r})
+    if len(dates) > 1:   # phases measured at different times: give the span
+        m = dict(m, date=f"{dates[0]} to {dates[-1]}")
     L = ["# Accuracy: error against run time, knobs, hit agreement, Mitsuba's path", "",
          f"How: `experiments/accuracy.py`. Machine: {machine_line(m)}. Film {args.film} x "
          f"{args.film}. Reference: the `mitsuba` backend (Embree) under `apit_whitted`, "
