@@ -163,7 +163,8 @@ def _validate(vertices, faces, center, resolution, method):
 
 def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *,
           max_bytes: int | None = None, nonfinite: str = "error", pad_uv: float = 2e-5,
-          pad_w_rel: float = 1e-5, near_rel: float = 1e-4, linear_below: int = 0) -> Accel:
+          pad_w_rel: float = 1e-5, pad_w_abs_rel: float = 1e-6, near_rel: float = 1e-4,
+          linear_below: int = 0) -> Accel:
     """Build the A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
 
     :param vertices: float32 (V, 3) world positions.
@@ -181,6 +182,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         ``"exclude"`` leaves them out and counts them in ``stats["nonfinite_triangles"]``.
     :param pad_uv: padding of pixel bounds in face coordinates (face spans 2).
     :param pad_w_rel: relative padding of fragment (and ray) depth intervals.
+    :param pad_w_abs_rel: absolute padding of depth intervals, as a fraction of the extent.
     :param near_rel: triangles reaching within ``near_rel * extent`` of the centre
         (extent: largest vertex distance from it) go to the near list.
 
@@ -222,7 +224,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     extent = float(np.abs(q[usable]).max() * np.sqrt(3.0)) if usable.any() else 1.0
     extent = extent if extent > 0 else 1.0
     near_radius = float(near_rel * extent)
-    pad_w_abs = float(1e-6 * extent)
+    pad_w_abs = float(pad_w_abs_rel * extent)
 
     est0 = nt * (6 * _frag.BYTES_PER_PAIR + 80) + npix * 16
     if est0 > max_bytes:

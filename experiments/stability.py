@@ -78,6 +78,17 @@ def _cell(x) -> str:
     return str(x).replace("|", "\\|").replace("\n", "<br>")
 
 
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')
+
+
+def _dates(records) -> str:
+    """When the rows were measured (a resumed sweep spans several runs)."""
+    when = sorted({r.get("measured_at", "?") for r in records})
+    return when[0] if len(when) == 1 else (f"rows measured between {when[0]} and {when[-1]} "
+                                           f"(each row's time is `measured_at` in the json)")
+
+
 def write_reports(records, base: Path, fast: bool):
     order = {name: k for k, (name, _) in enumerate(GROUPS)}
     records.sort(key=lambda r: order.get(r.get("group"), len(order)))  # stable: rows keep their order
@@ -88,7 +99,7 @@ def write_reports(records, base: Path, fast: bool):
         f"# Stability sweep{' (fast sizes)' if fast else ''}", "",
         f"- Machine: {machine()}",
         f"- Dr.Jit variant: {mi.variant()} (JIT backend LLVM); {versions()}",
-        f"- Date: {datetime.datetime.now(datetime.timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- Date: {_dates(records)}",
         f"- Meshes: `$APIT_DATA_DIR` = {meshes.data_dir()}",
         f"- Rows: {len(records)}, passed {n_pass}, failed {len(fails)} "
         f"({len({r['case'] for r in records})} cases x methods pit / abuffer); run time "
@@ -142,7 +153,7 @@ def main(argv=None):
                                                traceback.format_exc(limit=4))]
             dt = time.perf_counter() - t0
             for k, r in enumerate(rows):
-                r.update(group=name, seconds=round(dt, 2), first=k == 0)
+                r.update(group=name, seconds=round(dt, 2), first=k == 0, measured_at=_now())
             records += rows
             write_reports(records, base, args.fast)
             bad = [r["case"] for r in rows if not r["passed"]]

@@ -916,9 +916,55 @@ def pixel_boundary_plate(method, fast):
                    f"{len(cmp_.ties)}", not leaks.any() and not cmp_.t_off, note)]
 
 
+def depth_boundary_plate(method, fast, **build_kw):
+    """Rays that travel at constant face depth (direction perpendicular to the +z face
+    axis, so the ray's depth interval in every frustum is one point) and hit a slightly
+    tilted plate (depth slope 1e-5 to 3e-3 per unit of u) exactly at a pixel boundary:
+    there the fragment's depth interval and the ray's meet in a single value, and only the
+    depth filter's rounding margin (``pad_w_rel``, ``pad_w_abs_rel``) keeps the fragment.
+    ``build_kw`` goes to :func:`apit_drjit.build`; the test suite sabotages the margin with
+    it (one float32 ulp inward) to show that this case detects a too-tight depth filter."""
+    n_pix = 16
+    c = CUBE_CENTER.astype(np.float64)
+    b = -1.0 + 2.0 * np.arange(n_pix + 1) / n_pix
+    rng = _rng("depth_plate")
+    n = 2000 if fast else 20000
+    leaks = tot = 0
+    firsts = []
+    for tilt in (1e-5, 1e-4, 1e-3, 3e-3):
+        w0 = 0.3
+        q = np.array([[-0.29, -0.29, 0], [0.29, -0.29, 0], [0.29, 0.29, 0], [-0.29, 0.29, 0]])
+        q[:, 2] = w0 + tilt * q[:, 0]
+        v = (q + c).astype(np.float32)
+        f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+        acc = ad.build(v, f, CUBE_CENTER, n_pix, method, **build_kw)
+        bi = b[rng.integers(n_pix // 4 + 1, 3 * n_pix // 4, n)]
+        z0 = w0 / (1 - tilt * bi)        # the plate's depth where u = b_i on the ray's line
+        xh = bi * z0
+        side = np.where(rng.uniform(size=n) < 0.5, 1.0, -1.0)
+        o = np.stack([xh - side * rng.uniform(0.01, 0.1, n), rng.uniform(-0.2, 0.2, n) * z0,
+                      z0], -1) + c
+        d = np.stack([side, np.zeros(n), np.zeros(n)], -1)
+        o, d = o.astype(np.float32), d.astype(np.float32)
+        h = compare.as_hits(acc.intersect(o, d))
+        ref = brute.intersect(v, f, o, d)
+        leak = np.isfinite(ref.t) & ~np.isfinite(h.t)
+        leaks += int(leak.sum())
+        tot += int(np.isfinite(ref.t).sum())
+        if leak.any():
+            firsts.append(f"tilt {tilt:g}: {int(leak.sum())} leaks, first origin "
+                          f"{o[leak][0].tolist()} direction {d[leak][0].tolist()}")
+    return [record("cube/depth_boundary_plate", method,
+                   "rays at constant face depth hitting a slightly tilted plate exactly at "
+                   "pixel boundaries (fragment and ray depth intervals meet in one value): "
+                   "0 leaks against the float64 brute force",
+                   f"{4 * n} rays, {tot} hits in the brute force: {leaks} leaks",
+                   leaks == 0 and tot == 4 * n, "; ".join(firsts))]
+
+
 CASES = ([watertight(m) for m in ("armadillo", "fine_sphere", "sliver_sphere")]
          + [scale_offset(*s) for s in SCALES]
-         + [cube, pixel_boundary_plate, small_sphere_around_center, degenerate, nonfinite]
+         + [cube, pixel_boundary_plate, depth_boundary_plate, small_sphere_around_center, degenerate, nonfinite]
          + [deep_pixels(k) for k in ("edge_on_stack", "shells_sorted", "shells_shuffled")]
          + [self_intersection(s) for s in SELF_CASES]
          + [resolution_extremes, tiny_scenes, budget_refusal])

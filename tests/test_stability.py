@@ -80,6 +80,23 @@ def test_no_leak_through_edges_on_pixel_boundaries(method):
 
 
 @pytest.mark.parametrize("method", METHODS)
+def test_depth_filter_keeps_fragments_that_meet_the_ray_in_one_value(method):
+    """Rays at constant face depth hit a tilted plate exactly at pixel boundaries: no leak."""
+    run(sc.depth_boundary_plate, method)
+
+
+def test_depth_boundary_plate_detects_a_depth_filter_one_ulp_too_tight():
+    """The case above can fail (pit; the A-Buffer has no depth filter): with the depth
+    intervals shrunk by one float32 ulp
+    (pad_w_rel = -1.2e-7, pad_w_abs_rel = 0) the tree's depth filter drops the hits. (Zero
+    padding still passes: the ray's and the fragment's depth are rounded consistently here;
+    the default margin, 1e-5 relative plus 1e-6 of the extent, is kept as headroom.)"""
+    rows = sc.depth_boundary_plate("pit", True, pad_w_rel=-1.2e-7, pad_w_abs_rel=0.0)
+    leaks = int(re.search(r": (\d+) leaks", rows[0]["measured"]).group(1))
+    assert not rows[0]["passed"] and leaks > 100, rows[0]["measured"]
+
+
+@pytest.mark.parametrize("method", METHODS)
 def test_small_sphere_around_the_centre(method):
     """Spheres of radius 1e-2, 1e-4 and 1e-6 of the scene around the centre: every ray from
     the centre hits at the analytic distance (the near list at work)."""
