@@ -190,3 +190,24 @@ def test_depth_0_1_64_and_closed_mirror_box(method):
 def test_scene_file_errors_name_file_and_element():
     """Missing mesh, unsupported BSDF, malformed value: errors naming file and element."""
     run(_shading().scene_files, "pit")
+
+
+def test_self_intersection_case_detects_a_missing_spawn_offset(monkeypatch):
+    """The self-intersection case can fail: spawning without Mitsuba's offset (eps = 0)
+    gives hundreds of self-hits and false occlusions on the small triangle."""
+    spawn = sc.spawn_origin
+    monkeypatch.setattr(sc, "spawn_origin", lambda p, n, d, eps=None: spawn(p, n, d, 0.0))
+    row = sc.self_intersection("small")("pit", True)[0]
+    hits = [int(x) for x in re.findall(r"(\d+) self-hits", row["measured"])]
+    assert not row["passed"] and sum(hits) > 100, row["measured"]
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_pixel_boundary_plate_detects_a_missing_pixel_padding(monkeypatch, method):
+    """The plate case can fail: built with pad_uv = 0, rays leak through edges that lie on
+    pixel boundaries (a triangle rounded to the wrong side loses its fragment there)."""
+    build = sc.ad.build
+    monkeypatch.setattr(sc.ad, "build", lambda *a, **k: build(*a, **{**k, "pad_uv": 0.0}))
+    row = sc.pixel_boundary_plate(method, True)[0]
+    leaks = int(re.search(r"(\d+) leaks", row["measured"]).group(1))
+    assert not row["passed"] and leaks > 0, row["measured"]
