@@ -38,6 +38,17 @@ NONE = 0xFFFFFFFF
 FROM_PARENT, FROM_LEFT, FROM_RIGHT = 0, 1, 2
 #: Inner blocks as real branches (``dr.if_stmt``) instead of masked straight-line code.
 BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "1") == "1"
+#: Loop form. ``flat`` (default): every iteration takes one find step (section 1-3 of
+#: ``find_body``) and then tests the candidate triangle of the lanes that have one.
+#: ``nested``: an inner loop finds each lane's next candidate, then the outer loop tests;
+#: the lanes of a SIMD packet that found theirs wait there for the others, and since the
+#: A-PIT's depth filter makes candidates rare and irregular, the wait dominates: the flat
+#: form measured 2.1x faster for ``pit`` on rays from surfaces (Happy Buddha, N = 256,
+#: 100,000 rays, 692 -> 332 ms) and the same or slightly faster for ``abuffer``
+#: (``experiments/bench_loop_form.py``). ``APIT_WALK_LOOP=nested`` keeps the old form.
+LOOP = os.environ.get("APIT_WALK_LOOP", "flat")
+if LOOP not in ("flat", "nested"):
+    raise ValueError(f"APIT_WALK_LOOP={LOOP!r}: expected 'flat' or 'nested'")
 
 
 def _tri_vertices(data, tri, active):
@@ -308,9 +319,14 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
                 x0, y0, xd, yd, *cnt)
 
     def body(*s):
-        # --- Find the next candidate triangle (cheap inner loop) ---
-        s = dr.while_loop(tuple(s), lambda *s: s[0] & (s[20] == NONE), find_body)
-        s = list(s)
+        # --- Find the next candidate triangle (one step, or an inner loop: see LOOP) ---
+        if LOOP == "flat":
+            s = list(find_body(*s))
+        elif LOOP == "nested":
+            s = dr.while_loop(tuple(s), lambda *s: s[0] & (s[20] == NONE), find_body)
+            s = list(s)
+        else:
+            raise ValueError(f"apit_drjit.walk.LOOP={LOOP!r}: expected 'flat' or 'nested'")
         active, best_t, best_prim, best_u, best_v, cand = s[0], s[13], s[14], s[15], s[16], s[20]
         # --- Watertight triangle test on it (expensive, once per outer step) ---
         test = active & (cand != NONE)
