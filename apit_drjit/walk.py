@@ -43,9 +43,10 @@ BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "1") == "1"
 #: ``nested``: an inner loop finds each lane's next candidate, then the outer loop tests;
 #: the lanes of a SIMD packet that found theirs wait there for the others, and since the
 #: A-PIT's depth filter makes candidates rare and irregular, the wait dominates: the flat
-#: form measured 2.1x faster for ``pit`` on rays from surfaces (Happy Buddha, N = 256,
-#: 100,000 rays, 692 -> 332 ms) and the same or slightly faster for ``abuffer``
-#: (``experiments/bench_loop_form.py``). ``APIT_WALK_LOOP=nested`` keeps the old form.
+#: form measured 1.8-2.6x faster for ``pit`` on rays from surfaces and shadow rays (three
+#: meshes, N = 64-256, 100,000 rays) and 0.8-1.6x, mostly within noise, for ``abuffer``
+#: (``reports/bench_loop_form.md``). ``APIT_WALK_LOOP=nested`` keeps the old form. Read
+#: when a query is traced, so a test can switch it.
 LOOP = os.environ.get("APIT_WALK_LOOP", "flat")
 if LOOP not in ("flat", "nested"):
     raise ValueError(f"APIT_WALK_LOOP={LOOP!r}: expected 'flat' or 'nested'")
