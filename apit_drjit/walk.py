@@ -280,7 +280,8 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         return new_node, new_from, fcur, fend, lo, hi, c1
 
     def find_body(*s):
-        """Cheap inner step: frusta, tree and depth filter, until a triangle to test."""
+        """One find step: next frustum, one tree move, one fragment through the depth filter
+        (the body of the flat loop; repeated until a candidate in the nested form)."""
         (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
          best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand,
          x0, y0, xd, yd) = s[:NS]
