@@ -41,36 +41,21 @@ FORMS = ("nested", "flat")
 
 def worker(mesh: str, n: int, method: str, rays: int, repeats: int) -> dict:
     import apit_drjit as ad  # first: chooses libLLVM
-    import drjit as dr
-    import numpy as np
     from apit_ref import meshes, raysets
 
     V, F, info = meshes.mesh_in_box(mesh)
     T = ad.types()
     acc = ad.build(V, F, info["center"], resolution=n, method=method)
+    from bench_queries import query_call, timed
+
     out = {}
     for name, (family, query) in SETS.items():
         o, d, tmax = raysets.FAMILIES[family]((V, F, info), rays, 0, 128)
         O, D = T.Array3f(o.T), T.Array3f(d.T)
         TM = float("inf") if tmax is None else T.Float(tmax)
-
-        def fn():
-            if query == "occluded":
-                dr.eval(acc.occluded(O, D, TM))
-            else:
-                h = acc.intersect(O, D, TM)
-                dr.eval(h.t, h.prim, h.u, h.v)
-            dr.sync_thread()
-        t0 = time.perf_counter()
-        fn()
-        first = (time.perf_counter() - t0) * 1e3
-        runs = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fn()
-            runs.append((time.perf_counter() - t0) * 1e3)
+        first, compile_ms, runs = timed(query_call(acc, query, O, D, TM), repeats)
         out[name] = dict(ms_median=statistics.median(runs), ms_min=min(runs), ms_max=max(runs),
-                         first_call_ms=first)
+                         first_call_ms=first, compile_ms=compile_ms)
     return out
 
 

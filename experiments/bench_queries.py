@@ -55,6 +55,19 @@ def machine() -> str:
     return f"{cpu_model()}, {os.cpu_count()} threads, {platform.system()} {platform.release()}"
 
 
+def query_call(acc, query: str, O, D, TM):
+    """A function that runs one evaluated, synchronised query (``"intersect"``: closest hit,
+    ``"occluded"``: any hit) of all rays through ``acc``: what the benchmarks time."""
+    def fn():
+        if query == "occluded":
+            dr.eval(acc.occluded(O, D, TM))
+        else:
+            h = acc.intersect(O, D, TM)
+            dr.eval(h.t, h.prim, h.u, h.v)
+        dr.sync_thread()
+    return fn
+
+
 def timed(fn, repeats):
     """(first-call ms, compile ms of the first call, list of later-call ms)."""
     dr.set_flag(dr.JitFlag.KernelHistory, True)
@@ -169,14 +182,7 @@ def main(argv=None):
                     O, D = ad.types().Array3f(o.T), ad.types().Array3f(d.T)
                     TM = tm if tmax is None else ad.types().Float(tm)
 
-                    def fn():
-                        if query == "occluded":
-                            dr.eval(acc.occluded(O, D, TM))
-                        else:
-                            h = acc.intersect(O, D, TM)
-                            dr.eval(h.t, h.prim, h.u, h.v)
-                        dr.sync_thread()
-                    first, comp, runs = timed(fn, args.repeats)
+                    first, comp, runs = timed(query_call(acc, query, O, D, TM), args.repeats)
                     h = acc.intersect(O, D, TM, counters=True)
                     cnt = {k: float(np.mean(np.asarray(v))) for k, v in h.counters.items()}
                     med = statistics.median(runs)
