@@ -173,8 +173,9 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     :param resolution: N, pixels per cube-face side (6 N^2 frusta in all).
     :param linear_below: ``pit`` only: pixels holding at most this many fragments are
         scanned as a plain list (each fragment through the depth filter) instead of walking
-        their tree, whose node visits cost more than they save in shallow pixels. ``0``
-        (default) is the paper's A-PIT: every pixel walks its tree.
+        their tree. ``0`` (default) is the paper's A-PIT: every pixel walks its tree. (With
+        the walk's nested loop this paid on shallow pixels; with the flat loop it measured
+        no faster than the tree on the paper's scenes: ``reports/table1.md``.)
     :param max_bytes: memory budget of the build; the estimate is checked before each
         large allocation and :class:`BudgetError` names both figures. Default:
         :func:`default_max_bytes`.

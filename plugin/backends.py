@@ -171,7 +171,8 @@ def geometry_key(scene: mi.Scene) -> tuple:
 
 #: ``apit_hybrid``: pixels holding at most this many fragments are scanned as lists, the
 #: rest walk their tree (``apit_drjit.build(..., linear_below=...)``); picked from 4 / 8 / 16 /
-#: 32 / 64 on the paper's scenes (experiments/table1.py reports it beside the paper's A-PIT).
+#: 32 / 64 on the paper's scenes with the walk's old nested loop (experiments/table1.py
+#: reports it beside the paper's A-PIT; with the flat loop it is no faster than the A-PIT).
 HYBRID_LINEAR_BELOW = 16
 
 
