@@ -43,13 +43,20 @@ BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "1") == "1"
 #: ``nested``: an inner loop finds each lane's next candidate, then the outer loop tests;
 #: the lanes of a SIMD packet that found theirs wait there for the others, and since the
 #: A-PIT's depth filter makes candidates rare and irregular, the wait dominates: the flat
-#: form measured 1.8-2.6x faster for ``pit`` on rays from surfaces and shadow rays (three
-#: meshes, N = 64-256, 100,000 rays) and 0.8-1.6x, mostly within noise, for ``abuffer``
+#: form measured 1.7-2.5x faster for ``pit`` on rays from surfaces and shadow rays (three
+#: meshes, N = 64-256, 100,000 rays) and 0.8-1.4x, mostly within noise, for ``abuffer``
 #: (``reports/bench_loop_form.md``). ``APIT_WALK_LOOP=nested`` keeps the old form. Read
 #: when a query is traced, so a test can switch it.
 LOOP = os.environ.get("APIT_WALK_LOOP", "flat")
-if LOOP not in ("flat", "nested"):
-    raise ValueError(f"APIT_WALK_LOOP={LOOP!r}: expected 'flat' or 'nested'")
+LOOP_FORMS = ("flat", "nested")
+
+
+def _check_loop(value, name: str) -> None:
+    if value not in LOOP_FORMS:
+        raise ValueError(f"{name}={value!r}: expected 'flat' or 'nested'")
+
+
+_check_loop(LOOP, "APIT_WALK_LOOP")
 
 
 def _tri_vertices(data, tri, active):
@@ -322,13 +329,11 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
 
     def body(*s):
         # --- Find the next candidate triangle (one step, or an inner loop: see LOOP) ---
+        _check_loop(LOOP, "apit_drjit.walk.LOOP")
         if LOOP == "flat":
             s = list(find_body(*s))
-        elif LOOP == "nested":
-            s = dr.while_loop(tuple(s), lambda *s: s[0] & (s[20] == NONE), find_body)
-            s = list(s)
         else:
-            raise ValueError(f"apit_drjit.walk.LOOP={LOOP!r}: expected 'flat' or 'nested'")
+            s = list(dr.while_loop(tuple(s), lambda *s: s[0] & (s[20] == NONE), find_body))
         active, best_t, best_prim, best_u, best_v, cand = s[0], s[13], s[14], s[15], s[16], s[20]
         # --- Watertight triangle test on it (expensive, once per outer step) ---
         test = active & (cand != NONE)

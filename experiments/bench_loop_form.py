@@ -6,14 +6,15 @@ Why it matters (``apit_drjit/walk.py``, ``LOOP``): in the nested form the lanes 
 packet that found their candidate wait for the packet's other lanes; the A-PIT's depth
 filter makes candidates rare and irregular, so its lanes wait most.
 
-For each mesh (in its closed box of walls, as in the tests), A-Buffer resolution N, method
-and loop form: a worker process (``APIT_WALK_LOOP`` is read when :mod:`apit_drjit.walk` is
-imported) builds the structure and times 100,000 rays of each set: ``incoherent`` (random
-inside the box, closest hit), ``surface`` (from points on the surfaces, closest hit),
-``shadow`` (from surfaces to a light, any hit); median of 3 timed calls after a warm-up
-(``dr.eval`` + ``dr.sync_thread``); compile time is the warm-up's and is not in the figure.
-The per-ray counters (frusta, nodes, fragments, tests) are the same for both forms (the
-walk is the same; ``tests/test_accel_inputs.py`` checks it).
+For each mesh (in its closed box of walls, as in the tests), A-Buffer resolution N and
+method: one build, then for each loop form (``apit_drjit.walk.LOOP``, read when a query is
+traced, so both forms run in one process on the same structure and rays) the time of
+100,000 rays of each set: ``incoherent`` (random inside the box, closest hit), ``surface``
+(from points on the surfaces, closest hit), ``shadow`` (from surfaces to a light, any hit);
+median of 3 timed calls after a warm-up (``dr.eval`` + ``dr.sync_thread``); compile time is
+the warm-up's and is not in the figure. The per-ray counters (frusta, nodes, fragments,
+tests) are the same for both forms (the walk is the same; ``tests/test_walk_loop_form.py``
+checks it).
 
 Results: ``reports/bench_loop_form.json`` (one record per cell, written as measured; a
 rerun skips cells already there) and ``reports/bench_loop_form.md``. Never asserted.
@@ -23,10 +24,7 @@ Run: ``.venv/bin/python experiments/bench_loop_form.py [--meshes bunny] [--resol
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -39,18 +37,16 @@ SETS = {"incoherent": ("random_inside", "intersect"), "surface": ("surface_rando
 FORMS = ("nested", "flat")
 
 
-def worker(mesh: str, n: int, method: str, rays: int, repeats: int) -> dict:
-    import apit_drjit as ad  # first: chooses libLLVM
-    from apit_ref import meshes, raysets
-
-    V, F, info = meshes.mesh_in_box(mesh)
-    T = ad.types()
-    acc = ad.build(V, F, info["center"], resolution=n, method=method)
+def measure(acc, scene, rays: int, repeats: int) -> dict:
+    """Per ray set: median / min / max ms of ``repeats`` timed queries after a warm-up."""
+    import apit_drjit as ad
+    from apit_ref import raysets
     from bench_queries import query_call, timed
 
+    T = ad.types()
     out = {}
     for name, (family, query) in SETS.items():
-        o, d, tmax = raysets.FAMILIES[family]((V, F, info), rays, 0, 128)
+        o, d, tmax = raysets.FAMILIES[family](scene, rays, 0, 128)
         O, D = T.Array3f(o.T), T.Array3f(d.T)
         TM = float("inf") if tmax is None else T.Float(tmax)
         first, compile_ms, runs = timed(query_call(acc, query, O, D, TM), repeats)
@@ -89,37 +85,40 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=str(REPORTS / "bench_loop_form.json"))
     ap.add_argument("--fresh", action="store_true")
-    ap.add_argument("--worker", nargs=3, metavar=("MESH", "N", "METHOD"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.worker:
-        mesh, n, method = args.worker
-        print("RESULT " + json.dumps(worker(mesh, int(n), method, args.rays, args.repeats)))
-        return
-    import apit_drjit as ad  # noqa: F401  (first: libLLVM)
+    import apit_drjit as ad  # first: chooses libLLVM
+    from apit_drjit import walk
+    from apit_ref import meshes
+
     meta = machine(ad.mitsuba_variant())
     recs = Records(Path(args.out), ("mesh", "method", "resolution", "form"), fresh=args.fresh)
-    todo = [(m, n, me, f) for m in args.meshes for n in args.resolutions for me in args.methods
-            for f in FORMS if not recs.done(mesh=m, method=me, resolution=n, form=f)]
-    print(f"{len(todo)} cells to measure ({len(recs.items)} already in {args.out})", flush=True)
+    todo = [(m, n, me) for m in args.meshes for n in args.resolutions for me in args.methods
+            if any(not recs.done(mesh=m, method=me, resolution=n, form=f) for f in FORMS)]
+    print(f"{len(todo)} structures to measure ({len(recs.items)} cells already in "
+          f"{args.out})", flush=True)
     t_all = time.perf_counter()
-    for k, (mesh, n, method, form) in enumerate(todo, 1):
-        env = dict(os.environ, APIT_WALK_LOOP=form)
-        p = subprocess.run([sys.executable, __file__, "--worker", mesh, str(n), method,
-                            "--rays", str(args.rays), "--repeats", str(args.repeats)],
-                           env=env, capture_output=True, text=True)
-        line = [x for x in p.stdout.splitlines() if x.startswith("RESULT ")]
-        if p.returncode or not line:
-            if "MeshNotFoundError" in p.stderr:
-                print(f"skipping {mesh}: mesh missing ({p.stderr.strip().splitlines()[-1]})")
+    default_form = walk.LOOP
+    for k, (mesh, n, method) in enumerate(todo, 1):
+        try:
+            V, F, info = meshes.mesh_in_box(mesh)
+        except meshes.MeshNotFoundError as e:
+            print(f"skipping {mesh}: {e}")
+            continue
+        acc = ad.build(V, F, info["center"], resolution=n, method=method)
+        for form in FORMS:
+            if recs.done(mesh=mesh, method=method, resolution=n, form=form):
                 continue
-            raise RuntimeError(f"worker {mesh} N={n} {method} {form} failed:\n{p.stderr[-3000:]}")
-        sets = json.loads(line[0][7:])
-        recs.add(dict(mesh=mesh, method=method, resolution=n, form=form, rays=args.rays,
-                      repeats=args.repeats, sets=sets, machine=meta))
-        print(f"[{k}/{len(todo)} {time.perf_counter() - t_all:5.0f} s] {mesh} N={n} {method} "
-              f"{form}: " + "  ".join(f"{s} {v['ms_median']:.0f} ms" for s, v in sets.items()),
-              flush=True)
-        write_markdown(Path(args.out).with_suffix(".md"), recs.items, meta)
+            walk.LOOP = form
+            try:
+                sets = measure(acc, (V, F, info), args.rays, args.repeats)
+            finally:
+                walk.LOOP = default_form
+            recs.add(dict(mesh=mesh, method=method, resolution=n, form=form, rays=args.rays,
+                          repeats=args.repeats, sets=sets, machine=meta))
+            print(f"[{k}/{len(todo)} {time.perf_counter() - t_all:5.0f} s] {mesh} N={n} "
+                  f"{method} {form}: "
+                  + "  ".join(f"{s} {v['ms_median']:.0f} ms" for s, v in sets.items()), flush=True)
+            write_markdown(Path(args.out).with_suffix(".md"), recs.items, meta)
     if recs.items:
         write_markdown(Path(args.out).with_suffix(".md"), recs.items, recs.items[-1]["machine"])
     print(f"wrote {args.out} and its .md")

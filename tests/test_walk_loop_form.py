@@ -3,6 +3,10 @@ earlier ``nested``) against the float64 brute force, and against each other: the
 in another loop shape gives the same hits and the same per-ray counters."""
 import apit_drjit  # noqa: F401  (first: libLLVM)
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -57,9 +61,7 @@ def test_loop_form_is_read_when_a_query_is_traced(scene, monkeypatch):
     assert "LOOP='spiral'" in str(cause)
 
 
-def test_unknown_loop_form_is_refused(monkeypatch):
-    import subprocess
-    import sys
+def test_unknown_loop_form_is_refused():
     p = subprocess.run([sys.executable, "-c", "import apit_drjit"], capture_output=True,
-                       text=True, env={**__import__("os").environ, "APIT_WALK_LOOP": "spiral"})
+                       text=True, env={**os.environ, "APIT_WALK_LOOP": "spiral"})
     assert p.returncode != 0 and "APIT_WALK_LOOP='spiral'" in p.stderr
