@@ -24,6 +24,7 @@ without them the loop state and the kernel do not contain them.
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import drjit as dr
 
@@ -57,6 +58,63 @@ def _check_loop(value, name: str) -> None:
 
 
 _check_loop(LOOP, "APIT_WALK_LOOP")
+
+
+@dataclass
+class Counters:
+    """Per-ray work counters (only in the kernel when asked for): frusta entered, tree nodes
+    arrived at, fragments examined (read through the depth filter), triangle tests."""
+    frusta: object
+    nodes: object
+    fragments: object
+    tests: object
+
+    @staticmethod
+    def zero(width: int) -> "Counters":
+        return Counters(dr.full(T.UInt32, 1, width), dr.zeros(T.UInt32, width),
+                        dr.zeros(T.UInt32, width), dr.zeros(T.UInt32, width))
+
+
+@dataclass
+class WalkState:
+    """The walk's loop state, one lane per ray (a Dr.Jit PyTree: ``dr.while_loop`` carries
+    every field).
+
+    Frustum: face ``f``, pixel ``(i, j)``, the ray's parameter range ``[t_in, t_out)`` in it
+    and its exit plane ``m_out`` (0..3, 4 = never leaves); the ray in that face's local
+    coordinates ``(x0, y0, z0) + t (xd, yd, zd)`` (z = depth). Tree walk (``pit``): ``node``
+    (-1 = none) and the direction it was reached from (``from_``). Fragment range being
+    scanned: ``[fcur, fend)``. ``cand``: the triangle waiting for its test (NONE = none).
+    Best hit so far: ``best_*`` (``best_t`` starts at ``tmax``). ``pending_jump``: the ray
+    has yet to cross the centre ball; ``steps``: frusta entered, against the cap; ``capped``:
+    the cap was reached.
+    """
+    active: object
+    f: object
+    i: object
+    j: object
+    t_in: object
+    t_out: object
+    m_out: object
+    x0: object
+    y0: object
+    z0: object
+    xd: object
+    yd: object
+    zd: object
+    node: object
+    from_: object
+    fcur: object
+    fend: object
+    best_t: object
+    best_prim: object
+    best_u: object
+    best_v: object
+    pending_jump: object
+    steps: object
+    capped: object
+    cand: object
+    counters: Counters | None = None
 
 
 def _tri_vertices(data, tri, active):
@@ -175,14 +233,13 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     steps = T.UInt32(1)
     capped = T.Bool(False)
     cap = 12 * n + 16
-    w_ = dr.width(best_t)
-    cnt = [dr.full(T.UInt32, 1, w_)] + [dr.zeros(T.UInt32, w_) for _ in range(3)] if counters else []
 
     cand = dr.full(T.UInt32, NONE, dr.width(best_t))
-    state = [active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-             best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand,
-             x0, y0, xd, yd] + cnt
-    NS = 25  # state entries before the counters
+    s0 = WalkState(active=active, f=f, i=i, j=j, t_in=t_in, t_out=t_out, m_out=m_out,
+                   x0=x0, y0=y0, z0=z0, xd=xd, yd=yd, zd=zd, node=node, from_=from_,
+                   fcur=fcur, fend=fend, best_t=best_t, best_prim=best_prim, best_u=best_u,
+                   best_v=best_v, pending_jump=pending_jump, steps=steps, capped=capped,
+                   cand=cand, counters=Counters.zero(dr.width(best_t)) if counters else None)
 
     def depth_interval(t_in, t_out, best_t, z0, zd):
         t_hi = dr.minimum(t_out, best_t)
@@ -286,57 +343,55 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
                              T.UInt32(FROM_PARENT))
         return new_node, new_from, fcur, fend, lo, hi, c1
 
-    def find_body(*s):
+    def find_body(s: WalkState) -> WalkState:
         """One find step: next frustum, one tree move, one fragment through the depth filter
         (the body of the flat loop; repeated until a candidate in the nested form)."""
-        (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-         best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand,
-         x0, y0, xd, yd) = s[:NS]
-        cnt = list(s[NS:])
-        c0 = cnt[0] if counters else T.UInt32(0)
-        c1 = cnt[1] if counters else T.UInt32(0)
+        c0 = s.counters.frusta if counters else T.UInt32(0)
+        c1 = s.counters.nodes if counters else T.UInt32(0)
 
         # --- 1. Next frustum, when this one has nothing left to examine ---
-        idle = active & (cand == NONE) & (fcur >= fend) & (node < 0)
-        (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend, pending_jump,
-         steps, capped, _, c0, x0, y0, xd, yd) = if_(
-            idle, next_frustum, active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur,
-            fend, pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd)
-        lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
+        idle = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node < 0)
+        (s.active, s.f, s.i, s.j, s.t_in, s.t_out, s.m_out, s.z0, s.zd, s.node, s.from_,
+         s.fcur, s.fend, s.pending_jump, s.steps, s.capped, _, c0,
+         s.x0, s.y0, s.xd, s.yd) = if_(
+            idle, next_frustum, s.active, s.f, s.i, s.j, s.t_in, s.t_out, s.m_out, s.z0, s.zd,
+            s.node, s.from_, s.fcur, s.fend, s.pending_jump, s.steps, s.capped, s.best_t, c0,
+            s.x0, s.y0, s.xd, s.yd)
+        lo, hi = depth_interval(s.t_in, s.t_out, s.best_t, s.z0, s.zd)
 
         # --- 2. One step of the pre-order walk of the pixel's tree (pit) ---
         if pit:
-            tstep = active & (cand == NONE) & (fcur >= fend) & (node >= 0)
-            node, from_, fcur, fend, _, _, c1 = if_(tstep, tree_step, node, from_, fcur, fend, lo, hi, c1)
+            tstep = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node >= 0)
+            s.node, s.from_, s.fcur, s.fend, _, _, c1 = if_(
+                tstep, tree_step, s.node, s.from_, s.fcur, s.fend, lo, hi, c1)
 
         # --- 3. Examine one fragment: depth filter (pit) -> candidate triangle ---
-        has = active & (cand == NONE) & (fcur < fend)
+        has = s.active & (s.cand == NONE) & (s.fcur < s.fend)
         if pit:
-            wlo = dr.gather(T.Float, data.frag_wmin, fcur, has)
-            whi = dr.gather(T.Float, data.frag_wmax, fcur, has)
+            wlo = dr.gather(T.Float, data.frag_wmin, s.fcur, has)
+            whi = dr.gather(T.Float, data.frag_wmax, s.fcur, has)
             test = has & (wlo <= hi) & (whi >= lo)
         else:
             test = has
-        cand = dr.select(test, dr.gather(T.UInt32, data.frag_tri, fcur, test), cand)
-        fcur = dr.select(has, fcur + 1, fcur)
+        s.cand = dr.select(test, dr.gather(T.UInt32, data.frag_tri, s.fcur, test), s.cand)
+        s.fcur = dr.select(has, s.fcur + 1, s.fcur)
         if counters:
-            cnt[0], cnt[1] = c0, c1
-            cnt[2] = cnt[2] + (dr.select(has, 1, 0))
-            cnt[3] = cnt[3] + (dr.select(test, 1, 0))
-        return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
-                best_t, best_prim, best_u, best_v, pending_jump, steps, capped, cand,
-                x0, y0, xd, yd, *cnt)
+            s.counters.frusta, s.counters.nodes = c0, c1
+            s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)
+            s.counters.tests = s.counters.tests + dr.select(test, 1, 0)
+        return s
 
-    def body(*s):
+    def body(s: WalkState):
         # --- Find the next candidate triangle (one step, or an inner loop: see LOOP) ---
         _check_loop(LOOP, "apit_drjit.walk.LOOP")
         if LOOP == "flat":
-            s = list(find_body(*s))
+            s = find_body(s)
         else:
-            s = list(dr.while_loop(tuple(s), lambda *s: s[0] & (s[20] == NONE), find_body))
-        active, best_t, best_prim, best_u, best_v, cand = s[0], s[13], s[14], s[15], s[16], s[20]
+            (s,) = dr.while_loop((s,), lambda s: s.active & (s.cand == NONE),
+                                 lambda s: (find_body(s),))
         # --- Watertight triangle test on it (expensive, once per outer step) ---
-        test = active & (cand != NONE)
+        test = s.active & (s.cand != NONE)
+        cand = s.cand
 
         def tri_test(active, best_t, best_prim, best_u, best_v):
             ok = cand != NONE
@@ -347,15 +402,16 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             return (active, dr.select(hit, t, best_t), dr.select(hit, cand, best_prim),
                     dr.select(hit, u, best_u), dr.select(hit, v, best_v))
 
-        s[0], s[13], s[14], s[15], s[16] = if_(test, tri_test, active, best_t, best_prim, best_u, best_v)
-        s[20] = dr.select(test, T.UInt32(NONE), cand)
-        return tuple(s)
+        s.active, s.best_t, s.best_prim, s.best_u, s.best_v = if_(
+            test, tri_test, s.active, s.best_t, s.best_prim, s.best_u, s.best_v)
+        s.cand = dr.select(test, T.UInt32(NONE), cand)
+        return (s,)
 
-    out = dr.while_loop(tuple(state), lambda *s: s[0], body)
-    best_t, best_prim, best_u, best_v = out[13:17]
-    capped = out[19]
-    miss = best_prim == NONE
-    res = dict(t=dr.select(miss, INF, best_t), prim=best_prim, u=best_u, v=best_v, capped=capped)
+    (out,) = dr.while_loop((s0,), lambda s: s.active, body)
+    miss = out.best_prim == NONE
+    res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
+               v=out.best_v, capped=out.capped)
     if counters:
-        res.update(frusta=out[NS], nodes=out[NS + 1], fragments=out[NS + 2], tests=out[NS + 3])
+        res.update(frusta=out.counters.frusta, nodes=out.counters.nodes,
+                   fragments=out.counters.fragments, tests=out.counters.tests)
     return res
