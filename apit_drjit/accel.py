@@ -22,12 +22,28 @@ import drjit as dr
 import numpy as np
 
 from . import fragments as _frag
+from .node_lists import build_node_lists
+from .occupancy import build_occupancy
 from .trees import build_pit
 from .variant import backend, types
 from .walk import NONE, query
+from .walk_fast import query_fast
 
 T = types()
-METHODS = ("pit", "abuffer")
+#: ``abuffer`` and ``pit``: the paper's two structures; ``fast``: this project's A-PIT
+#: beyond the paper (depth-slice tile skipping and sorted node lists, :mod:`.walk_fast`).
+METHODS = ("pit", "abuffer", "fast")
+COUNTERS = ("frusta", "nodes", "fragments", "tests", "iterations")
+
+
+@dataclass(frozen=True)
+class FastOptions:
+    """Which of the ``fast`` method's ideas are on (each can be switched off to measure
+    what it buys): ``skip``, empty-space skipping over depth-slice tiles (:mod:`.occupancy`);
+    ``sorted_lists``, node lists sorted by interval start / end with early exit
+    (:mod:`.node_lists`)."""
+    skip: bool = True
+    sorted_lists: bool = True
 MAX_RESOLUTION = 16384
 
 
@@ -98,24 +114,28 @@ class Accel:
         and ``tests`` (triangle tests); without, the kernel does not compute them.
         """
         o, d, tm = self._rays(origins, directions, tmax)
-        r = query(self, o, d, tm, any_hit=False, counters=counters)
+        r = self._query(o, d, tm, any_hit=False, counters=counters)
         prim = dr.select(r["prim"] == NONE, T.Int32(-1), T.Int32(r["prim"]))
-        cnt = {k: r[k] for k in ("frusta", "nodes", "fragments", "tests") if k in r}
+        cnt = {k: r[k] for k in COUNTERS if k in r}
         return Hits(r["t"], prim, r["u"], r["v"], r["capped"], cnt)
 
     def occluded(self, origins, directions, tmax=float("inf")):
         """True where the ray hits anything with ``0 < t < tmax`` (stops at the first hit)."""
         o, d, tm = self._rays(origins, directions, tmax)
-        r = query(self, o, d, tm, any_hit=True, counters=False)
+        r = self._query(o, d, tm, any_hit=True, counters=False)
         return r["prim"] != NONE
 
     def occluded_counted(self, origins, directions, tmax=float("inf")):
         """:meth:`occluded` plus its per-ray counters: ``(Bool, {frusta, nodes, fragments,
         tests})``, the counters as in :meth:`intersect` (counted up to the first hit)."""
         o, d, tm = self._rays(origins, directions, tmax)
-        r = query(self, o, d, tm, any_hit=True, counters=True)
-        cnt = {k: r[k] for k in ("frusta", "nodes", "fragments", "tests")}
+        r = self._query(o, d, tm, any_hit=True, counters=True)
+        cnt = {k: r[k] for k in COUNTERS if k in r}
         return r["prim"] != NONE, cnt
+
+    def _query(self, o, d, tm, any_hit: bool, counters: bool) -> dict:
+        walk = query_fast if self.method == "fast" else query
+        return walk(self, o, d, tm, any_hit=any_hit, counters=counters)
 
     def __repr__(self):
         s = self.stats
@@ -164,7 +184,7 @@ def _validate(vertices, faces, center, resolution, method):
 def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *,
           max_bytes: int | None = None, nonfinite: str = "error", pad_uv: float = 2e-5,
           pad_w_rel: float = 1e-5, pad_w_abs_rel: float = 1e-6, near_rel: float = 1e-4,
-          linear_below: int = 0) -> Accel:
+          linear_below: int = 0, fast: FastOptions | None = None) -> Accel:
     """Build the A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
 
     :param vertices: float32 (V, 3) world positions.
@@ -184,6 +204,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     :param pad_uv: padding of pixel bounds in face coordinates (face spans 2).
     :param pad_w_rel: relative padding of fragment (and ray) depth intervals.
     :param pad_w_abs_rel: absolute padding of depth intervals, as a fraction of the extent.
+    :param fast: ``method="fast"`` only: :class:`FastOptions` (default: every idea on).
     :param near_rel: triangles reaching within ``near_rel * extent`` of the centre
         (extent: largest vertex distance from it) go to the near list.
 
@@ -198,6 +219,9 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     if linear_below and method != "pit":
         raise ValueError(f"linear_below={linear_below} applies to method 'pit' only, "
                          f"not {method!r}")
+    if fast is not None and method != "fast":
+        raise ValueError(f"fast={fast!r} applies to method 'fast' only, not {method!r}")
+    fast = FastOptions() if (method == "fast" and fast is None) else fast
     n = int(resolution)
     max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
     nt = len(f)
@@ -301,9 +325,17 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         t0 = time.perf_counter()
         tr = build_pit(frag_pixel, wmin, wmax, count, offset, npix)
         o = tr.order
-        acc.frag_tri = dr.gather(T.UInt32, frag_tri, o)
-        acc.frag_wmin = dr.gather(T.Float, wmin, o)
-        acc.frag_wmax = dr.gather(T.Float, wmax, o)
+        if method == "fast" and fast.sorted_lists:
+            acc.lists = build_node_lists(frag_tri, wmin, wmax, o, tr.node_of, tr.frag_begin)
+            acc.frag_tri, acc.frag_wmin, acc.frag_wmax = (
+                acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax)
+        else:
+            acc.frag_tri = dr.gather(T.UInt32, frag_tri, o)
+            acc.frag_wmin = dr.gather(T.Float, wmin, o)
+            acc.frag_wmax = dr.gather(T.Float, wmax, o)
+            if method == "fast":
+                from .node_lists import NodeLists
+                acc.lists = NodeLists(acc.frag_tri, acc.frag_wmin, acc.frag_wmax, 0)
         acc.entry, acc.disc, acc.left, acc.right, acc.parent = tr.entry, tr.disc, tr.left, tr.right, tr.parent
         acc.node_begin, acc.node_count, acc.node_depth = tr.frag_begin, tr.frag_count, tr.depth
         # The node-sorted arrays are pixel-contiguous too (trees.py), so the A-Buffer's
@@ -320,6 +352,15 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         dr.eval(acc.frag_tri, acc.frag_wmin, acc.frag_wmax)
         dr.sync_thread()
         phases["trees"] = (time.perf_counter() - t0) * 1e3
+        occ_bytes = 0
+        if method == "fast":
+            acc.fast = fast
+            if fast.skip:
+                t0 = time.perf_counter()
+                acc.occupancy = build_occupancy(frag_pixel, wmin, wmax, n)
+                occ_bytes = acc.occupancy.nbytes
+                dr.sync_thread()
+                phases["occupancy"] = (time.perf_counter() - t0) * 1e3
         nnodes = int(dr.count(tr.frag_count > 0)[0]) if nfrag else 0
         # Per-pixel tree height = 1 + deepest node of the pixel.
         heights = dr.zeros(T.UInt32, npix)
@@ -331,7 +372,11 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
                      mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
                      insertion_order="increasing triangle index within each pixel",
                      linear_below=int(linear_below))
-        nbytes = nfrag * 12 + npix * 12 + nnodes * 24
+        nbytes = nfrag * 12 + npix * 12 + nnodes * 24 + occ_bytes
+        if method == "fast":
+            nbytes += nfrag * 12 if fast.sorted_lists else 0
+            stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,
+                                   levels=acc.occupancy.top + 1 if fast.skip else 1))
     # Dr.Jit refuses a gather from an empty array even in masked-off lanes: an empty scene
     # (or one with no fragments) gets one entry that no pixel or near list refers to.
     for name, fill in (("px", 0.0), ("py", 0.0), ("pz", 0.0), ("frag_tri", 0),

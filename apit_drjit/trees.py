@@ -45,6 +45,7 @@ class PitTrees:
     depth: object
     entry: object
     order: object  # permutation: node-sorted position -> pixel-sorted fragment index
+    node_of: object = None  # node of each pixel-sorted fragment (UInt32)
 
 
 def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
@@ -141,4 +142,4 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
     depth_n = dr.gather(T.UInt32, depth, ids)
     entry_i = dr.select(entry != NONE, T.Int32(entry), T.Int32(-1))
     dr.eval(order, fcount, fbegin, left, right, par, disc_n, depth_n, entry_i)
-    return PitTrees(disc_n, left, right, par, fbegin, fcount, depth_n, entry_i, order)
+    return PitTrees(disc_n, left, right, par, fbegin, fcount, depth_n, entry_i, order, node_of)

@@ -30,7 +30,7 @@ import drjit as dr
 
 from .cube import (comp, dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
                    to_face)
-from .triangle import intersect_triangle, ray_setup
+from .triangle import RaySetup, intersect_triangle, ray_setup
 from .variant import types
 
 T = types()
@@ -127,15 +127,32 @@ def _tri_vertices(data, tri, active):
     return out
 
 
-def query(data, o, d, tmax, any_hit: bool, counters: bool):
-    """Closest hit (``any_hit=False``) or first hit of rays ``o + t d``, ``0 < t < tmax``.
+@dataclass
+class Start:
+    """What every walk shares before its loop (:func:`start`): the ray's validity and
+    triangle-test setup, the best hit after the near list, and the centre ball crossing
+    (``tb0 < tb1``: where the ray enters / leaves the ball; ``t_c``, ``perp``: the ray's
+    closest approach to the centre), the walk's first point ``q_start`` at ``t_start``."""
+    q0: object
+    d: object
+    valid: object
+    rs: RaySetup
+    active: object
+    best_t: object
+    best_prim: object
+    best_u: object
+    best_v: object
+    t_c: object
+    perp: object
+    tb0: object
+    tb1: object
+    pending_jump: object
+    q_start: object
+    t_start: object
 
-    ``data`` is an :class:`apit_drjit.accel.Accel`'s array bundle. Returns a dict of
-    Dr.Jit arrays: ``t``, ``prim`` (UInt32, NONE on a miss), ``u``, ``v``, ``capped``
-    and, with ``counters``, ``frusta``, ``nodes``, ``fragments``, ``tests``.
-    """
-    n = data.resolution
-    pit = data.method == "pit"
+
+def start(data, o, d, tmax, any_hit: bool) -> Start:
+    """Ray validity, the near list (tested first, by every ray) and the centre ball."""
     c = data.center_o
     q0 = o - c
     dd = dr.squared_norm(d)
@@ -184,22 +201,69 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     q_start = dr.select(start_in_ball, dr.fma(d, tb1 - t_c, perp), q0)
     t_start = dr.select(start_in_ball, tb1, 0.0)
     active = active & (t_start < best_t)
+    return Start(q0, d, valid, rs, active, best_t, best_prim, best_u, best_v, t_c, perp,
+                 tb0, tb1, pending_jump, q_start, t_start)
 
-    def frustum_exit(i, j, t_in, x0, y0, z0, xd, yd, zd):
-        """(t_out, exit plane 0..3 or 4) of pixel (i, j) of the face in whose local
-        coordinates the ray is ``(x0, y0, z0) + t (xd, yd, zd)``."""
+
+def frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd):
+    """``(t_out, exit plane 0..3 or 4 = never)`` of the frustum ``[u0, u1] x [v0, v1]`` of
+    the face in whose local coordinates the ray is ``(x0, y0, z0) + t (xd, yd, zd)``;
+    ``t_out >= t_in``. Bounds from :func:`.cube.pixel_bounds` (a tile's are its border
+    pixels'), so neighbours compute the same crossing parameter."""
+    P0 = pixel_planes(x0, y0, z0, u0, u1, v0, v1)
+    Pd = pixel_planes(xd, yd, zd, u0, u1, v0, v1)
+    t_out = T.Float(INF)
+    m_out = T.UInt32(4)
+    for m in range(4):
+        tm = dr.select(Pd[m] < 0, -P0[m] / Pd[m], INF)
+        better = tm < t_out
+        t_out = dr.select(better, tm, t_out)
+        m_out = dr.select(better, T.UInt32(m), m_out)
+    return dr.maximum(t_out, t_in), m_out
+
+
+def depth_interval(data, t_in, t_out, best_t, z0, zd):
+    """The ray's depth range ``[lo, hi]`` over ``[t_in, min(t_out, best_t)]`` (depth
+    ``z0 + t zd``, linear in t), padded as the fragments' intervals are."""
+    t_hi = dr.minimum(t_out, best_t)
+    wa = dr.fma(t_in, zd, z0)
+    wb = dr.select(dr.isinf(t_hi), dr.select(zd > 0, INF, dr.select(zd < 0, -INF, z0)),
+                   dr.fma(t_hi, zd, z0))
+    lo, hi = dr.minimum(wa, wb), dr.maximum(wa, wb)
+    pad = data.pad_w_rel * dr.maximum(dr.abs(lo), dr.abs(hi)) + data.pad_w_abs
+    return lo - pad, hi + pad
+
+
+# No in-place operators (``a |= b``) inside branch functions: Dr.Jit arrays are
+# mutated in place, which would leak into the masked-select form below.
+def if_(cond, fn, *args):
+    """Symbolic branch: Dr.Jit's LLVM backend really skips it for SIMD packets whose
+    lanes are all False (measured 20x faster than a masked select on a rare branch)."""
+    if BRANCHES:
+        return dr.if_stmt(args=args, cond=cond, true_fn=fn, false_fn=lambda *a: a)
+    new = fn(*args)
+    return tuple(dr.select(cond, b, a) for a, b in zip(args, new))
+
+
+def query(data, o, d, tmax, any_hit: bool, counters: bool):
+    """Closest hit (``any_hit=False``) or first hit of rays ``o + t d``, ``0 < t < tmax``.
+
+    ``data`` is an :class:`apit_drjit.accel.Accel`'s array bundle. Returns a dict of
+    Dr.Jit arrays: ``t``, ``prim`` (UInt32, NONE on a miss), ``u``, ``v``, ``capped``
+    and, with ``counters``, ``frusta``, ``nodes``, ``fragments``, ``tests``.
+    """
+    n = data.resolution
+    pit = data.method == "pit"
+    st = start(data, o, d, tmax, any_hit)
+    q0, rs, active = st.q0, st.rs, st.active
+    best_t, best_prim, best_u, best_v = st.best_t, st.best_prim, st.best_u, st.best_v
+    t_c, perp, tb0, tb1 = st.t_c, st.perp, st.tb0, st.tb1
+    pending_jump, q_start, t_start = st.pending_jump, st.q_start, st.t_start
+
+    def pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd):
         u0, u1 = pixel_bounds(i, n)
         v0, v1 = pixel_bounds(j, n)
-        P0 = pixel_planes(x0, y0, z0, u0, u1, v0, v1)
-        Pd = pixel_planes(xd, yd, zd, u0, u1, v0, v1)
-        t_out = T.Float(INF)
-        m_out = T.UInt32(4)
-        for m in range(4):
-            tm = dr.select(Pd[m] < 0, -P0[m] / Pd[m], INF)
-            better = tm < t_out
-            t_out = dr.select(better, tm, t_out)
-            m_out = dr.select(better, T.UInt32(m), m_out)
-        return dr.maximum(t_out, t_in), m_out
+        return frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
 
     def enter_point(q):
         f = dominant_face(q)
@@ -210,7 +274,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     t_in = T.Float(t_start)
     x0, y0, z0 = to_face(q0, f)
     xd, yd, zd = to_face(d, f)
-    t_out, m_out = frustum_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
+    t_out, m_out = pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
     pixel = (f * n + j) * n + i
     linear = int(getattr(data, "linear_below", 0)) if pit else 0
     if pit:
@@ -240,25 +304,6 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
                    fcur=fcur, fend=fend, best_t=best_t, best_prim=best_prim, best_u=best_u,
                    best_v=best_v, pending_jump=pending_jump, steps=steps, capped=capped,
                    cand=cand, counters=Counters.zero(dr.width(best_t)) if counters else None)
-
-    def depth_interval(t_in, t_out, best_t, z0, zd):
-        t_hi = dr.minimum(t_out, best_t)
-        wa = dr.fma(t_in, zd, z0)
-        wb = dr.select(dr.isinf(t_hi), dr.select(zd > 0, INF, dr.select(zd < 0, -INF, z0)),
-                       dr.fma(t_hi, zd, z0))
-        lo, hi = dr.minimum(wa, wb), dr.maximum(wa, wb)
-        pad = data.pad_w_rel * dr.maximum(dr.abs(lo), dr.abs(hi)) + data.pad_w_abs
-        return lo - pad, hi + pad
-
-    # No in-place operators (``a |= b``) inside branch functions: Dr.Jit arrays are
-    # mutated in place, which would leak into the masked-select form below.
-    def if_(cond, fn, *args):
-        """Symbolic branch: Dr.Jit's LLVM backend really skips it for SIMD packets whose
-        lanes are all False (measured 20x faster than a masked select on a rare branch)."""
-        if BRANCHES:
-            return dr.if_stmt(args=args, cond=cond, true_fn=fn, false_fn=lambda *a: a)
-        new = fn(*args)
-        return tuple(dr.select(cond, b, a) for a, b in zip(args, new))
 
     def next_frustum(active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
                      pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd):
@@ -292,14 +337,14 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
                                               x0, y0, z0, xd, yd, zd)
         pending_jump = pending_jump & (~(step & jump))
         t_in = dr.select(step, t_next, t_in)
-        n_t_out, n_m = frustum_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
+        n_t_out, n_m = pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
         t_out = dr.select(step, n_t_out, t_out)
         m_out = dr.select(step, n_m, m_out)
         steps = steps + (dr.select(step, 1, 0))
         pixel = (f * n + j) * n + i
         if pit:
             # Per-pixel depth bounds: skip the tree when nothing can overlap.
-            lo, hi = depth_interval(t_in, t_out, best_t, z0, zd)
+            lo, hi = depth_interval(data, t_in, t_out, best_t, z0, zd)
             plo = dr.gather(T.Float, data.pix_wlo, pixel, step)
             phi = dr.gather(T.Float, data.pix_whi, pixel, step)
             enter = step & (plo <= hi) & (phi >= lo)
@@ -357,7 +402,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             idle, next_frustum, s.active, s.f, s.i, s.j, s.t_in, s.t_out, s.m_out, s.z0, s.zd,
             s.node, s.from_, s.fcur, s.fend, s.pending_jump, s.steps, s.capped, s.best_t, c0,
             s.x0, s.y0, s.xd, s.yd)
-        lo, hi = depth_interval(s.t_in, s.t_out, s.best_t, s.z0, s.zd)
+        lo, hi = depth_interval(data, s.t_in, s.t_out, s.best_t, s.z0, s.zd)
 
         # --- 2. One step of the pre-order walk of the pixel's tree (pit) ---
         if pit:

@@ -1,0 +1,66 @@
+"""Sorted node lists of the ``fast`` method: each PIT node's fragments twice, once by
+interval start and once by interval end, as in a centred interval tree.
+
+Every fragment stored at a node with discriminant ``d`` contains ``d`` (the PIT's
+invariant, :mod:`.trees`). For a ray depth range ``[lo, hi]`` in that pixel:
+
+* ``hi < d``: a fragment overlaps iff ``wmin <= hi``; scanned by increasing ``wmin`` the
+  scan stops at the first ``wmin > hi`` (list A);
+* ``lo > d``: a fragment overlaps iff ``wmax >= lo``; scanned by decreasing ``wmax`` the
+  scan stops at the first ``wmax < lo`` (list B);
+* ``lo <= d <= hi``: every fragment of the node overlaps.
+
+So a node costs its overlapping fragments plus at most one. The stop rules hold for any
+``[lo, hi]`` because each list is sorted; which list is chosen only changes how early the
+scan stops, never what is found.
+
+Layout: fragment arrays of length ``2 F``: ``[0, F)`` is list A, ``[F, 2F)`` list B, each
+node-contiguous with the same ranges as the PIT's node-sorted arrays (node ``k`` at
+``node_begin[k] .. + node_count[k]`` in A, ``F + node_begin[k] ..`` in B). Each list's
+order inside a node is a stable sort, so the layout depends on the input only.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+
+from .variant import types
+
+T = types()
+
+
+@dataclass
+class NodeLists:
+    frag_tri: object   # UInt32, 2F
+    frag_wmin: object  # Float, 2F
+    frag_wmax: object  # Float, 2F
+    half: int          # F (offset of list B)
+
+
+def build_node_lists(frag_tri, wmin, wmax, order, node_of, node_begin) -> NodeLists:
+    """``frag_tri, wmin, wmax``: pixel-sorted fragments; ``order``: the PIT's node-sorted
+    position -> pixel-sorted index; ``node_of``: node of each pixel-sorted fragment;
+    ``node_begin``: first node-sorted position of each node."""
+    nf = dr.width(order)
+    if nf == 0:
+        z = dr.zeros(T.UInt32, 0)
+        return NodeLists(z, dr.zeros(T.Float, 0), dr.zeros(T.Float, 0), 0)
+    # Key of each node-sorted position: the start of its node's range (monotone in the
+    # position, equal inside a node), so a stable sort by it restores the node ranges.
+    range_key = dr.gather(T.UInt32, node_begin, dr.gather(T.UInt32, node_of, order))
+    lo = dr.gather(T.Float, wmin, order)
+    hi = dr.gather(T.Float, wmax, order)
+    dr.eval(range_key, lo, hi)
+    out = []
+    for key in (lo, -hi):  # A: by wmin ascending; B: by wmax descending
+        p = dr.argsort(key)  # stable
+        p = dr.gather(T.UInt32, p, dr.argsort(dr.gather(T.UInt32, range_key, p)))
+        out.append(dr.gather(T.UInt32, order, p))
+    src = dr.zeros(T.UInt32, 2 * nf)
+    dr.scatter(src, out[0], dr.arange(T.UInt32, nf))
+    dr.scatter(src, out[1], nf + dr.arange(T.UInt32, nf))
+    res = NodeLists(dr.gather(T.UInt32, frag_tri, src), dr.gather(T.Float, wmin, src),
+                    dr.gather(T.Float, wmax, src), nf)
+    dr.eval(res.frag_tri, res.frag_wmin, res.frag_wmax)
+    return res

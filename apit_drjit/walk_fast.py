@@ -1,0 +1,336 @@
+"""Ray queries of the ``fast`` method: the A-PIT walk with empty-space skipping over
+pixel tiles and early-exit node lists (this project's structure beyond the paper).
+
+The same exact answer as :mod:`.walk` (closest hit in ``(0, tmax)``, or any hit), in fewer
+loop steps. One flat symbolic loop; each iteration a lane may:
+
+1. **Move or descend** (when it has nothing left to examine). At tile level ``lvl`` the
+   lane looks at the tile of ``2^lvl x 2^lvl`` pixels holding its pixel: the ray's depth
+   range over its stretch ``[t_in, t_exit)`` inside the tile (``t_exit`` from the tile's
+   four border planes, the same planes as its border pixels') against the tile's depth-
+   slice mask (:mod:`.occupancy`). No common slice: the ray leaps to ``t_exit``, into the
+   neighbouring pixel across the exit plane, and climbs one level (``lvl + 1``, at most the
+   whole face). A common slice at ``lvl > 0``: it descends one level, same place. At level 0
+   the pixel is entered: its tree root is loaded, and when the pixel is done the ray leaves
+   it across its exit plane and climbs to level 1. (Hierarchical "Hi-Z" traversal, here on
+   the cube's frusta.)
+2. **One move of the pixel's tree walk** (the PIT's stackless pre-order walk). On arriving
+   at a node it picks that node's list (:mod:`.node_lists`): by ``wmin`` ascending when the
+   ray's depth range lies below the node's discriminant, by ``wmax`` descending when above,
+   and either when it straddles it.
+3. **Examine one fragment**: it is a candidate when its depth interval overlaps the ray's;
+   the first fragment past the sorted list's stop rule ends the node's scan.
+4. **Test the candidate triangle** (watertight, :mod:`.triangle`).
+
+Why skipping is exact: a skipped tile has no fragment whose (padded) depth interval meets
+the ray's depth range there, and every triangle the ray can hit inside the tile's frusta
+has a fragment in some pixel of the tile whose interval holds the hit's depth. Where the
+ray leaves a tile at a corner, the neighbour is chosen from the exit point; rounding there
+puts the ray at most float32 error away from the pixel's border, inside its padding (the
+same argument as :mod:`.walk`'s face crossing). The near list and the centre ball are
+handled exactly as in :mod:`.walk` (:func:`.walk.start`).
+
+Options (``Accel.fast``, set by ``build(..., method="fast", skip=..., sorted_lists=...)``)
+switch each idea off for measurement: without ``skip`` the walk moves pixel by pixel and
+uses the pixel's exact depth bounds, as ``pit`` does; without ``sorted_lists`` each node's
+fragments are scanned whole, as ``pit`` does.
+
+Counters: ``frusta`` (moves: tiles leapt and pixels left, the first frustum included),
+``nodes``, ``fragments`` (examined), ``tests``, and ``iterations`` (loop iterations the ray
+was active in: what the time follows).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+
+from .cube import dominant_face, face_axes, pixel_bounds, pixel_index_1d, pixel_of_face, to_face
+from .occupancy import wanted_bits
+from .triangle import intersect_triangle
+from .variant import types
+from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, _tri_vertices, depth_interval,
+                   frustum_exit, if_, start)
+
+T = types()
+#: Node-list scan modes: every fragment through the depth filter; stop at the first
+#: ``wmin > hi`` (list A); stop at the first ``wmax < lo`` (list B).
+SCAN_ALL, SCAN_BELOW, SCAN_ABOVE = 0, 1, 2
+
+
+@dataclass
+class FastCounters:
+    frusta: object
+    nodes: object
+    fragments: object
+    tests: object
+    iterations: object
+
+    @staticmethod
+    def zero(width: int) -> "FastCounters":
+        return FastCounters(*(dr.zeros(T.UInt32, width) for _ in range(5)))
+
+
+@dataclass
+class FastState:
+    """Loop state, one lane per ray. Position: face ``f``, pixel ``(i, j)``, tile level
+    ``lvl``, ray parameter ``t_in`` where the ray entered its current tile / pixel; the ray
+    in face-local coordinates ``(x0, y0, z0) + t (xd, yd, zd)``. ``loaded``: the pixel
+    ``(i, j)`` is being examined, over ``[t_in, t_out)``, leaving across plane ``m_out``.
+    Tree walk: ``node`` (-1 = none), ``from_``; fragment scan ``[fcur, fend)`` with stop rule
+    ``mode``; ``cand``: triangle waiting for its test. Best hit ``best_*``; ``pending_jump``,
+    ``steps`` (moves, against the cap), ``capped`` as in :class:`.walk.WalkState`."""
+    active: object
+    f: object
+    i: object
+    j: object
+    lvl: object
+    t_in: object
+    x0: object
+    y0: object
+    z0: object
+    xd: object
+    yd: object
+    zd: object
+    loaded: object
+    t_out: object
+    m_out: object
+    node: object
+    from_: object
+    fcur: object
+    fend: object
+    mode: object
+    cand: object
+    best_t: object
+    best_prim: object
+    best_u: object
+    best_v: object
+    pending_jump: object
+    steps: object
+    capped: object
+    counters: FastCounters | None = None
+
+
+def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
+    """As :func:`.walk.query`, for an :class:`~apit_drjit.accel.Accel` of method ``fast``;
+    with ``counters`` also ``iterations``."""
+    n = data.resolution
+    opts = data.fast
+    skip = opts.skip
+    sorted_lists = opts.sorted_lists
+    top = data.occupancy.top if skip else 0
+    st = start(data, o, d, tmax, any_hit)
+    q0, rs = st.q0, st.rs
+    t_c, perp, tb0, tb1 = st.t_c, st.perp, st.tb0, st.tb1
+    cap = 12 * n + 16
+    half = data.lists.half
+    width = dr.width(st.best_t)
+
+    f = dominant_face(st.q_start)
+    i, j = pixel_of_face(st.q_start, f, n)
+    x0, y0, z0 = to_face(q0, f)
+    xd, yd, zd = to_face(d, f)
+    s0 = FastState(
+        active=st.active, f=f, i=i, j=j, lvl=dr.zeros(T.UInt32, width), t_in=T.Float(st.t_start),
+        x0=x0, y0=y0, z0=z0, xd=xd, yd=yd, zd=zd, loaded=dr.zeros(T.Bool, width),
+        t_out=dr.zeros(T.Float, width), m_out=dr.zeros(T.UInt32, width),
+        node=dr.full(T.Int32, -1, width), from_=dr.zeros(T.UInt32, width),
+        fcur=dr.zeros(T.UInt32, width), fend=dr.zeros(T.UInt32, width),
+        mode=dr.zeros(T.UInt32, width), cand=dr.full(T.UInt32, NONE, width),
+        best_t=st.best_t, best_prim=st.best_prim, best_u=st.best_u, best_v=st.best_v,
+        pending_jump=st.pending_jump, steps=dr.zeros(T.UInt32, width),
+        capped=dr.zeros(T.Bool, width),
+        counters=FastCounters.zero(width) if counters else None)
+
+    def tile_bounds(idx, lvl):
+        """Pixel range ``[a, b)`` of the tile of level ``lvl`` holding pixel ``idx``."""
+        a = (idx >> lvl) << lvl
+        b = dr.minimum(a + (T.UInt32(1) << lvl), n)
+        return a, b
+
+    def move(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
+             c0, best_t, a_i, b_i, a_j, b_j, t_exit, m):
+        """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``: stop,
+        or enter the neighbouring pixel (or jump the centre ball) and climb one level."""
+        jump = pending_jump & (t_exit >= tb0)
+        t_next = dr.select(jump, tb1, t_exit)
+        finished = (best_t <= t_next) | (~jump & ((m == 4) | (steps >= cap)))
+        capped = capped | (~jump & (m != 4) & (steps >= cap) & (best_t > t_next))
+        active = active & ~finished
+        go = ~finished
+        # The exit point in face coordinates gives the pixel along the exit border.
+        z_e = dr.fma(t_exit, zd, z0)
+        inv = dr.rcp(z_e)
+        pu = dr.clip(pixel_index_1d(dr.fma(t_exit, xd, x0) * inv, n), a_i, b_i - 1)
+        pv = dr.clip(pixel_index_1d(dr.fma(t_exit, yd, y0) * inv, n), a_j, b_j - 1)
+        # a_i - 1 wraps to 2^32 - 1 at the face border: ``inner`` tests it before use.
+        inner = ~jump & dr.select(m == 0, a_i > 0, dr.select(m == 1, b_i < n,
+                                                          dr.select(m == 2, a_j > 0, b_j < n)))
+        ni = dr.select(m == 0, a_i - 1, dr.select(m == 1, b_i, pu))
+        nj = dr.select(m == 2, a_j - 1, dr.select(m == 3, b_j, pv))
+        i = dr.select(go & inner, ni, i)
+        j = dr.select(go & inner, nj, j)
+
+        def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
+            # Adjacent face at a face border (or wherever the ray leaves the centre ball).
+            _, s_ax, t_ax, _ = face_axes(f)
+            axis = dr.select(m < 2, s_ax, t_ax)
+            nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
+            q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_exit, q0))
+            nf = dr.select(jump, dominant_face(q_e), nf)
+            ci, cj = pixel_of_face(q_e, nf, n)
+            x0, y0, z0 = to_face(q0, nf)
+            xd, yd, zd = to_face(d, nf)
+            return nf, ci, cj, x0, y0, z0, xd, yd, zd
+
+        f, i, j, x0, y0, z0, xd, yd, zd = if_(go & ~inner, cross_face, f, i, j,
+                                              x0, y0, z0, xd, yd, zd)
+        pending_jump = pending_jump & ~(go & jump)
+        t_in = dr.select(go, t_next, t_in)
+        lvl = dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl)
+        steps = steps + dr.select(go, 1, 0)
+        c0 = c0 + dr.select(go, 1, 0)
+        return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
+                c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
+
+    def advance(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
+                from_, pending_jump, steps, capped, c0, best_t):
+        """Section 1, for the lanes with nothing left to examine (a real branch: packets
+        whose lanes are all busy skip it)."""
+        leave = T.Bool(loaded)
+        look = ~loaded
+        lvl = dr.select(leave, 0, lvl)
+        a_i, b_i = tile_bounds(i, lvl)
+        a_j, b_j = tile_bounds(j, lvl)
+        u0, _ = pixel_bounds(a_i, n)
+        _, u1 = pixel_bounds(b_i - 1, n)
+        v0, _ = pixel_bounds(a_j, n)
+        _, v1 = pixel_bounds(b_j - 1, n)
+        t_exit, m = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
+        t_exit = dr.select(leave, t_out, t_exit)
+        m = dr.select(leave, m_out, m)
+        pixel = (f * n + j) * n + i
+        lo, hi = depth_interval(data, t_in, t_exit, best_t, z0, zd)
+        if skip:
+            occ = data.occupancy
+            m_l = (T.UInt32(n - 1) >> lvl) + 1
+            tile = (dr.gather(T.UInt32, occ.level_offset, lvl, look)
+                    + (f * m_l + (j >> lvl)) * m_l + (i >> lvl))
+            tlo = dr.gather(T.Float, occ.lo, tile, look)
+            thi = dr.gather(T.Float, occ.hi, tile, look)
+            bits = dr.gather(T.UInt32, occ.masks, tile, look)
+            empty = look & ((tlo > hi) | (thi < lo) | ((bits & wanted_bits(lo, hi, tlo, thi)) == 0))
+        else:
+            plo = dr.gather(T.Float, data.pix_wlo, pixel, look)
+            phi = dr.gather(T.Float, data.pix_whi, pixel, look)
+            empty = look & ((plo > hi) | (phi < lo))
+        descend = look & ~empty & (lvl > 0)
+        enter = look & ~empty & (lvl == 0)
+        moving = leave | empty
+        (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped, c0,
+         *_) = if_(moving, move, active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd,
+                   pending_jump, steps, capped, c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
+        lvl = dr.select(descend, lvl - 1, lvl)
+        loaded = dr.select(leave, False, dr.select(enter, True, loaded))
+        t_out = dr.select(enter, t_exit, t_out)
+        m_out = dr.select(enter, m, m_out)
+        node = dr.select(enter, dr.gather(T.Int32, data.entry, pixel, enter), node)
+        from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
+        return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
+                from_, pending_jump, steps, capped, c0, best_t)
+
+    def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
+        """One move of the stackless pre-order walk (parent links) of a pixel's PIT; on
+        arrival at a node, its list and stop rule."""
+        ok = node >= 0
+        nd = dr.gather(T.Float, data.disc, node, ok)
+        L = dr.gather(T.Int32, data.left, node, ok)
+        R = dr.gather(T.Int32, data.right, node, ok)
+        P = dr.gather(T.Int32, data.parent, node, ok)
+        go_l = (lo < nd) & (L >= 0)
+        go_r = (hi > nd) & (R >= 0)
+        arrive = ok & (from_ == FROM_PARENT)
+        b0 = dr.gather(T.UInt32, data.node_begin, node, arrive)
+        cnt = dr.gather(T.UInt32, data.node_count, node, arrive)
+        if sorted_lists:
+            above = lo > nd
+            below = hi < nd
+            b0 = dr.select(above, b0 + half, b0)
+            mode = dr.select(arrive, dr.select(below, T.UInt32(SCAN_BELOW),
+                                               dr.select(above, T.UInt32(SCAN_ABOVE),
+                                                         T.UInt32(SCAN_ALL))), mode)
+        fcur = dr.select(arrive, b0, fcur)
+        fend = dr.select(arrive, b0 + cnt, fend)
+        c1 = c1 + dr.select(arrive, 1, 0)
+        down_l = arrive & go_l
+        down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
+        up = ~down_l & ~down_r
+        pl = dr.gather(T.Int32, data.left, P, up & (P >= 0))
+        new_node = dr.select(down_l, L, dr.select(down_r, R, P))
+        new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
+                             T.UInt32(FROM_PARENT))
+        return new_node, new_from, fcur, fend, mode, lo, hi, c1
+
+    def body(s: FastState):
+        if counters:
+            s.counters.iterations = s.counters.iterations + dr.select(s.active, 1, 0)
+        c0 = s.counters.frusta if counters else T.UInt32(0)
+        c1 = s.counters.nodes if counters else T.UInt32(0)
+
+        # --- 1. Move, descend or enter a pixel ---
+        idle = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node < 0)
+        (s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd, s.zd, s.loaded,
+         s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped, c0, _) = if_(
+            idle, advance, s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd,
+            s.zd, s.loaded, s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped,
+            c0, s.best_t)
+        lo, hi = depth_interval(data, s.t_in, s.t_out, s.best_t, s.z0, s.zd)
+
+        # --- 2. One move of the pixel's tree walk ---
+        tstep = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node >= 0)
+        s.node, s.from_, s.fcur, s.fend, s.mode, _, _, c1 = if_(
+            tstep, tree_step, s.node, s.from_, s.fcur, s.fend, s.mode, lo, hi, c1)
+
+        # --- 3. Examine one fragment ---
+        has = s.active & (s.cand == NONE) & (s.fcur < s.fend)
+        wlo = dr.gather(T.Float, data.frag_wmin, s.fcur, has)
+        whi = dr.gather(T.Float, data.frag_wmax, s.fcur, has)
+        overlap = has & (wlo <= hi) & (whi >= lo)
+        if sorted_lists:
+            stop = has & (((s.mode == SCAN_BELOW) & (wlo > hi)) | ((s.mode == SCAN_ABOVE) & (whi < lo)))
+        else:
+            stop = T.Bool(False)
+        s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frag_tri, s.fcur, overlap), s.cand)
+        s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
+        if counters:
+            s.counters.frusta, s.counters.nodes = c0, c1
+            s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)
+            s.counters.tests = s.counters.tests + dr.select(overlap, 1, 0)
+
+        # --- 4. Watertight triangle test on the candidate ---
+        test = s.active & (s.cand != NONE)
+        cand = s.cand
+
+        def tri_test(active, best_t, best_prim, best_u, best_v):
+            ok = cand != NONE
+            p0, p1, p2 = _tri_vertices(data, cand, ok)
+            hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok)
+            if any_hit:
+                active = active & ~hit
+            return (active, dr.select(hit, t, best_t), dr.select(hit, cand, best_prim),
+                    dr.select(hit, u, best_u), dr.select(hit, v, best_v))
+
+        s.active, s.best_t, s.best_prim, s.best_u, s.best_v = if_(
+            test, tri_test, s.active, s.best_t, s.best_prim, s.best_u, s.best_v)
+        s.cand = dr.select(test, T.UInt32(NONE), cand)
+        return (s,)
+
+    (out,) = dr.while_loop((s0,), lambda s: s.active, body)
+    miss = out.best_prim == NONE
+    res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
+               v=out.best_v, capped=out.capped)
+    if counters:
+        c = out.counters
+        res.update(frusta=c.frusta, nodes=c.nodes, fragments=c.fragments, tests=c.tests,
+                   iterations=c.iterations)
+    return res
