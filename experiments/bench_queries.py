@@ -38,6 +38,8 @@ from apit_ref import meshes, raysets
 from apit_ref.embree import EmbreeReference
 
 REPORTS = Path(__file__).resolve().parents[1] / "reports"
+#: Structure methods timed (``apit_drjit.build(method=...)``): the paper's two and ``fast``.
+METHODS = ("abuffer", "pit", "fast")
 RAY_SETS = {  # name in the report -> (family, query)
     "incoherent": ("random_inside", "intersect"),
     "primary": ("from_center", "intersect"),
@@ -103,6 +105,7 @@ def main(argv=None):
     ap.add_argument("--meshes", nargs="+", default=["bunny", "armadillo", "happy_buddha"])
     ap.add_argument("--resolutions", nargs="+", type=int, default=[64, 128, 256])
     ap.add_argument("--ray-sets", nargs="+", default=list(RAY_SETS))
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--out", default=str(REPORTS / "bench_queries.json"))
     ap.add_argument("--fresh", action="store_true", help="ignore earlier results")
     ap.add_argument("--markdown-only", action="store_true", help="rewrite the .md from the .json")
@@ -159,7 +162,7 @@ def main(argv=None):
                     runs = [r * len(o) / n_sub for r in runs]
                 med = statistics.median(runs)
                 records.append(dict(mesh=mesh, triangles=len(F), ray_set=rs_name, query=query,
-                                    method=method, resolution=0, rays=len(o),
+                                    method=method, resolution=0, rays=len(o), date=_today(),
                                     mrays_per_s=len(o) / med / 1e3, run_ms_median=med,
                                     run_ms_min=min(runs), run_ms_max=max(runs), compile_ms=comp,
                                     build_ms=None, fragments=None, bytes=None))
@@ -167,7 +170,7 @@ def main(argv=None):
                 print(f"{mesh:13s} {rs_name:10s} {method:8s}       {records[-1]['mrays_per_s']:7.2f} Mrays/s", flush=True)
                 save()
         for n in args.resolutions:
-            for method in ("abuffer", "pit"):
+            for method in args.methods:
                 todo = [s for s in sets if (mesh, s, method, n) not in done]
                 if not todo:
                     continue
@@ -183,11 +186,14 @@ def main(argv=None):
                     TM = tm if tmax is None else ad.types().Float(tm)
 
                     first, comp, runs = timed(query_call(acc, query, O, D, TM), args.repeats)
-                    h = acc.intersect(O, D, TM, counters=True)
-                    cnt = {k: float(np.mean(np.asarray(v))) for k, v in h.counters.items()}
+                    if query == "occluded":
+                        _, counted = acc.occluded_counted(O, D, TM)
+                    else:
+                        counted = acc.intersect(O, D, TM, counters=True).counters
+                    cnt = {k: float(np.mean(np.asarray(v))) for k, v in counted.items()}
                     med = statistics.median(runs)
                     records.append(dict(mesh=mesh, triangles=len(F), ray_set=rs_name, query=query,
-                                        method=method, resolution=n, rays=len(o),
+                                        method=method, resolution=n, rays=len(o), date=_today(),
                                         mrays_per_s=len(o) / med / 1e3, run_ms_median=med,
                                         run_ms_min=min(runs), run_ms_max=max(runs), compile_ms=comp,
                                         build_ms=build_ms, build_phases_ms=acc.stats["build_ms"],
@@ -203,36 +209,55 @@ def main(argv=None):
     print(f"wrote {out} and {out.with_suffix('.md')}")
 
 
+def _today() -> str:
+    return time.strftime("%Y-%m-%d")
+
+
 def write_markdown(path: Path, meta: dict, records: list):
     lines = ["# Ray-query benchmark", "",
              f"Measured on {meta['machine']}; Dr.Jit {meta['drjit']} backend `{meta['backend']}`, "
              f"Mitsuba {meta['mitsuba']} (`{meta['variant']}`); {meta['rays']:,} rays per set; "
              f"median of {meta['repeats']} timed calls after a warm-up. {meta['how']}", "",
              "Produced by `experiments/bench_queries.py`; raw records in `bench_queries.json`.", "",
-             "| mesh | rays | method | N | Mrays/s | build ms | compile ms | fragments | MB | frusta/ray | fragments examined/ray | tests/ray |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             f"Measured on {_dates(records)}. Counters are per-ray means (shadow rays: counted up to "
+             "the first hit): frusta = frusta entered (`fast`: tiles leapt and pixels left), nodes = "
+             "tree nodes arrived at, fragments = fragments read through the depth filter, tests = "
+             "triangle tests, iterations = iterations of the walk's loop the ray was active in "
+             "(`fast` only).", "",
+             "| mesh | rays | method | N | Mrays/s | build ms | compile ms | fragments | MB | frusta/ray | nodes/ray | fragments examined/ray | tests/ray | iterations/ray |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in sorted(records, key=lambda r: (r["mesh"], r["ray_set"], r["resolution"], r["method"])):
         c = r.get("mean_counters") or {}
         fmt = lambda x, f="{:.1f}": "" if x is None else f.format(x)  # noqa: E731
         lines.append(f"| {r['mesh']} | {r['ray_set']} | {r['method']} | {r['resolution'] or ''} | "
                      f"{r['mrays_per_s']:.2f} | {fmt(r['build_ms'])} | {fmt(r['compile_ms'], '{:.0f}')} | "
                      f"{fmt(r['fragments'], '{:,}')} | {fmt(r['bytes'] and r['bytes'] / 1e6, '{:.1f}')} | "
-                     f"{fmt(c.get('frusta'))} | {fmt(c.get('fragments'))} | {fmt(c.get('tests'))} |")
+                     f"{fmt(c.get('frusta'))} | {fmt(c.get('nodes'))} | {fmt(c.get('fragments'))} | "
+                     f"{fmt(c.get('tests'))} | {fmt(c.get('iterations'))} |")
     # Ratios, computed from the records above (same machine, same run).
     idx = {(r["mesh"], r["ray_set"], r["method"], r["resolution"]): r["mrays_per_s"] for r in records}
     lines += ["", "## Ratios (from the records above)", "",
-              "`pit / abuffer`: speed-up of the tree over the paper's A-Buffer baseline (target >= 2 "
-              "on incoherent rays); `pit / mitsuba`: fraction of Mitsuba's Embree throughput "
-              "(target >= 0.25 for the bunny box at N = 128, incoherent).", "",
-              "| mesh | rays | N | pit / abuffer | pit / mitsuba | abuffer / mitsuba |",
-              "|---|---|---:|---:|---:|---:|"]
+              "`pit / abuffer`: speed-up of the paper's tree over its A-Buffer baseline; "
+              "`fast / pit`: speed-up of this project's structure over the paper's A-PIT (target "
+              ">= 3 on incoherent, surface and shadow rays in the bunny box at N = 128); "
+              "`x / mitsuba`: fraction of Mitsuba's Embree throughput (target for `fast` >= 0.2 "
+              "on incoherent and surface rays in the bunny box at N = 128).", "",
+              "| mesh | rays | N | pit / abuffer | fast / pit | pit / mitsuba | fast / mitsuba | abuffer / mitsuba |",
+              "|---|---|---:|---:|---:|---:|---:|---:|"]
     for (mesh, rs, method, n), v in sorted(idx.items()):
         if method != "pit":
             continue
         ab, ms = idx.get((mesh, rs, "abuffer", n)), idx.get((mesh, rs, "mitsuba", 0))
+        fa = idx.get((mesh, rs, "fast", n))
         f = lambda a, b: f"{a / b:.3g}" if a and b else ""  # noqa: E731
-        lines.append(f"| {mesh} | {rs} | {n} | {f(v, ab)} | {f(v, ms)} | {f(ab, ms)} |")
+        lines.append(f"| {mesh} | {rs} | {n} | {f(v, ab)} | {f(fa, v)} | {f(v, ms)} | {f(fa, ms)} | "
+                     f"{f(ab, ms)} |")
     path.write_text("\n".join(lines) + "\n")
+
+
+def _dates(records) -> str:
+    ds = sorted({r.get("date", "an undated run") for r in records})
+    return ds[0] if len(ds) == 1 else f"{ds[0]} to {ds[-1]} (ratios compare only within one date)"
 
 
 if __name__ == "__main__":

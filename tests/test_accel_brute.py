@@ -12,15 +12,20 @@ import numpy as np
 import pytest
 
 import apit_drjit
+from apit_drjit.accel import FastOptions
 from apit_ref import brute, meshes, raysets
 
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
-METHODS = ["pit", "abuffer", "pit_linear4"]
+METHODS = ["pit", "abuffer", "pit_linear4", "fast", "fast_noskip", "fast_nolists"]
 #: build() arguments of each tested method ("pit_linear4": the A-PIT with pixels of at most
-#: 4 fragments scanned as lists instead of trees).
+#: 4 fragments scanned as lists instead of trees; "fast_noskip" / "fast_nolists": the fast
+#: method with one of its ideas off, each of which must be exact alone).
 BUILD_ARGS = {"pit": {"method": "pit"}, "abuffer": {"method": "abuffer"},
-              "pit_linear4": {"method": "pit", "linear_below": 4}}
+              "pit_linear4": {"method": "pit", "linear_below": 4},
+              "fast": {"method": "fast"},
+              "fast_noskip": {"method": "fast", "fast": FastOptions(skip=False)},
+              "fast_nolists": {"method": "fast", "fast": FastOptions(sorted_lists=False)}}
 RESOLUTIONS = [1, 7, 64]
 
 
@@ -153,7 +158,7 @@ def test_stats_are_reported(built):
     assert isinstance(s["build_ms"], dict) and all(v >= 0 for v in s["build_ms"].values())
     assert s["fragments"] >= 1 and s["bytes"] > 0
     assert 0 <= s["empty_pixels"] <= 6 * resolution ** 2
-    if method.startswith("pit"):
+    if method != "abuffer":
         assert s["nodes"] >= 1 and s["max_height"] >= 1
         assert 1 <= s["mean_height"] <= s["max_height"]
     if name == "soup":

@@ -33,7 +33,7 @@ from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occlu
 SCENES = ["bunny", "armadillo", "happy_buddha"]
 #: Rays per family for Armadillo and Happy Buddha at N <= 7 (``APIT_TEST_RAYS_COSTLY``).
 N_RAYS_COSTLY = int(os.environ.get("APIT_TEST_RAYS_COSTLY", 1000))
-METHODS = ["pit", "abuffer"]
+METHODS = ["pit", "abuffer", "fast"]
 RESOLUTIONS = [1, 7, 64, 256]
 
 _SCENES: dict = {}

@@ -1,0 +1,237 @@
+"""Benchmark of the ``fast`` method: what each of its ideas buys, and how it scales.
+
+Two studies, each timing every method in one process and one run (ratios compare only
+within a run; the date of each record is kept):
+
+* ``ablation``: each mesh of ``--meshes`` normalised in its closed box
+  (:func:`apit_ref.meshes.mesh_in_box`), N = ``--resolution``, the ray sets of
+  :mod:`bench_queries`; methods: Mitsuba's Embree (``mitsuba``), the paper's ``pit``, and
+  ``fast`` with all its ideas on, with each one off (``fast -skip``: no tile skipping;
+  ``fast -lists``: node lists scanned whole), with both off, and ``fast`` on rays sorted
+  by (direction octant, origin pixel) before the query (``fast +sorted``, the sort's own
+  time excluded: it is what a wavefront integrator would pay once per bounce).
+* ``scaling``: an icosphere of growing level (20 * 4^level triangles, radius 0.35) inside a
+  closed box [-1, 1]^3, the centre at (0.6, 0.5, 0.55) outside the sphere, 100,000
+  incoherent rays (uniform origins inside the box, uniform directions); ``pit``, ``fast``
+  and Embree: Mrays/s, build time (second build, after a compiling one), bytes, counters.
+
+Timing: :func:`bench_queries.timed` (warm-up call, then the median of ``--repeats`` calls,
+``dr.eval`` + ``dr.sync_thread``). Results: ``reports/bench_fast.json`` (records written as
+they are measured; a rerun skips cells already there, ``--fresh`` starts over) and
+``reports/bench_fast.md``. Never asserts a timing.
+
+Run: ``.venv/bin/python experiments/bench_fast.py [ablation|scaling|both] [--rays 100000]``
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import apit_drjit as ad  # first: chooses libLLVM
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from apit_drjit.accel import FastOptions
+from apit_ref import meshes, raysets
+from _study import Records, machine, machine_line
+from bench_queries import RAY_SETS, mitsuba_scene, query_call, timed
+
+REPORTS = Path(__file__).resolve().parents[1] / "reports"
+VARIANTS = {  # name -> build arguments (None: Mitsuba's Embree)
+    "mitsuba": None,
+    "pit": dict(method="pit"),
+    "fast": dict(method="fast"),
+    "fast -skip": dict(method="fast", fast=FastOptions(skip=False)),
+    "fast -lists": dict(method="fast", fast=FastOptions(sorted_lists=False)),
+    "fast -skip -lists": dict(method="fast", fast=FastOptions(skip=False, sorted_lists=False)),
+    "fast +sorted": dict(method="fast"),
+}
+LEVELS = (5, 6, 7, 8)
+
+
+def ray_order(o, d, center, n: int) -> np.ndarray:
+    """Permutation sorting rays by direction octant, then by the cube pixel of the origin
+    seen from ``center`` (rays that walk the same frusta in the same direction end up in the
+    same SIMD packets)."""
+    q = o.astype(np.float64) - center
+    k = np.argmax(np.abs(q), axis=1)
+    w = np.abs(q[np.arange(len(q)), k]) + 1e-30
+    face = 2 * k + (q[np.arange(len(q)), k] < 0)
+    s = q[np.arange(len(q)), (k + 1) % 3] / w
+    t = q[np.arange(len(q)), (k + 2) % 3] / w
+    i = np.clip(((s + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
+    j = np.clip(((t + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
+    octant = (d[:, 0] < 0) * 4 + (d[:, 1] < 0) * 2 + (d[:, 2] < 0)
+    return np.lexsort(((face * n + j) * n + i, octant))
+
+
+def measure(V, F, center, n: int, sets: dict, variants, repeats: int, label: dict, rec: Records):
+    """Time every variant on every ray set of ``sets`` (name -> (o, d, tmax, query))."""
+    ms = mitsuba_scene(V, F)
+    T = ad.types()
+    for name in variants:
+        args = VARIANTS[name]
+        todo = [s for s in sets if not rec.done(**label, ray_set=s, method=name)]
+        if not todo:
+            continue
+        acc = build_ms = None
+        if args is not None:
+            ad.build(V, F, center, resolution=n, **args)  # compiles
+            t0 = time.perf_counter()
+            acc = ad.build(V, F, center, resolution=n, **args)
+            build_ms = (time.perf_counter() - t0) * 1e3
+        for rs in todo:
+            o, d, tmax, query = sets[rs]
+            if name.endswith("+sorted"):
+                p = ray_order(o, d, np.asarray(center, np.float64), n)
+                o, d = o[p], d[p]
+                tmax = None if tmax is None else tmax[p]
+            tm = np.full(len(o), np.inf, np.float32) if tmax is None else tmax
+            if acc is None:
+                ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T), mi.Float(np.minimum(tm, 3e38)))
+
+                def fn():
+                    r = ms.ray_test(ray) if query == "occluded" else ms.ray_intersect_preliminary(ray)
+                    dr.eval(r) if query == "occluded" else dr.eval(r.t, r.prim_index)
+                    dr.sync_thread()
+                _, comp, runs = timed(fn, repeats)
+                cnt = {}
+            else:
+                O, D, TM = T.Array3f(o.T), T.Array3f(d.T), T.Float(tm)
+                _, comp, runs = timed(query_call(acc, query, O, D, TM), repeats)
+                counted = (acc.occluded_counted(O, D, TM)[1] if query == "occluded"
+                           else acc.intersect(O, D, TM, counters=True).counters)
+                cnt = {k: float(np.mean(np.asarray(v))) for k, v in counted.items()}
+            med = statistics.median(runs)
+            r = dict(**label, ray_set=rs, method=name, query=query, rays=len(o), triangles=len(F),
+                     resolution=n, mrays_per_s=len(o) / med / 1e3, run_ms_median=med,
+                     run_ms_min=min(runs), run_ms_max=max(runs), compile_ms=comp,
+                     build_ms=build_ms, bytes=acc.stats["bytes"] if acc else None,
+                     fragments=acc.stats["fragments"] if acc else None, mean_counters=cnt,
+                     date=time.strftime("%Y-%m-%d"))
+            rec.add(r)
+            print(f"{label} {rs:10s} {name:18s} {r['mrays_per_s']:7.2f} Mrays/s "
+                  + " ".join(f"{k}={v:.1f}" for k, v in cnt.items()), flush=True)
+
+
+def ablation(args, rec):
+    for mesh in args.meshes:
+        try:
+            V, F, info = meshes.mesh_in_box(mesh)
+        except meshes.MeshNotFoundError as e:
+            print(f"skipping {mesh}: {e}")
+            continue
+        scene = (V, F, info)
+        sets = {}
+        for rs in args.ray_sets:
+            fam, query = RAY_SETS[rs]
+            sets[rs] = (*raysets.FAMILIES[fam](scene, args.rays, 0, args.resolution), query)
+        measure(V, F, info["center"], args.resolution, sets, list(VARIANTS), args.repeats,
+                dict(study="ablation", scene=mesh), rec)
+
+
+def scaling(args, rec):
+    for level in args.levels:
+        v, f = meshes.icosphere(level, radius=0.35)
+        wv, wf = meshes.box_walls((-1, -1, -1), (1, 1, 1))
+        V = np.concatenate([v, wv]).astype(np.float32)
+        F = np.concatenate([f, wf + len(v)])
+        center = np.array([0.6, 0.5, 0.55], np.float32)
+        info = meshes.open_scene_info(V, F, center, name=f"icosphere{level}")
+        info.update(box_lo=np.array([-1, -1, -1], np.float32), box_hi=np.array([1, 1, 1], np.float32),
+                    closed=True)
+        o, d, tmax = raysets.random_inside((V, F, info), args.rays, 0, args.resolution)
+        measure(V, F, center, args.resolution, {"incoherent": (o, d, tmax, "intersect")},
+                ["mitsuba", "pit", "fast"], args.repeats,
+                dict(study="scaling", scene=f"icosphere level {level}"), rec)
+
+
+def markdown(rec: Records, meta: dict) -> str:
+    items = rec.items
+    dates = sorted({r["date"] for r in items})
+    out = ["# The `fast` method: what each idea buys, and how it scales", "",
+           f"{machine_line(meta)}. Records measured on {', '.join(dates)} (ratios are taken "
+           "within one scene's records, measured in one process). Produced by "
+           "`experiments/bench_fast.py`; raw records in `bench_fast.json`. "
+           + __doc__.split("\n\n")[1].replace("\n", " "), ""]
+
+    def ratio(a, b):
+        return f"{a / b:.3g}" if a and b else ""
+
+    def table(rows, study):
+        idx = {(r["scene"], r["ray_set"], r["method"]): r for r in rows}
+        out.extend(["| scene | rays | method | Mrays/s | / mitsuba | / pit | frusta | nodes | "
+                    "fragments | tests | iterations | build ms | MB |",
+                    "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"])
+        for r in rows:
+            c = r["mean_counters"]
+            emb = idx.get((r["scene"], r["ray_set"], "mitsuba"), {}).get("mrays_per_s")
+            pit = idx.get((r["scene"], r["ray_set"], "pit"), {}).get("mrays_per_s")
+            f = lambda k: f"{c[k]:.1f}" if k in c else ""  # noqa: E731
+            out.append(f"| {r['scene']} | {r['ray_set']} | {r['method']} | {r['mrays_per_s']:.3g} | "
+                       f"{ratio(r['mrays_per_s'], emb)} | {ratio(r['mrays_per_s'], pit)} | "
+                       f"{f('frusta')} | {f('nodes')} | {f('fragments')} | {f('tests')} | "
+                       f"{f('iterations')} | "
+                       f"{'' if r['build_ms'] is None else format(r['build_ms'], '.0f')} | "
+                       f"{'' if r['bytes'] is None else format(r['bytes'] / 1e6, '.1f')} |")
+        out.append("")
+
+    abl = [r for r in items if r["study"] == "ablation"]
+    if abl:
+        out += ["## Each idea alone (on / off)", "",
+                f"N = {abl[0]['resolution']}, {abl[0]['rays']:,} rays per set. Counters per ray: "
+                "frusta = moves (for `fast`: tiles leapt and pixels left), nodes = tree nodes "
+                "arrived at, fragments = fragments read, tests = triangle tests, iterations = loop "
+                "iterations the ray was active in.", ""]
+        order = list(VARIANTS)
+        table(sorted(abl, key=lambda r: (r["scene"], r["ray_set"], order.index(r["method"]))), "ablation")
+    sc = [r for r in items if r["study"] == "scaling"]
+    if sc:
+        out += ["## Scaling with depth complexity", ""]
+        order = ["mitsuba", "pit", "fast"]
+        table(sorted(sc, key=lambda r: (r["triangles"], order.index(r["method"]))), "scaling")
+        out += ["Throughput at the largest scene as a fraction of the same method's at the "
+                "smallest; fragments examined per triangle test at the largest:", "",
+                "| method | smallest -> largest triangles | throughput kept | fragments / tests |",
+                "|---|---|---:|---:|"]
+        for m in order:
+            rs = sorted((r for r in sc if r["method"] == m), key=lambda r: r["triangles"])
+            if len(rs) >= 2:
+                c = rs[-1]["mean_counters"]
+                ft = ratio(c.get("fragments"), c.get("tests")) if c else ""
+                out.append(f"| {m} | {rs[0]['triangles']:,} -> {rs[-1]['triangles']:,} | "
+                           f"{ratio(rs[-1]['mrays_per_s'], rs[0]['mrays_per_s'])} | {ft} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("study", nargs="?", default="both", choices=("ablation", "scaling", "both"))
+    ap.add_argument("--rays", type=int, default=100_000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--meshes", nargs="+", default=["bunny", "armadillo", "happy_buddha"])
+    ap.add_argument("--ray-sets", nargs="+", default=["incoherent", "surface", "shadow", "primary"])
+    ap.add_argument("--levels", nargs="+", type=int, default=list(LEVELS))
+    ap.add_argument("--fresh", action="store_true")
+    args = ap.parse_args(argv)
+    mi.set_variant(ad.mitsuba_variant())
+    rec = Records(REPORTS / "bench_fast.json", ("study", "scene", "ray_set", "method"),
+                  fresh=args.fresh)
+    meta = machine(ad.mitsuba_variant())
+    try:
+        if args.study in ("ablation", "both"):
+            ablation(args, rec)
+        if args.study in ("scaling", "both"):
+            scaling(args, rec)
+    finally:
+        (REPORTS / "bench_fast.md").write_text(markdown(rec, meta) + "\n")
+        print(f"wrote {REPORTS / 'bench_fast.md'}")
+
+
+if __name__ == "__main__":
+    main()
