@@ -26,7 +26,7 @@ from .node_lists import build_node_lists
 from .occupancy import build_occupancy
 from .trees import build_pit
 from .variant import backend, types
-from .walk import NONE, query
+from .walk import BALL_FRACTION, NONE, query
 from .walk_fast import query_fast
 
 T = types()
@@ -307,6 +307,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     del qx, qy, qz
 
     acc.near_radius = near_o
+    acc.ball_radius = dr.opaque(T.Float, near_radius * BALL_FRACTION)
     acc.pad_w_rel, acc.pad_w_abs = pad_w_rel, pad_abs_o
     acc.near_count_o = dr.opaque(T.UInt32, acc.near_count)
     acc.center_o = T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c))
@@ -315,7 +316,8 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
                  degenerate_triangles=int(degenerate.sum()), nonfinite_triangles=n_nonfinite,
                  empty_pixels=int(dr.count(count == 0)[0]) if npix else 0, pixels=npix,
                  max_fragments_per_pixel=int(dr.max(count)[0]) if npix else 0,
-                 near_radius=near_radius, backend=backend())
+                 near_radius=near_radius, ball_radius=near_radius * BALL_FRACTION,
+                 backend=backend())
     if method == "abuffer":
         acc.frag_tri, acc.frag_wmin, acc.frag_wmax = frag_tri, wmin, wmax
         acc.pix_count, acc.pix_offset = count, offset

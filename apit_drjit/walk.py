@@ -10,9 +10,11 @@ run the watertight triangle test on it. Invariants:
   is computed from the same coefficients on both sides.
 * The walk stops when the best hit so far lies before the start of the next frustum, at
   ``tmax``, or when the ray stays in its frustum forever (``t_out = inf``).
-* Inside the ball of radius ``near_radius`` around the centre (where the projection is
-  ill-conditioned) there is no frustum walk: every triangle that reaches into that ball
-  is on the near list, which every ray tests first; the walk jumps across the ball. Rays
+* Inside the ball of radius ``ball_radius = BALL_FRACTION * near_radius`` around the
+  centre (where the projection is ill-conditioned) there is no frustum walk: every
+  triangle that reaches within ``near_radius`` is on the near list, which every ray tests
+  first, so every triangle reaching into the smaller ball is on it with a margin; the walk
+  jumps across the ball. Rays
   that start at the centre (primary rays) therefore start directly in the frustum of
   their direction, with depth interval [0, inf).
 * A frustum-step cap (``12 N + 16``, more than any arc on the cube can cross) guards
@@ -50,6 +52,10 @@ BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "1") == "1"
 #: when a query is traced, so a test can switch it.
 LOOP = os.environ.get("APIT_WALK_LOOP", "flat")
 LOOP_FORMS = ("flat", "nested")
+#: The ball the walk jumps has this fraction of the near list's radius: a triangle that
+#: reaches into the jumped ball lies within the listing radius with a margin of half that
+#: radius, far above the float32 rounding of either distance (``tests/test_near_centre.py``).
+BALL_FRACTION = 0.5
 
 
 def _check_loop(value, name: str) -> None:
@@ -191,7 +197,7 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
     t_c = -dr.dot(q0, d) * inv_dd
     perp = dr.fma(d, t_c, q0)
     dist2 = dr.squared_norm(perp)
-    r2 = data.near_radius * data.near_radius
+    r2 = data.ball_radius * data.ball_radius
     half = dr.sqrt(dr.maximum(r2 - dist2, 0.0) * inv_dd)
     has_ball = valid & (dist2 < r2) & (t_c + half > 0)
     tb0 = t_c - half
