@@ -1,0 +1,91 @@
+"""The same input builds the same structure in any process (issue 12, item 4).
+
+Two fresh Python processes build the same scene (an icosphere in a closed box, with
+triangles that share pixels and tie in depth) with every method and print a digest of every
+array the walk reads and of the statistics; the digests must be identical. A build that
+depended on thread scheduling (atomics deciding an order), on hash randomisation or on
+anything else outside its input would differ here.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = r"""
+import hashlib, json
+import apit_drjit
+import numpy as np
+from apit_ref import meshes
+
+v, f = meshes.icosphere(4, radius=0.4)
+wv, wf = meshes.box_walls((-1, -1, -1), (1, 1, 1))
+V = np.concatenate([v, wv, v * 0.5]).astype(np.float32)     # a second sphere inside the first
+F = np.concatenate([f, wf + len(v), f + len(v) + len(wv)])
+out = {}
+for method in apit_drjit.METHODS:
+    acc = apit_drjit.build(V, F, (0.31, 0.17, -0.23), resolution=24, method=method)
+    h = hashlib.sha256()
+    for name in sorted(vars(acc)):
+        a = getattr(acc, name)
+        if hasattr(a, "__array__") or type(a).__module__.startswith("drjit"):
+            try:
+                arr = np.asarray(a)
+            except Exception:
+                continue
+            h.update(name.encode()); h.update(arr.tobytes())
+    for sub in ("occupancy", "lists"):
+        o = getattr(acc, sub, None)
+        for name in sorted(vars(o)) if o is not None else []:
+            try:
+                arr = np.asarray(getattr(o, name))
+            except Exception:
+                continue
+            h.update((sub + name).encode()); h.update(arr.tobytes())
+    stats = {k: v for k, v in acc.stats.items() if k != "build_ms"}
+    out[method] = [h.hexdigest(), json.dumps(stats, sort_keys=True, default=str)]
+print(json.dumps(out))
+"""
+
+
+def _run() -> dict:
+    env = dict(os.environ, PYTHONHASHSEED="random")
+    r = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_two_processes_build_identical_structures():
+    a, b = _run(), _run()
+    assert set(a) == set(b)
+    for method in a:
+        assert a[method][1] == b[method][1], f"{method}: statistics differ between processes"
+        assert a[method][0] == b[method][0], f"{method}: arrays differ between processes"
+
+
+@pytest.mark.parametrize("method", ["pit", "fast"])
+def test_digest_sees_a_changed_tree(method):
+    """The digest can fail: a different insertion order (faces permuted) changes the trees."""
+    import hashlib
+
+    import numpy as np
+
+    import apit_drjit
+    from apit_ref import meshes
+
+    v, f = meshes.icosphere(3, radius=0.4)
+    wv, wf = meshes.box_walls((-1, -1, -1), (1, 1, 1))
+    V = np.concatenate([v, wv, v * 0.5]).astype(np.float32)
+    F = np.concatenate([f, wf + len(v), f + len(v) + len(wv)])
+
+    def digest(F):
+        acc = apit_drjit.build(V, F, (0.31, 0.17, -0.23), resolution=24, method=method)
+        return hashlib.sha256(np.asarray(acc.disc).tobytes() + np.asarray(acc.left).tobytes()).hexdigest()
+
+    assert digest(F) == digest(F)
+    assert digest(F) != digest(F[::-1].copy())
