@@ -22,9 +22,9 @@ import drjit as dr
 import numpy as np
 
 from . import fragments as _frag
-from .node_lists import build_node_lists
-from .occupancy import build_occupancy
-from .trees import build_pit
+from .node_lists import NodeLists, build_node_lists
+from .occupancy import Occupancy, build_occupancy
+from .trees import PitTrees, build_pit
 from .variant import backend, types
 from .walk import BALL_FRACTION, NONE, query
 from .walk_fast import query_fast
@@ -84,15 +84,76 @@ class Hits:
         return out
 
 
-class Accel:
-    """A built A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
+@dataclass
+class TriangleArrays:
+    """World-space vertices per triangle corner: ``p[3 k + c]`` is corner c of triangle k."""
+    px: object
+    py: object
+    pz: object
 
-    Build with :func:`build`. ``stats`` holds fragments, nodes, bytes, tree heights,
-    empty pixels, near/degenerate/non-finite triangle counts and per-phase build times.
+
+@dataclass
+class NearList:
+    """Triangles reaching within ``radius`` (world units) of the centre, tested by every ray;
+    the walk jumps the smaller ball of ``ball_radius``. ``count`` is a Python int (kernels
+    branch on zero), ``count_o`` / ``radius`` / ``ball_radius`` opaque Dr.Jit scalars."""
+    tris: object
+    count: int
+    count_o: object
+    radius: object
+    ball_radius: object
+
+
+@dataclass
+class FragmentArrays:
+    """Fragments: triangle, depth interval ``[wmin, wmax]`` (padded). Pixel-sorted
+    (``abuffer``), node-sorted (``pit``), or the two sorted node lists (``fast``,
+    :mod:`.node_lists`)."""
+    tri: object
+    wmin: object
+    wmax: object
+
+
+@dataclass
+class PixelArrays:
+    """Per pixel (``(f N + j) N + i``): fragment ``count`` and ``offset`` into the
+    pixel-contiguous fragment arrays; ``wlo`` / ``whi``, the union of its fragments' depth
+    intervals (``pit`` and ``fast``; None for ``abuffer``)."""
+    count: object
+    offset: object
+    wlo: object = None
+    whi: object = None
+
+
+class Accel:
+    """A built A-Buffer (``method="abuffer"``), A-PIT (``method="pit"``) or ``fast``
+    structure: its layout is the typed array groups below, read by :mod:`.walk` /
+    :mod:`.walk_fast`.
+
+    ``method``, ``resolution`` (N), ``center`` (tuple) and ``center_o`` (opaque Array3f);
+    ``pad_w_rel`` / ``pad_w_abs``: depth padding of ray intervals (as the fragments');
+    ``tris`` (:class:`TriangleArrays`), ``near`` (:class:`NearList`), ``frags``
+    (:class:`FragmentArrays`), ``pixels`` (:class:`PixelArrays`); ``pit`` and ``fast``:
+    ``trees`` (:class:`.trees.PitTrees`); ``fast``: ``options`` (:class:`FastOptions`),
+    ``lists`` (:class:`.node_lists.NodeLists`), ``occupancy``
+    (:class:`.occupancy.Occupancy`, None without skipping). ``stats`` holds fragments, nodes,
+    bytes, tree heights, empty pixels, near/degenerate/non-finite triangle counts and
+    per-phase build times.
     """
 
     def __init__(self):
         self.stats: dict = {}
+        self.method: str = ""
+        self.resolution: int = 0
+        self.linear_below: int = 0
+        self.tris: TriangleArrays | None = None
+        self.near: NearList | None = None
+        self.frags: FragmentArrays | None = None
+        self.pixels: PixelArrays | None = None
+        self.trees: PitTrees | None = None
+        self.lists: NodeLists | None = None
+        self.occupancy: Occupancy | None = None
+        self.fast: FastOptions | None = None
 
     # --- queries -------------------------------------------------------------
     def _rays(self, origins, directions, tmax):
@@ -262,11 +323,11 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     acc.linear_below = int(linear_below)
     acc.center = tuple(float(x) for x in c)
     flat = tri.reshape(-1, 3)
-    acc.px, acc.py, acc.pz = (T.Float(np.ascontiguousarray(flat[:, k])) for k in range(3))
+    px, py, pz = (T.Float(np.ascontiguousarray(flat[:, k])) for k in range(3))
     qf = q.reshape(-1, 3)
     qx, qy, qz = (T.Float(np.ascontiguousarray(qf[:, k])) for k in range(3))
     ids = T.UInt32(np.nonzero(usable)[0].astype(np.uint32))
-    dr.eval(acc.px, acc.py, acc.pz, qx, qy, qz, ids)
+    dr.eval(px, py, pz, qx, qy, qz, ids)
     dr.sync_thread()
     phases["upload"] = (time.perf_counter() - t0) * 1e3
 
@@ -278,8 +339,8 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     pad_abs_o = dr.opaque(T.Float, pad_w_abs)
     *pairs, near_mask = _frag.build_pairs(qx, qy, qz, ids, n, pad_uv, near_o)
     near = dr.compress(near_mask)
-    acc.near_tris = dr.gather(T.UInt32, ids, near) if dr.width(near) else dr.zeros(T.UInt32, 1)
-    acc.near_count = int(dr.width(near))
+    near_tris = dr.gather(T.UInt32, ids, near) if dr.width(near) else dr.zeros(T.UInt32, 1)
+    near_count = int(dr.width(near))
     candidates = int(dr.sum(pairs[5])[0]) if dr.width(pairs[5]) else 0
     dr.sync_thread()
     phases["pairs"] = (time.perf_counter() - t0) * 1e3
@@ -306,21 +367,20 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     nfrag = int(dr.width(frag_tri))
     del qx, qy, qz
 
-    acc.near_radius = near_o
-    acc.ball_radius = dr.opaque(T.Float, near_radius * BALL_FRACTION)
+    acc.near = NearList(near_tris, near_count, dr.opaque(T.UInt32, near_count), near_o,
+                        dr.opaque(T.Float, near_radius * BALL_FRACTION))
     acc.pad_w_rel, acc.pad_w_abs = pad_w_rel, pad_abs_o
-    acc.near_count_o = dr.opaque(T.UInt32, acc.near_count)
     acc.center_o = T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c))
     stats = dict(method=method, resolution=n, triangles=nt, candidates=candidates,
-                 fragments=nfrag, near_triangles=acc.near_count,
+                 fragments=nfrag, near_triangles=near_count,
                  degenerate_triangles=int(degenerate.sum()), nonfinite_triangles=n_nonfinite,
                  empty_pixels=int(dr.count(count == 0)[0]) if npix else 0, pixels=npix,
                  max_fragments_per_pixel=int(dr.max(count)[0]) if npix else 0,
                  near_radius=near_radius, ball_radius=near_radius * BALL_FRACTION,
                  backend=backend())
     if method == "abuffer":
-        acc.frag_tri, acc.frag_wmin, acc.frag_wmax = frag_tri, wmin, wmax
-        acc.pix_count, acc.pix_offset = count, offset
+        acc.frags = FragmentArrays(frag_tri, wmin, wmax)
+        acc.pixels = PixelArrays(count, offset)
         stats.update(nodes=0, max_height=0, mean_height=0.0)
         nbytes = nfrag * 12 + npix * 8
     else:
@@ -329,34 +389,31 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         o = tr.order
         if method == "fast" and fast.sorted_lists:
             acc.lists = build_node_lists(frag_tri, wmin, wmax, o, tr.node_of, tr.frag_begin)
-            acc.frag_tri, acc.frag_wmin, acc.frag_wmax = (
-                acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax)
+            acc.frags = FragmentArrays(acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax)
         else:
-            acc.frag_tri = dr.gather(T.UInt32, frag_tri, o)
-            acc.frag_wmin = dr.gather(T.Float, wmin, o)
-            acc.frag_wmax = dr.gather(T.Float, wmax, o)
+            acc.frags = FragmentArrays(dr.gather(T.UInt32, frag_tri, o), dr.gather(T.Float, wmin, o),
+                                       dr.gather(T.Float, wmax, o))
             if method == "fast":
-                from .node_lists import NodeLists
-                acc.lists = NodeLists(acc.frag_tri, acc.frag_wmin, acc.frag_wmax, 0)
-        acc.entry, acc.disc, acc.left, acc.right, acc.parent = tr.entry, tr.disc, tr.left, tr.right, tr.parent
-        acc.node_begin, acc.node_count, acc.node_depth = tr.frag_begin, tr.frag_count, tr.depth
+                acc.lists = NodeLists(acc.frags.tri, acc.frags.wmin, acc.frags.wmax, 0)
+        acc.trees = tr
         # The node-sorted arrays are pixel-contiguous too (trees.py), so the A-Buffer's
         # per-pixel ranges also index them: the walk scans small pixels as lists.
-        acc.pix_count, acc.pix_offset = count, offset
         # Per-pixel depth bounds (an addition to the paper): the walk skips a pixel's
-        # tree when the ray's depth interval there misses [pix_wlo, pix_whi].
-        acc.pix_wlo = dr.full(T.Float, float("inf"), npix)
-        acc.pix_whi = dr.full(T.Float, -float("inf"), npix)
+        # tree when the ray's depth interval there misses [wlo, whi].
+        wlo = dr.full(T.Float, float("inf"), npix)
+        whi = dr.full(T.Float, -float("inf"), npix)
         if nfrag:
-            dr.scatter_reduce(dr.ReduceOp.Min, acc.pix_wlo, wmin, frag_pixel)
-            dr.scatter_reduce(dr.ReduceOp.Max, acc.pix_whi, wmax, frag_pixel)
-        dr.eval(acc.pix_wlo, acc.pix_whi)
-        dr.eval(acc.frag_tri, acc.frag_wmin, acc.frag_wmax)
+            dr.scatter_reduce(dr.ReduceOp.Min, wlo, wmin, frag_pixel)
+            dr.scatter_reduce(dr.ReduceOp.Max, whi, wmax, frag_pixel)
+        acc.pixels = PixelArrays(count, offset, wlo, whi)
+        dr.eval(wlo, whi, acc.frags.tri, acc.frags.wmin, acc.frags.wmax)
         dr.sync_thread()
         phases["trees"] = (time.perf_counter() - t0) * 1e3
         occ_bytes = 0
         if method == "fast":
             acc.fast = fast
+            acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax = (
+                acc.frags.tri, acc.frags.wmin, acc.frags.wmax)
             if fast.skip:
                 t0 = time.perf_counter()
                 acc.occupancy = build_occupancy(frag_pixel, wmin, wmax, n)
@@ -381,12 +438,13 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
                                    levels=acc.occupancy.top + 1 if fast.skip else 1))
     # Dr.Jit refuses a gather from an empty array even in masked-off lanes: an empty scene
     # (or one with no fragments) gets one entry that no pixel or near list refers to.
-    for name, fill in (("px", 0.0), ("py", 0.0), ("pz", 0.0), ("frag_tri", 0),
-                       ("frag_wmin", float("inf")), ("frag_wmax", -float("inf"))):
-        a = getattr(acc, name)
-        if dr.width(a) == 0:
-            setattr(acc, name, dr.full(type(a), fill, 1))
-    nbytes += nt * 36 + acc.near_count * 4
+    def nonempty(a, fill):
+        return dr.full(type(a), fill, 1) if dr.width(a) == 0 else a
+
+    acc.tris = TriangleArrays(nonempty(px, 0.0), nonempty(py, 0.0), nonempty(pz, 0.0))
+    acc.frags = FragmentArrays(nonempty(acc.frags.tri, 0), nonempty(acc.frags.wmin, float("inf")),
+                               nonempty(acc.frags.wmax, -float("inf")))
+    nbytes += nt * 36 + near_count * 4
     stats["bytes"] = int(nbytes)
     phases["total"] = (time.perf_counter() - t_all) * 1e3
     stats["build_ms"] = phases

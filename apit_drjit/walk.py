@@ -127,9 +127,9 @@ def _tri_vertices(data, tri, active):
     out = []
     for c in range(3):
         idx = tri * 3 + c
-        out.append(T.Array3f(dr.gather(T.Float, data.px, idx, active),
-                             dr.gather(T.Float, data.py, idx, active),
-                             dr.gather(T.Float, data.pz, idx, active)))
+        out.append(T.Array3f(dr.gather(T.Float, data.tris.px, idx, active),
+                             dr.gather(T.Float, data.tris.py, idx, active),
+                             dr.gather(T.Float, data.tris.pz, idx, active)))
     return out
 
 
@@ -172,11 +172,11 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
     active = T.Bool(valid)
 
     # --- Near list: triangles reaching within near_radius of the centre ---
-    if data.near_count:
+    if data.near.count:
         k = T.UInt32(0)
 
         def near_body(k, best_t, best_prim, best_u, best_v, active):
-            tri = dr.gather(T.UInt32, data.near_tris, k)
+            tri = dr.gather(T.UInt32, data.near.tris, k)
             p0, p1, p2 = _tri_vertices(data, tri, active)
             hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, active)
             best_t = dr.select(hit, t, best_t)
@@ -189,7 +189,7 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
 
         k, best_t, best_prim, best_u, best_v, active = dr.while_loop(
             (k, best_t, best_prim, best_u, best_v, active),
-            lambda k, bt, bp, bu, bv, a: a & (k < data.near_count_o), near_body)
+            lambda k, bt, bp, bu, bv, a: a & (k < data.near.count_o), near_body)
         active = T.Bool(valid) & (best_prim == NONE) if any_hit else T.Bool(valid)
 
     # --- The ball around the centre: where the walk starts or jumps ---
@@ -197,7 +197,7 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
     t_c = -dr.dot(q0, d) * inv_dd
     perp = dr.fma(d, t_c, q0)
     dist2 = dr.squared_norm(perp)
-    r2 = data.ball_radius * data.ball_radius
+    r2 = data.near.ball_radius * data.near.ball_radius
     half = dr.sqrt(dr.maximum(r2 - dist2, 0.0) * inv_dd)
     has_ball = valid & (dist2 < r2) & (t_c + half > 0)
     tb0 = t_c - half
@@ -282,24 +282,24 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     xd, yd, zd = to_face(d, f)
     t_out, m_out = pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
     pixel = (f * n + j) * n + i
-    linear = int(getattr(data, "linear_below", 0)) if pit else 0
+    linear = data.linear_below if pit else 0
     if pit:
-        node = dr.gather(T.Int32, data.entry, pixel, active)
+        node = dr.gather(T.Int32, data.trees.entry, pixel, active)
         from_ = T.UInt32(FROM_PARENT)
         fcur = T.UInt32(0)
         fend = T.UInt32(0)
         if linear:
             # Shallow pixels: scan the pixel's fragments as a list, no tree.
-            pc = dr.gather(T.UInt32, data.pix_count, pixel, active)
+            pc = dr.gather(T.UInt32, data.pixels.count, pixel, active)
             flat = active & (pc <= linear)
-            fcur = dr.select(flat, dr.gather(T.UInt32, data.pix_offset, pixel, flat), fcur)
+            fcur = dr.select(flat, dr.gather(T.UInt32, data.pixels.offset, pixel, flat), fcur)
             fend = dr.select(flat, fcur + pc, fend)
             node = dr.select(flat, -1, node)
     else:
         node = T.Int32(-1)
         from_ = T.UInt32(0)
-        fcur = dr.gather(T.UInt32, data.pix_offset, pixel, active)
-        fend = fcur + dr.gather(T.UInt32, data.pix_count, pixel, active)
+        fcur = dr.gather(T.UInt32, data.pixels.offset, pixel, active)
+        fend = fcur + dr.gather(T.UInt32, data.pixels.count, pixel, active)
     steps = T.UInt32(1)
     capped = T.Bool(False)
     cap = 12 * n + 16
@@ -351,22 +351,22 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         if pit:
             # Per-pixel depth bounds: skip the tree when nothing can overlap.
             lo, hi = depth_interval(data, t_in, t_out, best_t, z0, zd)
-            plo = dr.gather(T.Float, data.pix_wlo, pixel, step)
-            phi = dr.gather(T.Float, data.pix_whi, pixel, step)
+            plo = dr.gather(T.Float, data.pixels.wlo, pixel, step)
+            phi = dr.gather(T.Float, data.pixels.whi, pixel, step)
             enter = step & (plo <= hi) & (phi >= lo)
-            node = dr.select(enter, dr.gather(T.Int32, data.entry, pixel, enter), -1)
+            node = dr.select(enter, dr.gather(T.Int32, data.trees.entry, pixel, enter), -1)
             from_ = T.UInt32(FROM_PARENT)
             if linear:
-                pc = dr.gather(T.UInt32, data.pix_count, pixel, enter)
+                pc = dr.gather(T.UInt32, data.pixels.count, pixel, enter)
                 flat = enter & (pc <= linear)
-                b0 = dr.gather(T.UInt32, data.pix_offset, pixel, flat)
+                b0 = dr.gather(T.UInt32, data.pixels.offset, pixel, flat)
                 fcur = dr.select(flat, b0, fcur)
                 fend = dr.select(flat, b0 + pc, fend)
                 node = dr.select(flat, -1, node)
         else:
-            b0 = dr.gather(T.UInt32, data.pix_offset, pixel, step)
+            b0 = dr.gather(T.UInt32, data.pixels.offset, pixel, step)
             fcur = dr.select(step, b0, fcur)
-            fend = dr.select(step, b0 + dr.gather(T.UInt32, data.pix_count, pixel, step), fend)
+            fend = dr.select(step, b0 + dr.gather(T.UInt32, data.pixels.count, pixel, step), fend)
         c0 = c0 + dr.select(step, 1, 0)
         return (active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
                 pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd)
@@ -374,21 +374,21 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     def tree_step(node, from_, fcur, fend, lo, hi, c1):
         """One move of the stackless pre-order walk (parent links) of a pixel's PIT."""
         ok = node >= 0
-        nd = dr.gather(T.Float, data.disc, node, ok)
-        L = dr.gather(T.Int32, data.left, node, ok)
-        R = dr.gather(T.Int32, data.right, node, ok)
-        P = dr.gather(T.Int32, data.parent, node, ok)
+        nd = dr.gather(T.Float, data.trees.disc, node, ok)
+        L = dr.gather(T.Int32, data.trees.left, node, ok)
+        R = dr.gather(T.Int32, data.trees.right, node, ok)
+        P = dr.gather(T.Int32, data.trees.parent, node, ok)
         go_l = (lo < nd) & (L >= 0)
         go_r = (hi > nd) & (R >= 0)
         arrive = ok & (from_ == FROM_PARENT)
-        b0 = dr.gather(T.UInt32, data.node_begin, node, arrive)
+        b0 = dr.gather(T.UInt32, data.trees.frag_begin, node, arrive)
         fcur = dr.select(arrive, b0, fcur)
-        fend = dr.select(arrive, b0 + dr.gather(T.UInt32, data.node_count, node, arrive), fend)
+        fend = dr.select(arrive, b0 + dr.gather(T.UInt32, data.trees.frag_count, node, arrive), fend)
         c1 = c1 + dr.select(arrive, 1, 0)
         down_l = arrive & go_l
         down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
         up = ~down_l & ~down_r
-        pl = dr.gather(T.Int32, data.left, P, up & (P >= 0))
+        pl = dr.gather(T.Int32, data.trees.left, P, up & (P >= 0))
         new_node = dr.select(down_l, L, dr.select(down_r, R, P))
         new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
                              T.UInt32(FROM_PARENT))
@@ -419,12 +419,12 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         # --- 3. Examine one fragment: depth filter (pit) -> candidate triangle ---
         has = s.active & (s.cand == NONE) & (s.fcur < s.fend)
         if pit:
-            wlo = dr.gather(T.Float, data.frag_wmin, s.fcur, has)
-            whi = dr.gather(T.Float, data.frag_wmax, s.fcur, has)
+            wlo = dr.gather(T.Float, data.frags.wmin, s.fcur, has)
+            whi = dr.gather(T.Float, data.frags.wmax, s.fcur, has)
             test = has & (wlo <= hi) & (whi >= lo)
         else:
             test = has
-        s.cand = dr.select(test, dr.gather(T.UInt32, data.frag_tri, s.fcur, test), s.cand)
+        s.cand = dr.select(test, dr.gather(T.UInt32, data.frags.tri, s.fcur, test), s.cand)
         s.fcur = dr.select(has, s.fcur + 1, s.fcur)
         if counters:
             s.counters.frusta, s.counters.nodes = c0, c1

@@ -221,8 +221,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
             bits = dr.gather(T.UInt32, occ.masks, tile, look)
             empty = look & ((tlo > hi) | (thi < lo) | ((bits & wanted_bits(lo, hi, tlo, thi)) == 0))
         else:
-            plo = dr.gather(T.Float, data.pix_wlo, pixel, look)
-            phi = dr.gather(T.Float, data.pix_whi, pixel, look)
+            plo = dr.gather(T.Float, data.pixels.wlo, pixel, look)
+            phi = dr.gather(T.Float, data.pixels.whi, pixel, look)
             empty = look & ((plo > hi) | (phi < lo))
         descend = look & ~empty & (lvl > 0)
         enter = look & ~empty & (lvl == 0)
@@ -234,7 +234,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
         loaded = dr.select(leave, False, dr.select(enter, True, loaded))
         t_out = dr.select(enter, t_exit, t_out)
         m_out = dr.select(enter, m, m_out)
-        node = dr.select(enter, dr.gather(T.Int32, data.entry, pixel, enter), node)
+        node = dr.select(enter, dr.gather(T.Int32, data.trees.entry, pixel, enter), node)
         from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
         return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
                 from_, pending_jump, steps, capped, c0, best_t)
@@ -243,15 +243,15 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
         """One move of the stackless pre-order walk (parent links) of a pixel's PIT; on
         arrival at a node, its list and stop rule."""
         ok = node >= 0
-        nd = dr.gather(T.Float, data.disc, node, ok)
-        L = dr.gather(T.Int32, data.left, node, ok)
-        R = dr.gather(T.Int32, data.right, node, ok)
-        P = dr.gather(T.Int32, data.parent, node, ok)
+        nd = dr.gather(T.Float, data.trees.disc, node, ok)
+        L = dr.gather(T.Int32, data.trees.left, node, ok)
+        R = dr.gather(T.Int32, data.trees.right, node, ok)
+        P = dr.gather(T.Int32, data.trees.parent, node, ok)
         go_l = (lo < nd) & (L >= 0)
         go_r = (hi > nd) & (R >= 0)
         arrive = ok & (from_ == FROM_PARENT)
-        b0 = dr.gather(T.UInt32, data.node_begin, node, arrive)
-        cnt = dr.gather(T.UInt32, data.node_count, node, arrive)
+        b0 = dr.gather(T.UInt32, data.trees.frag_begin, node, arrive)
+        cnt = dr.gather(T.UInt32, data.trees.frag_count, node, arrive)
         if sorted_lists:
             above = lo > nd
             below = hi < nd
@@ -265,7 +265,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
         down_l = arrive & go_l
         down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
         up = ~down_l & ~down_r
-        pl = dr.gather(T.Int32, data.left, P, up & (P >= 0))
+        pl = dr.gather(T.Int32, data.trees.left, P, up & (P >= 0))
         new_node = dr.select(down_l, L, dr.select(down_r, R, P))
         new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
                              T.UInt32(FROM_PARENT))
@@ -293,14 +293,14 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
 
         # --- 3. Examine one fragment ---
         has = s.active & (s.cand == NONE) & (s.fcur < s.fend)
-        wlo = dr.gather(T.Float, data.frag_wmin, s.fcur, has)
-        whi = dr.gather(T.Float, data.frag_wmax, s.fcur, has)
+        wlo = dr.gather(T.Float, data.frags.wmin, s.fcur, has)
+        whi = dr.gather(T.Float, data.frags.wmax, s.fcur, has)
         overlap = has & (wlo <= hi) & (whi >= lo)
         if sorted_lists:
             stop = has & (((s.mode == SCAN_BELOW) & (wlo > hi)) | ((s.mode == SCAN_ABOVE) & (whi < lo)))
         else:
             stop = T.Bool(False)
-        s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frag_tri, s.fcur, overlap), s.cand)
+        s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frags.tri, s.fcur, overlap), s.cand)
         s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
         if counters:
             s.counters.frusta, s.counters.nodes = c0, c1

@@ -17,7 +17,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPT = r"""
-import hashlib, json
+import dataclasses, hashlib, json
 import apit_drjit
 import numpy as np
 from apit_ref import meshes
@@ -30,22 +30,13 @@ out = {}
 for method in apit_drjit.METHODS:
     acc = apit_drjit.build(V, F, (0.31, 0.17, -0.23), resolution=24, method=method)
     h = hashlib.sha256()
-    for name in sorted(vars(acc)):
-        a = getattr(acc, name)
-        if hasattr(a, "__array__") or type(a).__module__.startswith("drjit"):
-            try:
-                arr = np.asarray(a)
-            except Exception:
-                continue
-            h.update(name.encode()); h.update(arr.tobytes())
-    for sub in ("occupancy", "lists"):
-        o = getattr(acc, sub, None)
-        for name in sorted(vars(o)) if o is not None else []:
-            try:
-                arr = np.asarray(getattr(o, name))
-            except Exception:
-                continue
-            h.update((sub + name).encode()); h.update(arr.tobytes())
+    groups = [(name, g) for name, g in sorted(vars(acc).items()) if dataclasses.is_dataclass(g)]
+    assert groups, "Accel has no typed array groups"
+    for name, g in groups:
+        for fld in dataclasses.fields(g):
+            a = getattr(g, fld.name)
+            if type(a).__module__.startswith("drjit") and not dataclasses.is_dataclass(a):
+                h.update(f"{name}.{fld.name}".encode()); h.update(np.asarray(a).tobytes())
     stats = {k: v for k, v in acc.stats.items() if k != "build_ms"}
     out[method] = [h.hexdigest(), json.dumps(stats, sort_keys=True, default=str)]
 print(json.dumps(out))
@@ -85,7 +76,26 @@ def test_digest_sees_a_changed_tree(method):
 
     def digest(F):
         acc = apit_drjit.build(V, F, (0.31, 0.17, -0.23), resolution=24, method=method)
-        return hashlib.sha256(np.asarray(acc.disc).tobytes() + np.asarray(acc.left).tobytes()).hexdigest()
+        return hashlib.sha256(np.asarray(acc.trees.disc).tobytes() + np.asarray(acc.trees.left).tobytes()).hexdigest()
 
     assert digest(F) == digest(F)
     assert digest(F) != digest(F[::-1].copy())
+
+
+def test_the_structure_is_typed_groups_of_arrays():
+    """Issue 12, item 6: the walk reads typed groups (``tris``, ``near``, ``frags``, ``pixels``,
+    ``trees``...), not loose attributes looked up by name."""
+    import dataclasses
+
+    import apit_drjit
+    from apit_ref import meshes
+
+    v, f = meshes.icosphere(1, radius=0.4)
+    for method in apit_drjit.METHODS:
+        acc = apit_drjit.build(v, f, (0.9, 0.1, 0.2), 8, method)
+        for group in ("tris", "near", "frags", "pixels"):
+            assert dataclasses.is_dataclass(getattr(acc, group)), (method, group)
+        assert dataclasses.is_dataclass(acc.trees) == (method != "abuffer")
+        loose = [k for k, a in vars(acc).items() if type(a).__module__.startswith("drjit")
+                 and k != "center_o" and k != "pad_w_abs"]
+        assert not loose, f"{method}: loose Dr.Jit arrays on Accel: {loose}"
