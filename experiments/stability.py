@@ -1,5 +1,5 @@
-"""The stability sweep (issue 6): every case of :mod:`experiments.stability_cases` and
-:mod:`experiments.stability_shading` at full size, on both build methods.
+"""The stability sweep (issue 6): every case of :mod:`apit_ref.cases` and
+:mod:`apit_mitsuba.shading_cases` at full size, on both build methods.
 
 Writes ``reports/stability.json`` (a list of records: ``case, method, criterion, measured,
 passed, note``, plus ``group``, the case function, and ``seconds``, the group's run time)
@@ -33,16 +33,17 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 
 from apit_ref import meshes  # noqa: E402
-from experiments import stability_cases, stability_shading  # noqa: E402
+from apit_mitsuba import shading_cases  # noqa: E402
+from apit_ref import cases as stability_cases  # noqa: E402
 
 REPORTS = ROOT / "reports"
-GROUPS = [(fn.__name__, fn) for fn in stability_cases.CASES + stability_shading.CASES]
+GROUPS = [(fn.__name__, fn) for fn in stability_cases.CASES + shading_cases.CASES]
 
 HOW = """\
 How the figures were obtained: each row is one criterion of one case, measured by the case
-function named in `reports/stability.json` (`group`), in `experiments/stability_cases.py`
+function named in `reports/stability.json` (`group`), in `apit_ref/cases/`
 (the core: `apit_drjit.build(...).intersect / occluded` on NumPy rays) or
-`experiments/stability_shading.py` (renders through `apit_whitted`, backend `apit` (method
+`plugin/shading_cases.py` (renders through `apit_whitted`, backend `apit` (method
 `pit`) or `abuffer`, against the `mitsuba` backend and formulas). References: Embree 4 via
 `embreex` (float32, robust mode), the float64 brute force of `apit_ref.brute`, or an analytic
 answer (rays from strictly inside a closed mesh must hit: winding number 1; t of rays from the

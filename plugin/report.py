@@ -33,7 +33,7 @@ SECTIONS = (
     ("accuracy.md", "Accuracy: error against time, hit agreement, side by side with `path`",
      "the accuracy experiment"),
     ("stability.md", "Stability: hard cases for the structure",
-     "`experiments/stability_cases.py`"),
+     "`experiments/stability.py`"),
     ("bench_queries.md", "Ray query benchmark", "`experiments/bench_queries.py`"),
 )
 #: Files in ``reports/`` that the report writes itself, never sections.

@@ -1,6 +1,6 @@
 """The stability cases of issue 6 at reduced sizes, on both build methods.
 
-Each test runs one case of ``experiments/stability_cases.py`` / ``stability_shading.py``
+Each test runs one case of :mod:`apit_ref.cases` / :mod:`apit_mitsuba.shading_cases`
 (``fast=True``) and asserts every criterion it states against its independent reference
 (Embree, the float64 brute force, or an analytic value); the full sizes run in
 ``experiments/stability.py`` and end in ``reports/stability.md``. Rows that the cases mark as
@@ -14,7 +14,8 @@ import re
 import pytest
 
 from apit_ref import meshes
-from experiments import stability_cases as sc
+from apit_ref import cases as sc
+from apit_ref.cases import geometry as geometry_cases
 
 METHODS = sc.METHODS
 
@@ -158,8 +159,8 @@ def test_budget_refusals(method):
 # --- the Mitsuba side -----------------------------------------------------------------
 
 def _shading():
-    from experiments import stability_shading
-    return stability_shading
+    from apit_mitsuba import shading_cases
+    return shading_cases
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -195,8 +196,9 @@ def test_scene_file_errors_name_file_and_element():
 def test_self_intersection_case_detects_a_missing_spawn_offset(monkeypatch):
     """The self-intersection case can fail: spawning without Mitsuba's offset (eps = 0)
     gives hundreds of self-hits and false occlusions on the small triangle."""
-    spawn = sc.spawn_origin
-    monkeypatch.setattr(sc, "spawn_origin", lambda p, n, d, eps=None: spawn(p, n, d, 0.0))
+    spawn = geometry_cases.spawn_origin
+    monkeypatch.setattr(geometry_cases, "spawn_origin",
+                        lambda p, n, d, eps=None: spawn(p, n, d, 0.0))
     row = sc.self_intersection("small")("pit", True)[0]
     hits = [int(x) for x in re.findall(r"(\d+) self-hits", row["measured"])]
     assert not row["passed"] and sum(hits) > 100, row["measured"]
@@ -206,8 +208,8 @@ def test_self_intersection_case_detects_a_missing_spawn_offset(monkeypatch):
 def test_pixel_boundary_plate_detects_a_missing_pixel_padding(monkeypatch, method):
     """The plate case can fail: built with pad_uv = 0, rays leak through edges that lie on
     pixel boundaries (a triangle rounded to the wrong side loses its fragment there)."""
-    build = sc.ad.build
-    monkeypatch.setattr(sc.ad, "build", lambda *a, **k: build(*a, **{**k, "pad_uv": 0.0}))
+    build = apit_drjit.build
+    monkeypatch.setattr(apit_drjit, "build", lambda *a, **k: build(*a, **{**k, "pad_uv": 0.0}))
     row = sc.pixel_boundary_plate(method, True)[0]
     leaks = int(re.search(r"(\d+) leaks", row["measured"]).group(1))
     assert not row["passed"] and leaks > 0, row["measured"]

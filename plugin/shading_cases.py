@@ -2,7 +2,7 @@
 with backend ``apit`` / ``abuffer`` against the ``mitsuba`` (Embree) backend and against
 analytic values, and scene files with errors.
 
-Same record format as :mod:`experiments.stability_cases` (``method`` is the core's build
+Same record format as :mod:`apit_ref.cases` (``method`` is the core's build
 method behind the backend: ``pit`` for ``apit``, ``abuffer`` for ``abuffer``).
 
 How the Fresnel figures are measured: a large one-sided dielectric quad in z = 0 is seen
@@ -27,7 +27,7 @@ import numpy as np
 from apit_mitsuba import scenes as plugin_scenes
 from apit_mitsuba import whitted
 
-from .stability_cases import record
+from apit_ref.cases import record
 
 BACKEND_OF = {"pit": "apit", "abuffer": "abuffer"}
 MIRROR = {"type": "conductor", "material": "none"}
