@@ -9,7 +9,7 @@ Phases (``--phases``, all by default), on the paper's scenes at ``--film`` x ``-
 - ``curves``: each backend (``mitsuba``, ``abuffer``, ``apit`` at N = 128) renders frames of one
   sample per pixel with the same seeds; at 1, 2, 4, ... spp it records wall time (structure
   build + frames, compile excluded and reported apart), relMSE and FLIP against the reference
-  (:mod:`apit_mitsuba.compare`), until ``--max-spp`` or ``--budget`` seconds. Plots:
+  (:mod:`apit_mitsuba.image_metrics`), until ``--max-spp`` or ``--budget`` seconds. Plots:
   ``reports/accuracy/error_vs_time_<scene>.png`` (log-log, one curve per backend) and the
   equal-time crops ``reports/accuracy/equal_time_<scene>.png`` (each backend's image after the
   same wall time, the longest time that every backend reached).
@@ -47,7 +47,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba import agreement, backends, compare, images  # noqa: E402
+from apit_mitsuba import agreement, backends, image_metrics, images  # noqa: E402
 from apit_mitsuba.cli import make_integrator  # noqa: E402
 from apit_mitsuba.render import _History, _kernel_info, frame_seed, render_progressive  # noqa
 from apit_mitsuba.scenes import PAPER_SCENES, load_scene  # noqa: E402
@@ -96,7 +96,7 @@ def reference(scene, name, args, cache: Path) -> np.ndarray:
 
 
 def errors(img, ref) -> dict:
-    r = compare.compare(img, ref)
+    r = image_metrics.compare_images(img, ref)
     return {k: r[k] for k in ("relmse", "rmse", "psnr", "flip_mean", "deltae2000_mean")}
 
 
@@ -320,7 +320,7 @@ def path_side_by_side(scene, name, args, recs, cache):
     path = (path / (spp // per)).astype(np.float32)
     whitted = render_progressive(scene, make_integrator("mitsuba", max_depth=8,
                                                         fresnel="exact"), spp, per, seed=2)
-    r = compare.compare(whitted.image, path, out_dir=out, label_a="apit_whitted (mitsuba)",
+    r = image_metrics.compare_images(whitted.image, path, out_dir=out, label_a="apit_whitted (mitsuba)",
                         label_b="Mitsuba path")
     images.write_png(out / "path.png", path)
     images.write_png(out / "whitted.png", whitted.image)
@@ -330,7 +330,7 @@ def path_side_by_side(scene, name, args, recs, cache):
                                                   fresnel="exact"), 16, 16, seed=2)
     m = render_progressive(scene, make_integrator("mitsuba", max_depth=8, fresnel="exact"),
                            16, 16, seed=2)
-    ri = compare.compare(a.image, m.image)
+    ri = image_metrics.compare_images(a.image, m.image)
     keys = ("relmse", "rmse", "psnr", "flip_mean", "deltae2000_mean", "deltae2000_p95",
             "differing_fraction")
     recs.add({"phase": "path", "scene": name, "backend": "mitsuba", "setting": "path",
@@ -367,12 +367,17 @@ def main(argv=None):
     p.add_argument("--path-spp", type=int, default=256)
     p.add_argument("--fresh", action="store_true")
     p.add_argument("--out", default=None, help="reports folder (default: reports/)")
+    p.add_argument("--markdown-only", action="store_true",
+                   help="rewrite accuracy.md and its discussion from accuracy.json")
     args = p.parse_args(argv)
     if args.out:
         OUT["dir"] = Path(args.out)
     recs = Records(OUT["dir"] / "accuracy.json", ("phase", "scene", "backend", "setting"),
                    fresh=args.fresh)
     _MACHINE["m"] = machine(apit_drjit.mitsuba_variant())
+    if args.markdown_only:
+        write_markdown(recs.items, args)
+        return
     print(machine_line(_MACHINE["m"]), flush=True)
     cache = OUT["dir"] / "cache"
     cache.mkdir(parents=True, exist_ok=True)
@@ -407,8 +412,8 @@ def write_markdown(items, args):
          f"How: `experiments/accuracy.py`. Machine: {machine_line(m)}. Film {args.film} x "
          f"{args.film}. Reference: the `mitsuba` backend (Embree) under `apit_whitted`, "
          f"max_depth 8, {args.ref_spp} spp, seed 999. Metrics: "
-         "`apit_mitsuba.compare` (formulas in `apit compare --help`; relMSE epsilon "
-         f"{compare.RELMSE_EPSILON}, FLIP on the clamped sRGB images).", ""]
+         "`apit_mitsuba.image_metrics` (formulas in `apit compare --help`; relMSE epsilon "
+         f"{image_metrics.RELMSE_EPSILON}, FLIP on the clamped sRGB images).", ""]
     # Curves
     L += ["## Error against time", "",
           "Each backend renders 1-spp frames with the same seeds; the points are the "
@@ -509,10 +514,124 @@ def write_markdown(items, args):
         for r in pa:
             L += [f"![path vs whitted {r['scene']}](accuracy/path_{r['scene']}/strip.png)", "",
                   f"![error map {r['scene']}](accuracy/path_{r['scene']}/error_map.png)", ""]
-    disc = OUT["dir"] / "accuracy_discussion.md"
-    if disc.is_file():
-        L += [disc.read_text().rstrip(), ""]
+    text = discussion(items, m)
+    (OUT["dir"] / "accuracy_discussion.md").write_text(text)
+    L += [text.rstrip(), ""]
     (OUT["dir"] / "accuracy.md").write_text("\n".join(L) + "\n")
+
+
+#: A run the discussion quotes that is no longer in ``accuracy.json`` (git history of
+#: ``reports/accuracy.json``), with its date.
+CURVES_HISTORY = ("(Quoted from the first run of this phase, 2026-12-13, before the walk's "
+                  "flat loop: `apit` 9.3x / 15.0x / 19.8x and `abuffer` 8.4x / 69.6x / 45.5x "
+                  "Embree's time per sample on the bunny / Armadillo / Buddha.)")
+
+
+def _per_spp(r):
+    last = r["points"][-1]
+    return (last["time_s"] - r["build_ms"] / 1e3) / last["spp"]
+
+
+def _list(xs, f):
+    return " / ".join(format(x, f) for x in xs)
+
+
+def discussion(items, m) -> str:
+    """The discussion of the run in ``items`` (``accuracy.json``): every number computed
+    here from those records, for every backend and scene present."""
+    scenes = [n for n in PAPER_SCENES if any(r["scene"] == n for r in items)]
+    L = ["## Discussion", "",
+         f"Generated by `experiments/accuracy.py` from `reports/accuracy.json` "
+         f"({machine_line(m)}): a rerun rewrites every number below.", ""]
+    # --- Error against time ---
+    cv = [r for r in items if r["phase"] == "curves"]
+    if cv:
+        ratios, per = [], {}
+        for n in scenes:
+            rows = {r["backend"]: r for r in cv if r["scene"] == n}
+            mit = rows.get("mitsuba")
+            if not mit:
+                continue
+            m8 = next((p["relmse"] for p in mit["points"] if p["spp"] == 8), None)
+            for b, r in rows.items():
+                if b == "mitsuba":
+                    continue
+                e8 = next((p["relmse"] for p in r["points"] if p["spp"] == 8), None)
+                if e8 and m8:
+                    ratios.append(e8 / m8)
+                per.setdefault(b, []).append((n, _per_spp(r) / _per_spp(mit)))
+        text = "**Error against time.** "
+        if ratios:
+            same = max(abs(x - 1) for x in ratios) <= 1e-2
+            text += (f"At 8 spp the custom backends' relMSE is {min(ratios):.4f}-"
+                     f"{max(ratios):.4f} times `mitsuba`'s"
+                     + (": the structures find the same hits, so the curves are one line "
+                        "shifted right by the time per sample. " if same else
+                        ": more than 1 % apart somewhere, so the backends' images differ "
+                        "beyond the few pixels of `scenes.md`. "))
+        if per:
+            text += "Time per sample over Embree's: " + "; ".join(
+                f"`{b}` " + ", ".join(f"{x:.1f}x ({n.replace('paper_', '')})" for n, x in v)
+                for b, v in per.items()) + ". "
+        L += [text + CURVES_HISTORY, ""]
+    # --- Knobs ---
+    kn = [r for r in items if r["phase"] == "knobs"]
+    if kn:
+        L += [f"**The knobs** (`{kn[0]['backend']}`, {kn[0]['spp']} frames of 1 spp, each "
+              "knob varied alone; ms per frame, relMSE against the max_depth-8 reference):", ""]
+        for n in scenes:
+            k = {(r["knob"], r["value"]): r for r in kn if r["scene"] == n}
+            if not k:
+                continue
+            short = n.replace("paper_", "")
+            res = sorted((v, r) for (kk, v), r in k.items() if kk == "resolution")
+            if res:
+                errs = {r["relmse"] for _, r in res}
+                best = min(res, key=lambda x: x[1]["ms_per_frame"])
+                L.append(f"- {short}, *A-Buffer resolution* N = {_list([v for v, _ in res], 'd')}: "
+                         f"{_list([r['ms_per_frame'] for _, r in res], '.0f')} ms, fastest at "
+                         f"N = {best[0]}; the error "
+                         + ("is the same at every N (the structure is exact)" if len(errs) == 1
+                            else f"varies ({min(errs):.3e}-{max(errs):.3e})") + ".")
+            dep = sorted((v, r) for (kk, v), r in k.items() if kk == "max_depth")
+            if dep:
+                ref8 = next((r for v, r in dep if v == 8), None)
+                same = [v for v, r in dep if ref8 and r["relmse"] == ref8["relmse"]]
+                L.append(f"- {short}, *max_depth* {_list([v for v, _ in dep], 'd')}: "
+                         f"{_list([r['ms_per_frame'] for _, r in dep], '.0f')} ms, relMSE "
+                         f"{_list([r['relmse'] for _, r in dep], '.2e')}, FLIP "
+                         f"{_list([r['flip_mean'] for _, r in dep], '.3f')}"
+                         + (f"; the same image as depth 8 from depth {min(same)} on" if same and
+                            min(same) < 8 else "") + ".")
+            spl = sorted((v, r) for (kk, v), r in k.items() if kk == "split_depth")
+            if spl and spl[0][0] == 0:
+                base = spl[0][1]
+                eq = [(v, r["relmse"] * r["ms_per_frame"] / base["ms_per_frame"]) for v, r in spl]
+                better = [v for v, x in eq[1:] if x < base["relmse"]]
+                L.append(f"- {short}, *split_depth* K = {_list([v for v, _ in spl], 'd')}: "
+                         f"{_list([r['ms_per_frame'] for _, r in spl], '.0f')} ms; at equal time "
+                         f"(relMSE x time ratio) {_list([x for _, x in eq], '.2e')}: "
+                         + (f"pays at K = {', '.join(map(str, better))}" if better
+                            else "never better than K = 0") + ".")
+            cut = sorted((v, r) for (kk, v), r in k.items() if kk == "cutoff")
+            if cut and cut[0][0] == 0.0:
+                base = cut[0][1]
+                same = [v for v, r in cut[1:] if r["relmse"] == base["relmse"]]
+                worse = [(v, r) for v, r in cut[1:] if r["relmse"] != base["relmse"]]
+                txt = (f"- {short}, *cut-off* (scene diagonals) "
+                       f"{_list([v for v, _ in cut[1:]], 'g')}: "
+                       f"{_list([r['ms_per_frame'] for _, r in cut[1:]], '.0f')} ms against "
+                       f"{base['ms_per_frame']:.0f} without; ")
+                if same:
+                    txt += f"the image unchanged at {', '.join(f'{v:g}' for v in same)}"
+                if worse:
+                    txt += ("; " if same else "") + "changed at " + ", ".join(
+                        f"{v:g} (relMSE {r['relmse']:.2g}, time "
+                        f"{100 * (r['ms_per_frame'] / base['ms_per_frame'] - 1):+.0f} %)"
+                        for v, r in worse)
+                L.append(txt + ".")
+        L.append("")
+    return "\n".join(L)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba import images  # noqa: E402
+from apit_mitsuba import image_metrics, images  # noqa: E402
 from apit_mitsuba.cli import make_integrator  # noqa: E402
 from apit_mitsuba.render import render_progressive  # noqa: E402
 from apit_mitsuba.scenes import PAPER_SCENES, load_scene  # noqa: E402
@@ -92,15 +92,15 @@ def main(argv=None):
                 cmp = {"differing_fraction": 0.0, "differing_pixels": 0}
                 hits = np.zeros(res.image.shape[:2], bool)
             else:
-                cmp = images.compare(res.image, ref.image)
+                cmp = image_metrics.compare_images(res.image, ref.image, perceptual=False)
                 hits = res.signature != ref.signature
                 images.write_png(out / stem / f"diff_{name}_{b}.png",
-                                 images.difference_image(res.image, ref.image))
-            differ = images.differing_mask(res.image, ref.image)
+                                 image_metrics.difference_image(res.image, ref.image))
+            differ = image_metrics.differing_mask(res.image, ref.image)
             # Rounding (Embree's and the watertight test's hit points differ by ~1e-7)
             # grows along long glass paths through many tiny triangles: where all hits
             # agree, a difference beyond 1e-4 + 1e-2 |ref| would be a shading bug.
-            beyond = images.differing_mask(res.image, ref.image, rtol=UNEXPLAINED_RTOL)
+            beyond = image_metrics.differing_mask(res.image, ref.image, rtol=UNEXPLAINED_RTOL)
             rec = {"scene": name, "backend": b, "resolution": None if b == "mitsuba" else
                    args.resolution, "spp": args.spp, "seed": args.seed, "film": args.film,
                    "max_depth": args.max_depth, "variant": m["variant"],

@@ -11,7 +11,7 @@ image size comes from the scene's film.
 backend, and a comparison report in ``reports/``.
 
 ``apit compare A B [-o DIR] [--json]`` compares render A with the reference B (EXR or PNG;
-:mod:`.compare`): relMSE, RMSE, PSNR, CIEDE2000 mean / 95th percentile, FLIP, the fraction of
+:mod:`.image_metrics`): relMSE, RMSE, PSNR, CIEDE2000 mean / 95th percentile, FLIP, the fraction of
 differing pixels; with ``-o`` also an error map and an A/B/difference strip.
 
 ``apit report [--reports DIR]`` gathers the experiments' Markdown in ``reports/`` into
@@ -185,7 +185,7 @@ def parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", help="list the built-in scenes")
 
-    from .compare import FORMULAS, RTOL, TOLERANCE
+    from .image_metrics import FORMULAS, RTOL, TOLERANCE
 
     c = sub.add_parser("compare", help="difference of two renders: numbers and pictures",
                        description="Compare render A (under test) with B (the reference).",
@@ -213,25 +213,26 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _compare_command(args) -> int:
-    from . import compare
+    from . import image_metrics
 
     if args.markdown and not args.out:
         print("apit: --markdown needs --out (the folder its pictures go to)", file=sys.stderr)
         return 2
     try:
-        r = compare.compare(args.a, args.b, out_dir=args.out, tolerance=args.tolerance,
-                            rtol=args.rtol, label_a=args.label_a or Path(args.a).name,
-                            label_b=args.label_b or Path(args.b).name)
+        r = image_metrics.compare_images(args.a, args.b, out_dir=args.out,
+                                         tolerance=args.tolerance, rtol=args.rtol,
+                                         label_a=args.label_a or Path(args.a).name,
+                                         label_b=args.label_b or Path(args.b).name)
     except (ValueError, OSError) as e:
         print(f"apit: {e}", file=sys.stderr)
         return 1
     if args.markdown:
-        compare.write_markdown([r], args.markdown, title=args.title)
+        image_metrics.write_markdown([r], args.markdown, title=args.title)
         r["files"]["section"] = args.markdown
     if args.json:
-        print(json.dumps(compare.to_json(r)))
+        print(json.dumps(image_metrics.to_json(r)))
     else:
-        print(compare.summary(r))
+        print(image_metrics.summary(r))
     return 0
 
 

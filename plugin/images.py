@@ -1,4 +1,4 @@
-"""Image files and image comparison (OpenImageIO for all I/O).
+"""Image files (OpenImageIO for all I/O); comparing two images is :mod:`.image_metrics`.
 
 Images are ``(H, W, 3)`` float32 arrays of linear RGB. EXR keeps them as they are; PNG gets
 the sRGB transfer curve, clipped to [0, 1], 8 bits.
@@ -52,52 +52,3 @@ def read_image(path) -> np.ndarray:
     if buf.has_error:
         raise OSError(f"OpenImageIO cannot read {path}: {buf.geterror()}")
     return np.asarray(buf.get_pixels(oiio.FLOAT), np.float32)
-
-
-# --------------------------------------------------------------------------------------
-# Comparison
-# --------------------------------------------------------------------------------------
-
-#: Two renders of the same samples differ at a pixel when some channel differs by more than
-#: ``ATOL + RTOL * |reference|``. Rounding between backends that find the same hits stays
-#: below 1e-5; one sample whose hit differs changes a pixel by about value / spp, far above.
-ATOL, RTOL = 1e-4, 1e-3
-
-
-def differing_mask(image: np.ndarray, reference: np.ndarray, atol: float = ATOL,
-                   rtol: float = RTOL) -> np.ndarray:
-    """``(H, W)`` bool: pixels where any channel differs beyond ``atol + rtol * |ref|``."""
-    a, b = np.asarray(image, np.float64), np.asarray(reference, np.float64)
-    if a.shape != b.shape:
-        raise ValueError(f"image shapes differ: {a.shape} vs {b.shape}")
-    return np.any(np.abs(a - b) > atol + rtol * np.abs(b), axis=-1)
-
-
-def compare(image: np.ndarray, reference: np.ndarray, atol: float = ATOL,
-            rtol: float = RTOL) -> dict:
-    """Differing-pixel fraction and count, max abs / RMS difference, relative RMSE."""
-    a, b = np.asarray(image, np.float64), np.asarray(reference, np.float64)
-    mask = differing_mask(a, b, atol, rtol)
-    diff = a - b
-    return {
-        "differing_pixels": int(mask.sum()),
-        "pixels": int(mask.size),
-        "differing_fraction": float(mask.mean()),
-        "max_abs_diff": float(np.abs(diff).max()),
-        "rms_diff": float(np.sqrt(np.mean(diff ** 2))),
-        "relative_rmse": float(np.sqrt(np.mean(diff ** 2)) / max(np.sqrt(np.mean(b ** 2)), 1e-30)),
-        "atol": atol, "rtol": rtol,
-    }
-
-
-def difference_image(image: np.ndarray, reference: np.ndarray, scale: float | None = None
-                     ) -> np.ndarray:
-    """A visible map of ``|image - reference|`` (max over channels), as a grey RGB image
-    scaled so that ``scale`` (default: the largest difference, at least 1e-6) is white;
-    differing pixels (see :func:`differing_mask`) are marked red."""
-    d = np.abs(np.asarray(image, np.float64) - np.asarray(reference, np.float64)).max(axis=-1)
-    s = scale if scale is not None else max(float(d.max()), 1e-6)
-    g = np.clip(d / s, 0, 1)
-    out = np.stack([g, g, g], axis=-1)
-    out[differing_mask(image, reference)] = (1.0, 0.0, 0.0)
-    return out.astype(np.float32)

@@ -9,10 +9,16 @@ light; generated in code, no data needed) with the ``mitsuba`` (Embree), ``apit`
 - ``reports/main_job/diff_<backend>.png`` (difference from ``mitsuba``; red = differing pixel),
 - ``reports/main_job.json`` (everything in the tables) and ``reports/main_job.md``,
 - ``reports/compare_main_job.md`` (+ ``reports/compare_main_job/<backend>/``): every metric of
-  :mod:`.compare` for each custom backend against ``mitsuba``, error maps and strips,
+  :mod:`.image_metrics` for each custom backend against ``mitsuba``, error maps and strips
+  (one comparison per pair: the tables of both reports come from it),
 
 and at the end assembles the whole report (:mod:`.report`): ``reports/index.html`` and
 ``reports/README.md``, from every section measured so far.
+
+Every pixel in which a custom backend differs from ``mitsuba`` is explained from its rays
+(:func:`.agreement.explain_differing_pixels`: the rays of its samples replayed through both
+backends, each differing ray classified); the report counts the classes found, and
+``apit main`` exits with status 1 when any differing pixel is left unexplained.
 
 It also measures what trace-time specialisation leaves out: the kernel's operation count on
 the ``default`` and the all-diffuse ``diffuse`` scene, against the full kernel.
@@ -28,17 +34,16 @@ from pathlib import Path
 
 import mitsuba as mi
 
-from . import images, scenes
+from . import agreement, image_metrics, images, scenes
 from .cli import make_integrator, render_to_files
 from .render import full_kernel_ops, render_progressive
 
 BACKEND_ORDER = ("mitsuba", "apit", "abuffer")
 
 #: The issue's bound on the fraction of pixels in which a custom backend may differ from
-#: ``mitsuba`` (ties at shared edges); the report says whether it is met.
+#: ``mitsuba`` (ties at shared edges); the report says whether it is met. Whatever the
+#: fraction, a differing pixel that its rays do not explain makes the backend broken.
 MAX_DIFFERING_FRACTION = 1e-4
-#: Beyond this fraction a backend is broken, not tied: ``apit main`` exits with status 1.
-BROKEN_FRACTION = 1e-2
 
 
 def _kernel_rows(resolution: int, film, backend: str = "apit") -> list[dict]:
@@ -55,8 +60,11 @@ def _kernel_rows(resolution: int, film, backend: str = "apit") -> list[dict]:
 
 
 def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256),
-        max_depth: int = 8, split_depth: int = 2, seed: int = 0, progress: bool = True) -> dict:
-    """Run the main job; returns what ``reports/main_job.json`` holds."""
+        max_depth: int = 8, split_depth: int = 2, seed: int = 0, progress: bool = True,
+        backends=BACKEND_ORDER) -> dict:
+    """Run the main job; returns what ``reports/main_job.json`` holds. ``backends`` starts
+    with the reference (``mitsuba``); ``broken`` lists the others that differ from it in a
+    pixel its rays do not explain."""
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     img_dir = out_dir / "main_job"
@@ -64,7 +72,7 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
 
     sc = scenes.load_scene("default", *film)
     runs = {}
-    for backend in BACKEND_ORDER:
+    for backend in backends:
         info = render_to_files("default", img_dir / f"{backend}.exr", backend=backend,
                                resolution=resolution, spp=spp, max_depth=max_depth, seed=seed,
                                split_depth=split_depth, film=film, compare_full_kernel=False,
@@ -75,17 +83,33 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
             print(f"  {backend:8s} build {info['build_ms']:8.1f} ms  compile "
                   f"{info['compile_ms']:8.1f} ms  {info['ms_per_frame']:8.1f} ms/frame")
 
-    ref = runs["mitsuba"].pop("_image")
-    for backend in BACKEND_ORDER[1:]:
+    reference, custom = backends[0], list(backends[1:])
+    ref = runs[reference].pop("_image")
+    comparisons = []
+    for backend in custom:
         img = runs[backend].pop("_image")
-        runs[backend]["vs_mitsuba"] = images.compare(img, ref)
-        images.write_png(img_dir / f"diff_{backend}.png", images.difference_image(img, ref))
+        cmp = image_metrics.compare_images(img, ref, out_dir=out_dir / "compare_main_job" / backend,
+                                           label_a=backend, label_b=reference)
+        cmp["a"], cmp["b"] = str(img_dir / f"{backend}.exr"), str(img_dir / f"{reference}.exr")
+        comparisons.append(cmp)
+        runs[backend]["vs_mitsuba"] = image_metrics.to_json(
+            {k: v for k, v in cmp.items() if k != "files"})
+        images.write_png(img_dir / f"diff_{backend}.png", image_metrics.difference_image(img, ref))
+        t0 = time.perf_counter()
+        runs[backend]["explanation"] = agreement.explain_differing_pixels(
+            sc, image_metrics.differing_mask(img, ref), backend, reference, frames=spp,
+            seed=seed, spp_per_frame=1, max_depth=max_depth, split_depth=split_depth,
+            resolution=resolution)
+        runs[backend]["explanation"]["seconds"] = time.perf_counter() - t0
+        if progress:
+            e = runs[backend]["explanation"]
+            print(f"  {backend:8s} {e['pixels']} differing pixels: {e['explained_pixels']} "
+                  f"explained by their rays, {e['unexplained_pixels']} unexplained")
 
     kernel_rows = _kernel_rows(resolution, film)
-    failed = [b for b in BACKEND_ORDER[1:]
+    failed = [b for b in custom
               if runs[b]["vs_mitsuba"]["differing_fraction"] > MAX_DIFFERING_FRACTION]
-    broken = [b for b in BACKEND_ORDER[1:]
-              if runs[b]["vs_mitsuba"]["differing_fraction"] > BROKEN_FRACTION]
+    broken = [b for b in custom if runs[b]["explanation"]["unexplained_pixels"]]
     total_s = time.perf_counter() - t_start
     report = {
         "scene": "default", "film": list(film), "spp": spp, "resolution": resolution,
@@ -99,7 +123,7 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
     }
     (out_dir / "main_job.json").write_text(json.dumps(report, indent=2) + "\n")
     (out_dir / "main_job.md").write_text(_markdown(report))
-    _compare_section(out_dir, img_dir)
+    _compare_section(out_dir, comparisons)
     from .report import build_report
 
     built = build_report(out_dir)
@@ -111,21 +135,15 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
         print(f"main job: {', '.join(failed)} differ from mitsuba in more than "
               f"{MAX_DIFFERING_FRACTION:g} of the pixels (see the report)")
     if broken:
-        print(f"main job: {', '.join(broken)} differ in more than {BROKEN_FRACTION:g} of the "
-              f"pixels: that backend is broken")
+        print(f"main job: {', '.join(broken)} differ from {reference} in pixels that their "
+              f"rays do not explain: that backend is broken (see the report)")
     return report
 
 
-def _compare_section(out_dir: Path, img_dir: Path) -> None:
+def _compare_section(out_dir: Path, results: list[dict]) -> None:
     """``reports/compare_main_job.md``: the custom backends against ``mitsuba`` with every
-    metric of :mod:`.compare`, error maps and A/B/difference strips."""
-    from . import compare
-
-    results = [compare.compare(img_dir / f"{b}.exr", img_dir / "mitsuba.exr",
-                               out_dir=out_dir / "compare_main_job" / b, label_a=b,
-                               label_b="mitsuba")
-               for b in BACKEND_ORDER[1:]]
-    compare.write_markdown(
+    metric of :mod:`.image_metrics`, error maps and A/B/difference strips."""
+    image_metrics.write_markdown(
         results, out_dir / "compare_main_job.md",
         title="Main job: the custom backends against `mitsuba` (Embree), every metric",
         intro="The main job's renders (`reports/main_job/*.exr`, same seed and samples; "
@@ -135,6 +153,42 @@ def _compare_section(out_dir: Path, img_dir: Path) -> None:
 
 def _fmt(x, nd=1):
     return "-" if x is None else f"{x:.{nd}f}"
+
+
+def _explanation_lines(r: dict) -> list[str]:
+    """The section on why pixels differ: only what this run's replay found."""
+    runs = {b: i for b, i in r["runs"].items() if "explanation" in i}
+    lines = ["## Why the pixels differ (computed by this run)", "",
+             "For each custom backend, every differing pixel's rays were replayed "
+             "(`agreement.explain_differing_pixels`): the rays of all its samples "
+             f"({r['spp']} frames of 1 spp, the same seeds as the render) on `mitsuba`'s path "
+             "through both backends, then, for a pixel none of whose rays differ, on the "
+             "backend's own path, and last the two paths compared ray by ray. Each ray the "
+             "two answer differently is classified from geometry alone (t tolerance 1e-4 of "
+             "the scene's diagonal); a pixel is explained when every class it shows is one "
+             "where either answer is right.", "",
+             "| backend | differing pixels | explained | unexplained | pixels per class "
+             "| differing rays per class | rays replayed | replay s |",
+             "|---|---|---|---|---|---|---|---|"]
+    seen = set()
+    for b, info in runs.items():
+        e = info["explanation"]
+        pc = {c: n for c, n in e["pixel_classes"].items() if n}
+        rc = {c: n for c, n in e["ray_classes"].items() if n}
+        seen |= set(pc) | set(rc)
+        fmt = lambda d: ", ".join(f"`{c}` {n}" for c, n in d.items()) or "none"  # noqa: E731
+        lines.append(f"| `{b}` | {e['pixels']} | {e['explained_pixels']} | "
+                     f"{e['unexplained_pixels']} | {fmt(pc)} | {fmt(rc)} | "
+                     f"{e['rays_replayed']} | {_fmt(e.get('seconds'))} |")
+    if seen:
+        lines += ["", "Classes found:", ""]
+        lines += [f"- `{c}`: {agreement.CLASS_TEXT[c]}" for c in agreement.PIXEL_CLASSES
+                  if c in seen]
+    broken = r.get("broken") or []
+    lines += ["", ("**Unexplained differences** for " + ", ".join(f"`{b}`" for b in broken)
+                   + ": `apit main` exits with status 1." if broken else
+                   "Every differing pixel is explained by its rays."), ""]
+    return lines
 
 
 def _markdown(r: dict) -> str:
@@ -185,12 +239,10 @@ def _markdown(r: dict) -> str:
         "code generation + LLVM compilation of the first frame's kernels from "
         "`dr.kernel_history()` (near 0 when Dr.Jit's kernel cache already held them). *ms per "
         "frame*: mean of frames 2..n. A pixel *differs* when a channel differs by more than "
-        f"{images.ATOL:g} + {images.RTOL:g} x the reference value; below that is float "
-        "rounding between triangle tests that found the same hit. The few differing pixels "
-        "are ties: rays through an edge shared by two walls, shadow rays grazing an edge, a "
-        "branch choice u ~ R (see tests/test_plugin_integrator.py, which also replays every "
-        "ray of a render through apit and finds the same hits).",
+        f"{image_metrics.TOLERANCE:g} + {image_metrics.RTOL:g} x the reference value "
+        "(`image_metrics.differing_mask`).",
         "",
+        *_explanation_lines(r),
         "## Images",
         "",
         "| " + " | ".join(f"`{b}`" for b in runs) + " |",

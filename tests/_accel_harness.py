@@ -1,6 +1,6 @@
 """What the core's two test files share: running the core on a ray set and judging it.
 
-The criteria (tolerances in :mod:`apit_ref.compare`):
+The criteria (tolerances in :mod:`apit_ref.hit_compare`):
 
 - hit / miss as the reference for >= 99.99 % of rays (marginal edge-grazing cases apart);
 - no leaks in a closed box;
@@ -17,7 +17,7 @@ import zlib
 
 import numpy as np
 
-from apit_ref import compare
+from apit_ref import hit_compare
 from apit_ref.brute import Hits
 
 #: Rays per family (``APIT_TEST_RAYS`` overrides).
@@ -52,15 +52,15 @@ def run_intersect(accel, o, d, tmax=None):
     h = accel.intersect(o, d) if tmax is None else accel.intersect(o, d, tmax)
     capped = getattr(h, "capped", None)
     capped = np.zeros(len(o), bool) if capped is None else np.asarray(capped).astype(bool)
-    return compare.as_hits(h), capped
+    return hit_compare.as_hits(h), capped
 
 
 def check_intersect(label, accel, scene, o, d, tmax, ref, marginal_fraction=1e-3):
     """Assert the core's ``intersect`` against reference hits ``ref``; the message names the
     case and prints failing rays in full. ``marginal_fraction``: see
-    :meth:`apit_ref.compare.Comparison.failures`. Returns the core's hits."""
+    :meth:`apit_ref.hit_compare.Comparison.failures`. Returns the core's hits."""
     got, capped = run_intersect(accel, o, d, tmax)
-    c = compare.compare_hits(scene, o, d, got, ref, tmax)
+    c = hit_compare.compare_hits(scene, o, d, got, ref, tmax)
     problems = c.failures(marginal_fraction=marginal_fraction)
     if capped.any():
         problems.append(f"{int(capped.sum())} rays hit the walk's step cap "
@@ -71,12 +71,12 @@ def check_intersect(label, accel, scene, o, d, tmax, ref, marginal_fraction=1e-3
 
 def shadow_tmax(scene, o, d, ref, rng):
     """A tmax per ray, well away from the reference hit: ``t * [0.5, 0.99]`` or
-    ``t * [1.01, 1.5]``, and at least 4 tolerances (:func:`apit_ref.compare.ray_tolerance`)
+    ``t * [1.01, 1.5]``, and at least 4 tolerances (:func:`apit_ref.hit_compare.ray_tolerance`)
     from it, so that no ray's verdict hangs on float32 rounding; on misses, inf or a random
     finite value."""
     n = len(ref.t)
     dlen = np.linalg.norm(d.astype(np.float64), axis=1)
-    gap = 4 * compare.ray_tolerance(scene, o, d, ref) / dlen
+    gap = 4 * hit_compare.ray_tolerance(scene, o, d, ref) / dlen
     f = np.where(rng.uniform(size=n) < 0.5, rng.uniform(0.5, 0.99, n), rng.uniform(1.01, 1.5, n))
     with np.errstate(invalid="ignore"):
         delta = np.maximum(np.abs(f - 1) * ref.t, gap)
@@ -144,7 +144,7 @@ def check_occluded(label, accel, scene, rays, touching=frozenset(), core_hits=No
                 f"{len(bad)} rays; e.g. ray {i}: origin={tuple(o[i])!r} "
                 f"direction={tuple(d[i])!r} tmax={tm[i]!r}: cut t={cut.t[i]!r} "
                 f"prim={cut.prim[i]}, full t={full.t[i]!r} prim={full.prim[i]}")
-        c = compare.compare_hits(scene, o, d, cut, cut_hits(ref, tm), tm)
+        c = hit_compare.compare_hits(scene, o, d, cut, cut_hits(ref, tm), tm)
         fails = c.failures(marginal_fraction=1.0 if family in touching else 1e-3)
         if fails:
             problems.append(f"[{family}] with tmax: {'; '.join(fails)}\n{c.report()}")

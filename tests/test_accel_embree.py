@@ -4,7 +4,7 @@ Bunny (4,968 triangles), Armadillo (69,188) and Happy Buddha (100,000), normaliz
 inside a closed box of 12 wall triangles (:func:`apit_ref.meshes.mesh_in_box`), the cube centred
 at a camera-like point inside the box. Every ray family x both methods x N in {1, 7, 64, 256}.
 
-Criteria (``_accel_harness`` / :mod:`apit_ref.compare`), per family of ``N_RAYS`` rays (2,000;
+Criteria (``_accel_harness`` / :mod:`apit_ref.hit_compare`), per family of ``N_RAYS`` rays (2,000;
 1,000 for Armadillo and Happy Buddha at N <= 7, where each ray tests thousands of triangles):
 
 - hit / miss as Embree for >= 99.99 % of the rays (edge-grazing marginal cases: <= 0.1 %);

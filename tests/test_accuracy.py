@@ -12,7 +12,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from apit_mitsuba import agreement, backends, images, scenes
+from apit_mitsuba import agreement, backends, image_metrics, scenes
 from apit_mitsuba.cli import make_integrator
 from apit_mitsuba.render import render_progressive
 
@@ -101,7 +101,9 @@ def test_cutoff_turns_far_hits_into_misses_on_every_backend():
     lit_full, lit_cut = (full.max(-1) > 0).mean(), (cut.max(-1) > 0).mean()
     assert lit_cut < 0.5 * lit_full
     np.testing.assert_array_equal(img["mitsuba", 100.0], full)
-    assert images.compare(img["apit", 0.5], cut)["differing_fraction"] <= 1 / 1024
-    assert images.compare(img["apit", 100.0], img["apit", 0.0])["differing_pixels"] == 0
+    assert image_metrics.compare_images(img["apit", 0.5], cut,
+                                        perceptual=False)["differing_fraction"] <= 1 / 1024
+    assert image_metrics.compare_images(img["apit", 100.0], img["apit", 0.0],
+                                        perceptual=False)["differing_pixels"] == 0
     with pytest.raises((ValueError, RuntimeError), match="cutoff"):
         make_integrator("apit", cutoff=-1.0)

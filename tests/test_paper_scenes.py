@@ -14,8 +14,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-import apit_drjit
-from apit_mitsuba import images, scenes
+from apit_mitsuba import agreement, image_metrics, images, scenes
 from apit_mitsuba.cli import make_integrator
 from apit_mitsuba.render import frame_seed, render_progressive
 
@@ -75,15 +74,27 @@ def test_unknown_scene_parameter_is_refused():
         scenes.load_scene("paper_bunny", 16, 16, no_such_parameter=3)
 
 
+def assert_explained(scene, mask, backend, reference):
+    """Every pixel of ``mask`` (hit signatures differ) explained by its rays, in both frames
+    of the render below (seed 11, 2 x 1 spp, N = 32, max_depth 8)."""
+    e = agreement.explain_differing_pixels(scene, mask, backend, reference, frames=2, seed=11,
+                                           max_depth=8, resolution=32, all_frames=True)
+    found = {c: n for c, n in e["pixel_classes"].items() if n}
+    print(f"{backend} vs {reference}: {e['pixels']} pixels with differing hits "
+          f"({mask.mean():.2%}): {found}; differing rays {e['ray_classes']}")
+    assert e["unexplained_pixels"] == 0, f"unexplained: {e['examples']}"
+
+
 @pytest.mark.parametrize("name", PAPER)
 def test_backends_agree_wherever_hits_agree(name):
     """Same seed: where every hit of a pixel's samples agrees (equal hit signatures),
     apit and abuffer equal each other exactly (they share the triangle test) and equal Embree
     to rounding, which long glass paths amplify: bound 1e-4 + 1e-2 |ref| (measured on the
     Buddha: 0.3 % in 2 of 2,304 pixels, from hit points that differ by float rounding between
-    Embree's and the watertight test, refracted through many tiny triangles). Hits differ in
-    at most 2 % of the pixels of this tiny render; the 512 x 512 figures are in
-    reports/scenes.md."""
+    Embree's and the watertight test, refracted through many tiny triangles). Every pixel
+    whose hits differ is explained by its rays (replayed through both backends, each
+    differing ray a classified tie or graze, or a branch choice; none unexplained), counted
+    and printed; the 512 x 512 figures are in reports/scenes.md."""
     scene = scenes.load_scene(name, 48, 48)
     res = {}
     for b in ("mitsuba", "apit", "abuffer"):
@@ -93,18 +104,17 @@ def test_backends_agree_wherever_hits_agree(name):
     assert np.isfinite(ref.image).all() and ref.image.max() > 0
     for b in ("apit", "abuffer"):
         hits = res[b].signature != ref.signature
-        differ = images.differing_mask(res[b].image, ref.image, rtol=1e-2)
+        differ = image_metrics.differing_mask(res[b].image, ref.image, rtol=1e-2)
         print(f"{name}/{b}: {differ.sum()} pixels differ beyond 1e-2, hits differ in "
               f"{hits.sum()} of {hits.size}")
         assert not (differ & ~hits).any(), "a pixel differs although all its hits agree"
-        assert hits.mean() <= 0.02
+        assert_explained(scene, hits, b, "mitsuba")
     same = res["apit"].signature == res["abuffer"].signature
-    assert same.mean() > 0.98
+    assert_explained(scene, ~same, "abuffer", "apit")
     np.testing.assert_allclose(res["apit"].image[same], res["abuffer"].image[same],
                                rtol=0, atol=1e-6)
 
 
-@pytest.mark.skipif(not hasattr(apit_drjit, "build"), reason="core not available")
 def test_complexity_aov_sums_the_rays_of_each_path():
     """Direct light only (max_depth 2), one diffuse box: the AOV of each pixel must be the
     camera ray's frusta + fragments plus its shadow ray's, counted here by querying the

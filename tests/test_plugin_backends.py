@@ -2,7 +2,10 @@
 
 Every custom backend must hand the integrator the same PreliminaryIntersection3f that
 ``scene.ray_intersect_preliminary`` gives (shape, triangle, t, barycentrics), and the same
-shadow-ray answers, except at ties (a ray through an edge shared by two triangles).
+shadow-ray answers. No slack: in the closed box no ray may leak (every ray hits), and every
+ray answered differently must be a classified tie or graze (:mod:`apit_mitsuba.agreement`:
+a ray through an edge shared by two triangles, a hit on an edge that one test counts and
+the other not), counted and printed; none unexplained.
 """
 import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
 
@@ -12,11 +15,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-import apit_drjit
-from apit_mitsuba import backends, scenes
-
-CORE = hasattr(apit_drjit, "build")
-needs_core = pytest.mark.skipif(not CORE, reason="apit_drjit.build (the core) is not available")
+from apit_mitsuba import agreement, backends, scenes
 
 
 def small_scene():
@@ -53,23 +52,83 @@ def compare_to_mitsuba(scene, backend, ray):
     return ref, got, same
 
 
-@pytest.mark.parametrize("name", ["bruteforce", pytest.param("apit", marks=needs_core),
-                                  pytest.param("abuffer", marks=needs_core)])
+def ray_batch(kind, ray):
+    """``ray`` (a ``mi.Ray3f``) as an :class:`agreement.RayBatch` for the classifier."""
+    o = np.array(ray.o, np.float32).reshape(3, -1).T
+    d = np.array(ray.d, np.float32).reshape(3, -1).T
+    t = np.broadcast_to(np.array(ray.maxt, np.float32), (len(o),)).copy()
+    return agreement.RayBatch(kind, o, d, t, np.arange(len(o)))
+
+
+def classified_differences(scene, backend, batch):
+    """Every ray that ``backend`` and Embree answer differently, classified; the counts are
+    printed (pytest -s) so that the tie / graze figures of a run can be read."""
+    r = agreement.hit_agreement(scene, [batch], backend, backends.make_backend("mitsuba"))
+    found = {c: n for c, n in r["classes"].items() if n}
+    print(f"{backend.name} {batch.kind}: {r['differ']} of {r['rays']} rays differ: {found}")
+    return r
+
+
+def assert_all_explained(r, name):
+    bad = {c: r["classes"][c] for c in CLASSES_NOT_EXPLAINED if r["classes"][c]}
+    assert not bad, (f"{name}: differences with Embree that no tie explains: {bad}; "
+                     f"examples {[r['examples'].get(c) for c in bad]}")
+
+
+#: Ray classes that are bugs, not ties (see :mod:`apit_mitsuba.agreement`).
+CLASSES_NOT_EXPLAINED = ("t_only", "unexplained")
+
+
+class LosesThreeHits(backends.MitsubaBackend):
+    """Embree with 3 of 4,096 closest hits lost (lanes 100, 2000, 4000): the slack the old
+    99.9 % bound allowed, which the strict check must catch."""
+    name = "loses_three_hits"
+
+    def intersect(self, scene, ray, active, coherent=False):
+        pi = super().intersect(scene, ray, active, coherent)
+        drop = mi.Bool(np.isin(np.arange(dr.width(pi.t)), [100, 2000, 4000]))
+        pi.valid &= ~drop
+        pi.t = dr.select(drop, dr.inf, pi.t)
+        return pi
+
+
+@pytest.mark.parametrize("name", ["bruteforce", "apit", "abuffer"])
 def test_closest_hit_matches_embree(name):
-    """Same shape, triangle, t and barycentrics as Embree for >= 99.9 % of rays."""
+    """Closed box: 0 leaks (every ray hits); where shape and triangle agree, t and
+    barycentrics equal Embree's; every other ray a classified tie or graze, none
+    unexplained."""
     scene = small_scene()
     ray = camera_rays(scene)
-    ref, got, same = compare_to_mitsuba(scene, backends.make_backend(name, resolution=32), ray)
+    be = backends.make_backend(name, resolution=32)
+    ref, got, same = compare_to_mitsuba(scene, be, ray)
     assert ref["valid"].all(), "the box is closed: every ray must hit"
-    assert same.mean() >= 0.999, f"{name}: {np.count_nonzero(~same)} of {same.size} hits differ"
+    assert got["valid"].all(), f"{name}: {np.count_nonzero(~got['valid'])} rays leak"
     assert np.allclose(got["t"][same], ref["t"][same], rtol=1e-4, atol=1e-6)
     assert np.allclose(got["uv"][:, same], ref["uv"][:, same], atol=1e-4)
+    r = classified_differences(scene, be, ray_batch("closest", ray))
+    assert r["differ"] == np.count_nonzero(~same)
+    assert_all_explained(r, name)
 
 
-@pytest.mark.parametrize("name", ["bruteforce", pytest.param("apit", marks=needs_core)])
+def test_strict_check_catches_three_lost_hits_of_4096():
+    """The check can fail: a backend that loses 3 of 4,096 hits (99.93 % agreement, inside
+    the old 99.9 % bound) leaks 3 rays, and the classifier calls all 3 unexplained."""
+    scene = small_scene()
+    ray = camera_rays(scene)
+    be = LosesThreeHits()
+    _, got, _ = compare_to_mitsuba(scene, be, ray)
+    assert np.count_nonzero(~got["valid"]) == 3
+    r = classified_differences(scene, be, ray_batch("closest", ray))
+    assert r["differ"] == 3 and r["classes"]["unexplained"] == 3
+    with pytest.raises(AssertionError, match="no tie explains"):
+        assert_all_explained(r, be.name)
+
+
+@pytest.mark.parametrize("name", ["bruteforce", "apit", "abuffer"])
 def test_shadow_rays_match_embree(name):
-    """Any-hit answers equal ``scene.ray_test`` for segments between random points, and
-    the shape pointer of a hit is the one ``scene.shapes_dr()`` holds."""
+    """Any-hit answers equal ``scene.ray_test`` for segments between random points except
+    classified endpoint ties and edge grazes (none unexplained), and the shape pointer of a
+    hit is the one ``scene.shapes_dr()`` holds."""
     scene = small_scene()
     rng = np.random.default_rng(3)
     a = rng.uniform(-0.95, 0.95, size=(4096, 3)).astype(np.float32)
@@ -81,7 +140,9 @@ def test_shadow_rays_match_embree(name):
     ref = np.array(scene.ray_test(ray, mi.Bool(True)))
     got = np.array(be.occluded(scene, ray, mi.Bool(True)))
     assert 0.05 < ref.mean() < 0.95, "the test needs both blocked and free segments"
-    assert (ref == got).mean() >= 0.999
+    r = classified_differences(scene, be, ray_batch("shadow", ray))
+    assert r["differ"] == np.count_nonzero(ref != got)
+    assert_all_explained(r, name)
     # The shape pointer: compute_surface_interaction must see the right mesh.
     pi = be.intersect(scene, camera_rays(scene, 256), mi.Bool(True))
     ids = np.array(dr.reinterpret_array(mi.UInt32, pi.shape))
@@ -179,7 +240,7 @@ def test_integrator_parameters_from_xml():
 
 def test_hybrid_backend_is_the_pit_with_list_scans():
     """``apit_hybrid`` builds the A-PIT with ``linear_below`` set and renders like Embree."""
-    from apit_mitsuba import images, scenes
+    from apit_mitsuba import image_metrics, scenes
     from apit_mitsuba.backends import HYBRID_LINEAR_BELOW, make_backend
     from apit_mitsuba.cli import make_integrator
     from apit_mitsuba.render import render_progressive
@@ -191,4 +252,5 @@ def test_hybrid_backend_is_the_pit_with_list_scans():
     ref = render_progressive(scene, make_integrator("mitsuba", max_depth=4), 2, 1, seed=2)
     got = render_progressive(scene, make_integrator("apit_hybrid", resolution=32, max_depth=4),
                              2, 1, seed=2)
-    assert images.compare(got.image, ref.image)["differing_fraction"] <= 2 / 48 ** 2
+    differing = image_metrics.compare_images(got.image, ref.image, perceptual=False)
+    assert differing["differing_fraction"] <= 2 / 48 ** 2

@@ -21,13 +21,10 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-import apit_drjit
-from apit_mitsuba import backends, images, scenes, whitted
+from apit_mitsuba import backends, image_metrics, images, scenes, whitted
 from apit_mitsuba.cli import main as cli_main, make_integrator
 from apit_mitsuba.render import full_kernel_ops, render_progressive
 
-CORE = hasattr(apit_drjit, "build")
-needs_core = pytest.mark.skipif(not CORE, reason="apit_drjit.build (the core) is not available")
 
 #: The issue's bound on the fraction of pixels whose value differs between backends.
 MAX_DIFFERING_FRACTION = 1e-4
@@ -53,7 +50,6 @@ def render(scene, backend, spp, seed=0, spp_per_frame=None, **kw):
 BUNNY = pytest.mark.skipif(not bunny_available(), reason="bunny.ply missing")
 
 
-@needs_core
 @pytest.mark.parametrize("scene_name, max_depth", [("default", 8),
                                                    pytest.param("bunny", 4, marks=BUNNY)])
 def test_custom_backends_render_what_embree_renders(scene_name, max_depth):
@@ -69,7 +65,7 @@ def test_custom_backends_render_what_embree_renders(scene_name, max_depth):
     ref = render(scene, "mitsuba", 4, max_depth=max_depth, hit_signature=True)
     for backend in ("apit", "abuffer"):
         res = render(scene, backend, 4, resolution=64, max_depth=max_depth, hit_signature=True)
-        cmp = images.compare(res.image, ref.image)
+        cmp = image_metrics.compare_images(res.image, ref.image, perceptual=False)
         hits_differ = float(np.mean(res.signature != ref.signature))
         print(f"{scene_name}/{backend}: {cmp['differing_pixels']} of {cmp['pixels']} pixels "
               f"differ ({cmp['differing_fraction']:.2e}); hit signatures differ in "
@@ -86,7 +82,6 @@ def test_custom_backends_render_what_embree_renders(scene_name, max_depth):
 from apit_mitsuba.agreement import RecordingBackend  # noqa: E402  (keeps every ray batch)
 
 
-@needs_core
 @pytest.mark.parametrize("scene_name", ["default", pytest.param("bunny", marks=BUNNY)])
 def test_same_rays_same_hits_along_real_paths(scene_name):
     """Every ray (camera, bounce, shadow) that the mitsuba-backend render traces at
@@ -129,7 +124,7 @@ def test_bruteforce_backend_renders_what_embree_renders():
     scene = mi.load_dict(d)
     ref = render(scene, "mitsuba", 4).image
     got = render(scene, "bruteforce", 4).image
-    assert images.compare(got, ref)["differing_pixels"] <= 1
+    assert image_metrics.compare_images(got, ref, perceptual=False)["differing_pixels"] <= 1
 
 
 # --------------------------------------------------------------------------------------
@@ -137,7 +132,7 @@ def test_bruteforce_backend_renders_what_embree_renders():
 # --------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("backend, light", [
-    ("mitsuba", "point"), ("mitsuba", "spot"), pytest.param("apit", "point", marks=needs_core)])
+    ("mitsuba", "point"), ("mitsuba", "spot"), ("apit", "point")])
 def test_direct_light_equals_path_integrator(backend, light):
     """All-diffuse scene, one point light, max_depth=2: ``path`` computes exactly the direct
     light (one emitter sample, MIS weight 1 for a delta light), and both integrators get the
@@ -159,7 +154,7 @@ def test_direct_light_equals_path_integrator(backend, light):
     if backend == "mitsuba":
         assert np.abs(a - b).max() <= 1e-6
     else:   # a different triangle test: equal except where a hit differs
-        assert images.compare(b, a)["differing_fraction"] <= 1 / a[..., 0].size
+        assert image_metrics.compare_images(b, a, perceptual=False)["differing_fraction"] <= 1 / a[..., 0].size
 
 
 # --------------------------------------------------------------------------------------
@@ -342,7 +337,7 @@ def test_xml_scene_with_our_integrator_renders_through_mi_render(tmp_path):
     assert img.shape == (16, 24, 3) and img.mean() > 0.01
 
 
-@pytest.mark.parametrize("backend", ["mitsuba", pytest.param("apit", marks=needs_core)])
+@pytest.mark.parametrize("backend", ["mitsuba", "apit"])
 def test_cli_renders_xml_replacing_its_integrator(tmp_path, backend):
     """``apit render box.xml`` replaces the file's ``path`` integrator by apit_whitted and
     writes EXR, PNG and JSON with the documented keys."""

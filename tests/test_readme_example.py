@@ -20,7 +20,7 @@ def scripting_example() -> str:
 
 def test_readme_scripting_example_runs_and_the_backends_agree(capsys):
     code = scripting_example()
-    assert "mi.load_dict" in code and '"apit"' in code and "compare(" in code
+    assert "mi.load_dict" in code and '"apit"' in code and "compare_images(" in code
     ns = {"__name__": "readme_example"}
     exec(compile(code, f"{README}:scripting example", "exec"), ns)
     result = ns["result"]

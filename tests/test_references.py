@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from apit_ref import brute, meshes, raysets
-from apit_ref.compare import compare_hits
+from apit_ref.hit_compare import compare_hits
 from apit_ref.embree import EmbreeReference
 
 N_RAYS = 1000

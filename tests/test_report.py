@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from apit_mitsuba import compare as cmp
+from apit_mitsuba import image_metrics as metrics
 from apit_mitsuba import images
 from apit_mitsuba.cli import main as cli_main
 from apit_mitsuba.report import SECTIONS, build_report, local_targets
@@ -154,7 +154,7 @@ def test_report_from_a_generated_folder_displays_every_image(tmp_path, capsys):
     html_text = Path(built["html"]).read_text()
     assert "not measured yet" in html_text.lower() and "table1.md" in html_text
     assert "# not a heading" in html_text          # fenced code is not demoted or parsed
-    assert cmp.FORMULAS.splitlines()[0] in Path(reports / "compare_ab.md").read_text()
+    assert metrics.FORMULAS.splitlines()[0] in Path(reports / "compare_ab.md").read_text()
     imgs = assert_every_image_displays(reports, built, tmp_path / "profile")
     assert {i["src"] for i in imgs} == {"main_job/a.png", "accuracy/error_vs_time.svg",
                                         "accuracy/error_vs_time.png", "compare_ab/strip.png",

@@ -9,7 +9,7 @@ brute force of :mod:`apit_ref.brute` on small ones, or an analytic answer (a ray
 a closed mesh must hit; a ray from the centre of a sphere hits at a distance between its
 inscribed and circumscribed radius). Nothing is compared with the code's own output.
 
-Standard hit criterion (``STD``, :mod:`apit_ref.compare`): no leaks; hit/miss as the
+Standard hit criterion (``STD``, :mod:`apit_ref.hit_compare`): no leaks; hit/miss as the
 reference for >= 99.99 % of the rays away from triangle edges (0.1 % at edges); ``t``
 within ``1e-4 * D`` (D: scene diagonal) plus the float32 grazing term; another ``prim``
 only as a tie; ``(prim, u, v)`` rebuilds the hit point; no ray at the walk's step cap.
@@ -19,7 +19,7 @@ from __future__ import annotations
 import apit_drjit  # noqa: F401  (first: chooses libLLVM)
 import numpy as np
 
-from .. import brute, compare, meshes
+from .. import brute, hit_compare, meshes
 
 METHODS = ("pit", "abuffer")
 STD = ("suite criteria: 0 leaks, hit/miss >= 99.99% (edges 0.1%), t within 1e-4 D "
@@ -44,7 +44,7 @@ def judge(case, method, scene, acc, o, d, ref, tmax=None, marginal_fraction=1e-3
     v, f, info = scene
     h = acc.intersect(o, d) if tmax is None else acc.intersect(o, d, tmax)
     capped = int(np.asarray(h.capped).astype(bool).sum())
-    got = compare.as_hits(h)
+    got = hit_compare.as_hits(h)
     D = float(info["diagonal"])
     o = np.asarray(o, np.float32)
     d = np.asarray(d, np.float32)
@@ -65,7 +65,7 @@ def judge(case, method, scene, acc, o, d, ref, tmax=None, marginal_fraction=1e-3
     sub = lambda x: None if x is None else (x[keep] if np.ndim(x) else x)  # noqa: E731
     ref = brute.Hits(ref.t[keep], ref.prim[keep], ref.u[keep], ref.v[keep])
     got = brute.Hits(got.t[keep], got.prim[keep], got.u[keep], got.v[keep])
-    c = compare.compare_hits(scene, o[keep], d[keep], got, ref, sub(tmax))
+    c = hit_compare.compare_hits(scene, o[keep], d[keep], got, ref, sub(tmax))
     fails = c.failures(marginal_fraction=marginal_fraction)
     if capped:
         fails.append(f"{capped} capped")

@@ -11,7 +11,7 @@ import time
 import apit_drjit as ad  # first: chooses libLLVM
 import numpy as np
 
-from .. import brute, compare, meshes, raysets
+from .. import brute, hit_compare, meshes, raysets
 from ..embree import EmbreeReference
 from .common import CUBE_CENTER, _rng, _unit, judge, record
 
@@ -257,11 +257,11 @@ def pixel_boundary_plate(method, fast):
     o = np.where(from_c[:, None], c, c + rng.uniform(-0.05, 0.05, (n, 3)) * [1, 1, 0.5])
     o, d = o.astype(np.float32), (target - o).astype(np.float32)
     acc = ad.build(v, f, CUBE_CENTER, n_pix, method)
-    h = compare.as_hits(acc.intersect(o, d))
+    h = hit_compare.as_hits(acc.intersect(o, d))
     ref = brute.intersect(v, f, o, d)
     leaks = ~np.isfinite(h.t)
     info = meshes.open_scene_info(v, f, CUBE_CENTER, name="plate")
-    cmp_ = compare.compare_hits((v, f, info), o, d, h, ref)
+    cmp_ = hit_compare.compare_hits((v, f, info), o, d, h, ref)
     note = "" if not leaks.any() else (
         f"first leak: origin {o[leaks][0].tolist()} direction {d[leaks][0].tolist()}; "
         f"brute force hits {int(np.isfinite(ref.t[leaks]).sum())} of the leaking rays")
@@ -303,7 +303,7 @@ def depth_boundary_plate(method, fast, **build_kw):
                       z0], -1) + c
         d = np.stack([side, np.zeros(n), np.zeros(n)], -1)
         o, d = o.astype(np.float32), d.astype(np.float32)
-        h = compare.as_hits(acc.intersect(o, d))
+        h = hit_compare.as_hits(acc.intersect(o, d))
         ref = brute.intersect(v, f, o, d)
         leak = np.isfinite(ref.t) & ~np.isfinite(h.t)
         leaks += int(leak.sum())

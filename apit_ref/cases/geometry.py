@@ -8,7 +8,7 @@ from __future__ import annotations
 import apit_drjit as ad  # first: chooses libLLVM
 import numpy as np
 
-from .. import brute, compare, meshes, raysets
+from .. import brute, hit_compare, meshes, raysets
 from ..embree import EmbreeReference
 from .common import (RAY_EPSILON, SHADOW_EPSILON, _base_box, _convex_inside, _inside_origins, _max,
                      _q, _rng, _unit, _winding, judge, record, ref_sub, sliver_sphere)
@@ -60,12 +60,12 @@ def watertight(mesh_name):
             o = pick(k)
             d = (target - o) if target is not None else _unit(rng.normal(size=(k, 3)))
             d = np.asarray(d, np.float32)
-            h = compare.as_hits(acc.intersect(o, d))
+            h = hit_compare.as_hits(acc.intersect(o, d))
             ref = emb.intersect(o, d)
             lost = ~np.isfinite(h.t)
             leaks = int(lost.sum())
             emb_leaks = int((~np.isfinite(ref.t)).sum())
-            c = compare.compare_hits((v, f, info), o, d, h, ref)
+            c = hit_compare.compare_hits((v, f, info), o, d, h, ref)
             bad = np.array(sorted(set(c.hit_mismatch) | set(c.t_off) | set(c.wrong_prim)), int)
             touch = cross_ok = shared = 0
             if target is not None and len(bad):
@@ -79,7 +79,7 @@ def watertight(mesh_name):
                 # Either triangle that shares the aimed-at edge / vertex, at the same t (the
                 # suite's tolerance): whose side of the shared edge the crossing falls on is
                 # below float32 resolution for slivers (barycentrics of 1e-4 are 1e-8 wide).
-                tol = compare.ray_tolerance((v, f, info), o[bad], d[bad], ref_sub(ref, bad))
+                tol = hit_compare.ray_tolerance((v, f, info), o[bad], d[bad], ref_sub(ref, bad))
                 fo = f[np.maximum(h.prim[bad], 0)]
                 shares = (h.prim[bad] >= 0) & np.all(
                     (fo[:, :, None] == ids[bad][:, None, :]).any(1), axis=1)
@@ -135,7 +135,7 @@ def scale_offset(label, scale, offset):
         inf2 = dict(info, box_lo=info["box_lo"] * scale + T, box_hi=info["box_hi"] * scale + T,
                     diagonal=D, center=tr(info["center"][None])[0])
         acc = ad.build(vs, f, inf2["center"], 32, method)
-        h = compare.as_hits(acc.intersect(o, d))
+        h = hit_compare.as_hits(acc.intersect(o, d))
         ref = EmbreeReference(vs, f).intersect(o, d)
         exact = brute.intersect(vs, f, o, d)  # float64 on the same float32 input
         # Rays that start on a surface (exact t <= 1e-6 D) are left out, as in the suite:
@@ -252,8 +252,8 @@ def degenerate(method, fast):
     on, dn = o.astype(np.float32), (target - o).astype(np.float32)
     ref = brute.intersect(v, f, on, dn)
     counts = []
-    for hh in (compare.as_hits(acc.intersect(on, dn)), EmbreeReference(v, f).intersect(on, dn)):
-        c = compare.compare_hits(scene, on, dn, hh, ref)
+    for hh in (hit_compare.as_hits(acc.intersect(on, dn)), EmbreeReference(v, f).intersect(on, dn)):
+        c = hit_compare.compare_hits(scene, on, dn, hh, ref)
         counts.append((len(c.leaks), len(c.hit_mismatch) + len(c.t_off) + len(c.wrong_prim),
                        len(c.bad_uv)))
     out.append(record(
@@ -267,9 +267,9 @@ def degenerate(method, fast):
         "ill-conditioned, so t along its 0.6 length is only known to ~0.6 x their relative "
         "error; the ray still hits something there (no leak)"))
     # ties between exact duplicates: the same prim whatever the batch order, and which one
-    h = compare.as_hits(acc.intersect(od, dd))
+    h = hit_compare.as_hits(acc.intersect(od, dd))
     perm = rng.permutation(n)
-    h2 = compare.as_hits(acc.intersect(od[perm], dd[perm]))
+    h2 = hit_compare.as_hits(acc.intersect(od[perm], dd[perm]))
     same = np.array_equal(h.prim[perm], h2.prim) and np.array_equal(h.t[perm], h2.t)
     lo, hi = set(pairs[:, 0].tolist()), set(pairs[:, 1].tolist())
     on_pair = np.isin(h.prim, pairs.ravel())
@@ -308,7 +308,7 @@ def nonfinite(method, fast):
     rng = _rng("nonfinite")
     d = _unit(rng.normal(size=(2000, 3))).astype(np.float32)
     o = np.tile(c, (2000, 1))
-    h = compare.as_hits(acc.intersect(o, d))
+    h = hit_compare.as_hits(acc.intersect(o, d))
     ref = brute.intersect(v[: n], f, o, d)
     cnt = acc.stats["nonfinite_triangles"]
     bad = int((h.prim != ref.prim).sum() - 0)
@@ -363,7 +363,7 @@ def self_intersection(size):
         d = (target - o).astype(np.float32)
         acc = ad.build(v, f, cam32, 16, method)
         emb = EmbreeReference(v, f)
-        h = compare.as_hits(acc.intersect(o, d))
+        h = hit_compare.as_hits(acc.intersect(o, d))
         prim_hit = h.prim == 0
         # the hit point as a renderer rebuilds it (float32 barycentric interpolation)
         u, vv = h.u.astype(np.float32)[:, None], h.v.astype(np.float32)[:, None]
@@ -381,7 +381,7 @@ def self_intersection(size):
         for name, dirs in (("reflect", refl), ("hemisphere", hemi), ("transmit", trans)):
             dirs = np.asarray(dirs, np.float32)
             os_ = spawn_origin(p, nn, dirs)
-            hs = compare.as_hits(acc.intersect(os_, dirs))
+            hs = hit_compare.as_hits(acc.intersect(os_, dirs))
             ref = emb.intersect(os_, dirs)
             sh = int(((hs.prim == 0) & prim_hit).sum())
             self_hits += sh

@@ -11,7 +11,7 @@ import time
 import apit_drjit as ad  # first: chooses libLLVM
 import numpy as np
 
-from .. import brute, compare, meshes, raysets
+from .. import brute, hit_compare, meshes, raysets
 from ..embree import EmbreeReference
 from .common import _base_box, _rng, _unit, judge, record
 
@@ -44,7 +44,7 @@ def tiny_scenes(method, fast):
     d = _unit(rng.normal(size=(1000, 3))).astype(np.float32)
     try:
         acc = ad.build(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), (0, 0, 0), 8, method)
-        h = compare.as_hits(acc.intersect(o, d))
+        h = hit_compare.as_hits(acc.intersect(o, d))
         occ = np.asarray(acc.occluded(o, d)).astype(bool)
         ok, m = bool((h.prim < 0).all() and np.isinf(h.t).all() and not occ.any()), \
             f"{int((h.prim >= 0).sum())} hits, {int(occ.sum())} occluded of 1000"

@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from apit_mitsuba import compare as cmp
+from apit_mitsuba import image_metrics as metrics
 from apit_mitsuba import images
 from apit_mitsuba.cli import main as cli_main
 
@@ -71,12 +71,12 @@ def two_level_image(h=16, w=24, low=0.2, high=0.6):
 def test_identical_images_have_zero_error():
     """Every error is 0, PSNR is infinite (null in JSON), no pixel differs."""
     a = np.random.default_rng(1).random((20, 30, 3)).astype(np.float32)
-    r = cmp.compare(a, a.copy())
+    r = metrics.compare_images(a, a.copy())
     for k in ("relmse", "rmse", "deltae2000_mean", "deltae2000_p95", "flip_mean",
               "differing_fraction", "max_abs_diff"):
         assert r[k] == 0.0, k
     assert r["psnr"] == float("inf")
-    assert cmp.to_json(r)["psnr"] is None
+    assert metrics.to_json(r)["psnr"] is None
 
 
 @pytest.mark.parametrize("d", [0.01, 0.05])
@@ -86,14 +86,14 @@ def test_constant_offset_gives_the_hand_computed_numbers(d):
     every pixel differs (d > 1e-4 + 1e-3 * 0.6), none with tolerance 2 d."""
     b = two_level_image()
     a = b + np.float32(d)
-    r = cmp.compare(a, b)
+    r = metrics.compare_images(a, b)
     eps = 1e-2
     relmse = d * d * (1 / (0.2 ** 2 + eps) + 1 / (0.6 ** 2 + eps)) / 2
     assert r["rmse"] == pytest.approx(d, rel=1e-5)
     assert r["psnr"] == pytest.approx(10 * np.log10(1 / d ** 2), abs=1e-3)
     assert r["relmse"] == pytest.approx(relmse, rel=1e-5)
     assert r["differing_fraction"] == 1.0
-    assert cmp.compare(a, b, tolerance=2 * d)["differing_fraction"] == 0.0
+    assert metrics.compare_images(a, b, tolerance=2 * d)["differing_fraction"] == 0.0
     # The offset is visible but small: a few dE00 units, nowhere near black vs white.
     assert 0.0 < r["deltae2000_mean"] < 10.0 and 0.0 < r["flip_mean"] < 0.5
 
@@ -101,7 +101,7 @@ def test_constant_offset_gives_the_hand_computed_numbers(d):
 def test_psnr_of_a_known_offset_is_40_db():
     """d = 0.01 everywhere: MSE = 1e-4, so PSNR = 40 dB exactly (peak 1)."""
     b = np.full((8, 8, 3), 0.5, np.float32)
-    assert cmp.compare(b + np.float32(0.01), b)["psnr"] == pytest.approx(40.0, abs=1e-3)
+    assert metrics.compare_images(b + np.float32(0.01), b)["psnr"] == pytest.approx(40.0, abs=1e-3)
 
 
 def test_differing_fraction_counts_perturbed_pixels():
@@ -112,36 +112,60 @@ def test_differing_fraction_counts_perturbed_pixels():
     rows, cols = [0, 3, 7, 9, 9], [1, 19, 4, 0, 10]
     a[rows, cols, 1] += 0.1
     a[5, 5, 0] += 5e-5
-    r = cmp.compare(a, b)
+    r = metrics.compare_images(a, b)
     assert r["differing_pixels"] == 5
     assert r["differing_fraction"] == pytest.approx(5 / 200)
     assert r["max_abs_diff"] == pytest.approx(0.1, rel=1e-5)
+
+
+def test_one_pixel_rule_with_or_without_the_perceptual_metrics(tmp_path):
+    """The same perturbed pixels: ``differing_mask`` marks exactly them, and
+    ``compare_images(perceptual=False)`` (what the tests and the main job's quick figures
+    use) gives the same pixel figures as the full comparison, without CIEDE2000 / FLIP;
+    pictures need the perceptual maps, so ``out_dir`` without them is refused."""
+    b = two_level_image(10, 20)
+    a = b.copy()
+    rows, cols = [0, 3, 7], [1, 19, 4]
+    a[rows, cols, 2] += 0.05
+    mask = metrics.differing_mask(a, b)
+    assert sorted(zip(*np.nonzero(mask))) == sorted(zip(rows, cols))
+    full, quick = metrics.compare_images(a, b), metrics.compare_images(a, b, perceptual=False)
+    for k in ("differing_pixels", "differing_fraction", "max_abs_diff", "rmse", "relmse",
+              "psnr"):
+        assert quick[k] == full[k], k
+    assert quick["deltae2000_mean"] is None and quick["flip_mean"] is None
+    assert full["deltae2000_mean"] > 0
+    with pytest.raises(ValueError, match="perceptual"):
+        metrics.compare_images(a, b, out_dir=tmp_path, perceptual=False)
+    # The picture of the rule marks the same pixels red.
+    red = np.all(metrics.difference_image(a, b) == (1.0, 0.0, 0.0), axis=-1)
+    np.testing.assert_array_equal(red, mask)
 
 
 def test_ciede2000_matches_sharma_wu_dalal_2005():
     """All 34 pairs of the published test table, to 1e-4 (the table's rounding is 5e-5)."""
     t = np.array([[float(x) for x in line.split()] for line in SHARMA_2005.splitlines()])
     assert t.shape == (34, 7)
-    de = cmp.delta_e2000(t[:, :3], t[:, 3:6])
+    de = metrics.delta_e2000(t[:, :3], t[:, 3:6])
     np.testing.assert_allclose(de, t[:, 6], atol=1e-4, rtol=0)
     # The formula is symmetric for these pairs (pairs 7 and 8 are one pair swapped).
-    np.testing.assert_allclose(cmp.delta_e2000(t[:, 3:6], t[:, :3]), t[:, 6], atol=1e-4)
+    np.testing.assert_allclose(metrics.delta_e2000(t[:, 3:6], t[:, :3]), t[:, 6], atol=1e-4)
 
 
 def test_lab_path_grey_and_black_vs_white():
     """Linear grey 0.18 has Y = 0.18, so L* = 116 * 0.18^(1/3) - 16 and a* = b* = 0;
     black vs white through linear -> sRGB -> Lab: at mean L' = 50, S_L = 1, so dE00 = 100;
     10 of 100 pixels white-vs-black: mean 10, 95th percentile 100."""
-    lab = cmp.srgb_to_lab(cmp.srgb_encode(np.array([0.18, 0.18, 0.18])))
+    lab = metrics.srgb_to_lab(metrics.srgb_encode(np.array([0.18, 0.18, 0.18])))
     assert lab[0] == pytest.approx(116 * 0.18 ** (1 / 3) - 16, abs=1e-3)
     assert abs(lab[1]) < 1e-2 and abs(lab[2]) < 1e-2
     b = np.zeros((10, 10, 3), np.float32)
     a = b.copy()
     a[0] = 1.0                               # one row of 10 white pixels
-    r = cmp.compare(a, b)
+    r = metrics.compare_images(a, b)
     assert r["deltae2000_mean"] == pytest.approx(10.0, abs=1e-3)
     assert r["deltae2000_p95"] == pytest.approx(100.0, abs=1e-2)
-    white = cmp.deltae2000_map(np.ones((1, 1, 3)), np.zeros((1, 1, 3)))
+    white = metrics.deltae2000_map(np.ones((1, 1, 3)), np.zeros((1, 1, 3)))
     assert white[0, 0] == pytest.approx(100.0, abs=1e-2)
 
 
@@ -157,7 +181,7 @@ def test_flip_equals_nvidias_tool_reading_the_png_files(tmp_path):
     images.write_png(tmp_path / "b.png", b)
     _, theirs, _ = flip_evaluator.evaluate(str(tmp_path / "b.png"), str(tmp_path / "a.png"),
                                            "LDR")
-    ours = cmp.compare(tmp_path / "a.png", tmp_path / "b.png")["flip_mean"]
+    ours = metrics.compare_images(tmp_path / "a.png", tmp_path / "b.png")["flip_mean"]
     assert ours == pytest.approx(theirs, rel=1e-4)
     assert 0.01 < ours < 1.0
 
@@ -168,14 +192,14 @@ def test_files_exr_and_png_and_errors(tmp_path):
     a = np.random.default_rng(4).random((12, 16, 3)).astype(np.float32)
     images.write_exr(tmp_path / "a.exr", a)
     images.write_png(tmp_path / "a.png", a)
-    assert cmp.compare(tmp_path / "a.exr", a)["rmse"] == 0.0
-    png, _ = cmp.load_linear(tmp_path / "a.png")
-    assert np.abs(cmp.srgb_encode(png) - cmp.srgb_encode(a)).max() <= 0.5 / 255 + 1e-6
-    assert cmp.compare(tmp_path / "a.png", tmp_path / "a.exr")["deltae2000_p95"] < 1.0
+    assert metrics.compare_images(tmp_path / "a.exr", a)["rmse"] == 0.0
+    png, _ = metrics.load_linear(tmp_path / "a.png")
+    assert np.abs(metrics.srgb_encode(png) - metrics.srgb_encode(a)).max() <= 0.5 / 255 + 1e-6
+    assert metrics.compare_images(tmp_path / "a.png", tmp_path / "a.exr")["deltae2000_p95"] < 1.0
     with pytest.raises(ValueError, match="differ in size"):
-        cmp.compare(a, a[:, :8])
+        metrics.compare_images(a, a[:, :8])
     with pytest.raises(FileNotFoundError):
-        cmp.compare(tmp_path / "none.exr", a)
+        metrics.compare_images(tmp_path / "none.exr", a)
 
 
 def test_cli_json_pictures_and_markdown(tmp_path, capsys):
@@ -192,7 +216,7 @@ def test_cli_json_pictures_and_markdown(tmp_path, capsys):
                    "-o", str(out), "--markdown", str(md)])
     assert rc == 0
     obj = json.loads(capsys.readouterr().out)
-    ref = cmp.compare(a, b)
+    ref = metrics.compare_images(a, b)
     for k in KEYS:
         assert obj[k] == pytest.approx(ref[k], rel=1e-9), k
     assert obj["differing_pixels"] == 40
@@ -203,7 +227,7 @@ def test_cli_json_pictures_and_markdown(tmp_path, capsys):
         px = images.read_image(out / name)
         assert px.shape[0] > 100 and px.shape[1] > 300 and px.std() > 0.01
     np.testing.assert_allclose(images.read_image(out / "deltae2000.exr")[..., 0],
-                               cmp.deltae2000_map(a, b), rtol=1e-6, atol=1e-6)
+                               metrics.deltae2000_map(a, b), rtol=1e-6, atol=1e-6)
     text = md.read_text()
-    assert "cmp/strip.png" in text and "cmp/error_map.png" in text and cmp.FORMULAS in text
+    assert "cmp/strip.png" in text and "cmp/error_map.png" in text and metrics.FORMULAS in text
     assert cli_main(["compare", str(tmp_path / "a.exr"), str(tmp_path / "none.exr")]) == 1

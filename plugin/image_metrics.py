@@ -1,4 +1,10 @@
-"""The difference of two renders, as numbers and pictures (``apit compare A B``).
+"""The one comparison of two images: the difference of two renders, as numbers and pictures
+(``apit compare A B``, the main job, the studies and the tests all use it).
+
+:func:`compare_images` is the entry point; :func:`differing_mask` is its pixel rule (which
+pixels differ), also used alone where only the mask is wanted; :func:`difference_image` is
+the red/grey picture of it. Hit-by-hit comparisons of ray queries are elsewhere
+(:mod:`apit_ref.hit_compare` for the core, :mod:`.agreement` for backends on a render's rays).
 
 ``A`` is the image under test, ``B`` the reference: relMSE divides by ``B``, and CIEDE2000 and
 FLIP take ``B`` as their reference. Either may be an EXR file (linear RGB, taken as it is), a
@@ -28,9 +34,10 @@ from . import images
 RELMSE_EPSILON = 1e-2
 #: PSNR's peak value, in linear units (the white of the sRGB display range).
 PSNR_PEAK = 1.0
-#: A pixel differs when some channel differs by more than ``tolerance + rtol * |B|``: the
-#: main job's rule (:data:`.images.ATOL`, :data:`.images.RTOL`).
-TOLERANCE, RTOL = images.ATOL, images.RTOL
+#: Two renders of the same samples differ at a pixel when some channel differs by more than
+#: ``TOLERANCE + RTOL * |reference|``. Rounding between backends that find the same hits stays
+#: below 1e-5; one sample whose hit differs changes a pixel by about value / spp, far above.
+TOLERANCE, RTOL = 1e-4, 1e-3
 
 #: The formulas behind every number, as the command line prints them and the report quotes
 #: them (Markdown).
@@ -164,8 +171,30 @@ def flip_map(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
     return np.asarray(fmap, np.float64).reshape(ref.shape[:2]), float(mean)
 
 
-def compare(a, b, out_dir=None, tolerance: float = TOLERANCE, rtol: float = RTOL,
-            label_a: str = "A", label_b: str = "B") -> dict:
+def differing_mask(image: np.ndarray, reference: np.ndarray, tolerance: float = TOLERANCE,
+                   rtol: float = RTOL) -> np.ndarray:
+    """``(H, W)`` bool: pixels where any channel differs beyond ``tolerance + rtol * |ref|``."""
+    a, b = np.asarray(image, np.float64), np.asarray(reference, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"image shapes differ: {a.shape} vs {b.shape}")
+    return np.any(np.abs(a - b) > tolerance + rtol * np.abs(b), axis=-1)
+
+
+def difference_image(image: np.ndarray, reference: np.ndarray, scale: float | None = None
+                     ) -> np.ndarray:
+    """A visible map of ``|image - reference|`` (max over channels), as a grey RGB image
+    scaled so that ``scale`` (default: the largest difference, at least 1e-6) is white;
+    differing pixels (see :func:`differing_mask`) are marked red."""
+    d = np.abs(np.asarray(image, np.float64) - np.asarray(reference, np.float64)).max(axis=-1)
+    s = scale if scale is not None else max(float(d.max()), 1e-6)
+    g = np.clip(d / s, 0, 1)
+    out = np.stack([g, g, g], axis=-1)
+    out[differing_mask(image, reference)] = (1.0, 0.0, 0.0)
+    return out.astype(np.float32)
+
+
+def compare_images(a, b, out_dir=None, tolerance: float = TOLERANCE, rtol: float = RTOL,
+                   label_a: str = "A", label_b: str = "B", perceptual: bool = True) -> dict:
     """Compare image ``a`` (under test) with ``b`` (reference); see :data:`FORMULAS`.
 
     :param a, b: file paths (EXR linear; PNG/JPEG sRGB-decoded) or linear RGB arrays.
@@ -173,12 +202,18 @@ def compare(a, b, out_dir=None, tolerance: float = TOLERANCE, rtol: float = RTOL
         maps with colour bars), ``strip.png`` (A | B | difference), ``deltae2000.exr`` and
         ``flip.exr`` (the raw maps), ``compare.json`` and ``compare.md``.
     :param tolerance, rtol: a pixel differs when a channel differs by more than
-        ``tolerance + rtol * |B|``.
+        ``tolerance + rtol * |B|`` (:func:`differing_mask`).
+    :param perceptual: ``False`` leaves out CIEDE2000 and FLIP (their keys are ``None``) for
+        callers that only need the pixel figures, many times over (the tests); not with
+        ``out_dir``, whose pictures are those maps.
     :returns: ``relmse``, ``rmse``, ``psnr`` (``inf`` for identical images),
         ``deltae2000_mean``, ``deltae2000_p95``, ``flip_mean``, ``differing_fraction``,
         ``differing_pixels``, ``pixels``, ``max_abs_diff``, the constants used, the inputs,
         and ``files`` (what was written; empty without ``out_dir``).
     """
+    if out_dir is not None and not perceptual:
+        raise ValueError("compare_images: out_dir writes the CIEDE2000 and FLIP maps; "
+                         "it needs perceptual=True")
     A, src_a = load_linear(a, "A")
     B, src_b = load_linear(b, "B")
     if A.shape != B.shape:
@@ -186,16 +221,16 @@ def compare(a, b, out_dir=None, tolerance: float = TOLERANCE, rtol: float = RTOL
                          f"B is {B.shape[1]}x{B.shape[0]}")
     diff = pixel_difference(A, B)
     mse = float(np.mean(diff ** 2))
-    de = deltae2000_map(A, B)
-    fmap, flip_mean = flip_map(A, B)
-    differing = np.any(np.abs(diff) > tolerance + rtol * np.abs(B), axis=-1)
+    de = deltae2000_map(A, B) if perceptual else None
+    fmap, flip_mean = flip_map(A, B) if perceptual else (None, None)
+    differing = differing_mask(A, B, tolerance, rtol)
     h, w = A.shape[:2]
     result = {
         "relmse": float(np.mean(diff ** 2 / (B ** 2 + RELMSE_EPSILON))),
         "rmse": float(np.sqrt(mse)),
         "psnr": float("inf") if mse == 0.0 else float(10.0 * np.log10(PSNR_PEAK ** 2 / mse)),
-        "deltae2000_mean": float(de.mean()),
-        "deltae2000_p95": float(np.percentile(de, 95)),
+        "deltae2000_mean": None if de is None else float(de.mean()),
+        "deltae2000_p95": None if de is None else float(np.percentile(de, 95)),
         "flip_mean": flip_mean,
         "differing_fraction": float(differing.mean()),
         "differing_pixels": int(differing.sum()),
@@ -292,6 +327,8 @@ def _strip_figure(path: Path, A, B, diff, differing, r: dict) -> None:
 # --------------------------------------------------------------------------------------
 
 def _num(x, fmt=".4g"):
+    if x is None:
+        return "-"
     return "inf" if isinstance(x, float) and np.isinf(x) else format(x, fmt)
 
 
@@ -321,7 +358,7 @@ def markdown(results, md_dir, title: str | None = None, intro: str | None = None
     for r in results:
         lines.append(f"- {r['label_a']}: A = `{r['a']}`, B = `{r['b']}` (reference), "
                      f"{r['width']}x{r['height']} pixels")
-    lines += ["", "Written by `apit compare` (`plugin/compare.py`).", ""]
+    lines += ["", "Written by `apit compare` (`plugin/image_metrics.py`).", ""]
     lines += table_rows(results)
     for r in results:
         if not r["files"]:
