@@ -209,15 +209,19 @@ def write_markdown(path: Path, meta: dict, records: list):
              f"Mitsuba {meta['mitsuba']} (`{meta['variant']}`); {meta['rays']:,} rays per set; "
              f"median of {meta['repeats']} timed calls after a warm-up. {meta['how']}", "",
              "Produced by `experiments/bench_queries.py`; raw records in `bench_queries.json`.", "",
-             "| mesh | rays | method | N | Mrays/s | build ms | compile ms | fragments | MB | frusta/ray | fragments examined/ray | tests/ray |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "Per-ray columns: means of `Accel.intersect(counters=True)` over the set: frusta "
+             "crossed, tree nodes visited (0 for `abuffer`), fragments examined, triangle tests; "
+             "they count events, not iterations of the walk's loop (not counted).", "",
+             "| mesh | rays | method | N | Mrays/s | build ms | compile ms | fragments | MB | frusta/ray | nodes visited/ray | fragments examined/ray | tests/ray |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in sorted(records, key=lambda r: (r["mesh"], r["ray_set"], r["resolution"], r["method"])):
         c = r.get("mean_counters") or {}
         fmt = lambda x, f="{:.1f}": "" if x is None else f.format(x)  # noqa: E731
         lines.append(f"| {r['mesh']} | {r['ray_set']} | {r['method']} | {r['resolution'] or ''} | "
                      f"{r['mrays_per_s']:.2f} | {fmt(r['build_ms'])} | {fmt(r['compile_ms'], '{:.0f}')} | "
                      f"{fmt(r['fragments'], '{:,}')} | {fmt(r['bytes'] and r['bytes'] / 1e6, '{:.1f}')} | "
-                     f"{fmt(c.get('frusta'))} | {fmt(c.get('fragments'))} | {fmt(c.get('tests'))} |")
+                     f"{fmt(c.get('frusta'))} | {fmt(c.get('nodes'))} | {fmt(c.get('fragments'))} | "
+                     f"{fmt(c.get('tests'))} |")
     # Ratios, computed from the records above (same machine, same run).
     idx = {(r["mesh"], r["ray_set"], r["method"], r["resolution"]): r["mrays_per_s"] for r in records}
     lines += ["", "## Ratios (from the records above)", "",

@@ -10,8 +10,10 @@ history) and then ``--frames`` timed frames, each with its own seed; the table g
 median, min and max.
 
 Writes ``reports/table1.json`` (one record per cell, saved after each cell; a rerun skips the
-cells already there: ``--fresh`` starts over) and ``reports/table1.md`` (with
-``reports/table1_discussion.md`` appended when present). The images are made by
+cells already there: ``--fresh`` starts over), ``reports/table1.md`` and its discussion
+``reports/table1_discussion.md``, every number of which is computed from ``table1.json`` and
+``figure6.json`` (``--markdown-only`` rewrites both from the json). Every backend present
+in the json gets its columns and its lines in the discussion. The images are made by
 ``experiments/paper_scenes.py``. ``--variant cuda`` runs the
 same study on ``cuda_ad_rgb`` (``mitsuba`` is then OptiX) into ``reports/table1_cuda.json``;
 ``table1.md`` shows that column as "not measured" until that file exists.
@@ -151,30 +153,68 @@ def _ms(r):
     return f"{r['ms_per_frame_median']:.0f} ({r['ms_per_frame_min']:.0f}-{r['ms_per_frame_max']:.0f})"
 
 
+#: Column labels of the backends the paper names; any other backend in the json shows under
+#: its own name.
+LABELS = {"mitsuba": "mitsuba", "abuffer": "A-Buffer", "apit": "A-PIT",
+          "apit_hybrid": "A-PIT hybrid"}
+#: The baseline every speed-up is taken against, and the reference of the "/ mitsuba" columns.
+BASELINE, REFERENCE = "abuffer", "mitsuba"
+#: The project's target: the A-PIT at least this many times faster than the A-Buffer.
+TARGET = 2.0
+
+
+def _label(b):
+    return LABELS.get(b, f"`{b}`")
+
+
+def backends_in(recs) -> list:
+    """The backends present in ``recs``: the known ones in :data:`LABELS` order, then any
+    other by name."""
+    present = {r["backend"] for r in recs}
+    return [b for b in LABELS if b in present] + sorted(present - set(LABELS))
+
+
+def scenes_in(recs) -> list:
+    present = {r["scene"] for r in recs}
+    return [s for s in PAPER if s in present] + sorted(present - set(PAPER))
+
+
+def resolutions_in(recs) -> list:
+    return sorted({r["resolution"] for r in recs if r["resolution"] is not None})
+
+
+def speedup(recs, scene, backend, n):
+    """``BASELINE ms / backend ms`` (medians) of one cell, or None where not measured."""
+    base, r = _cell(recs, scene, BASELINE, n), _cell(recs, scene, backend, n)
+    return base["ms_per_frame_median"] / r["ms_per_frame_median"] if base and r else None
+
+
 def table(recs, title: str) -> list:
-    lines = [f"### {title}", "",
-             "| scene | N | A-Buffer ms | A-PIT ms | A-PIT / A-Buffer speed-up | A-PIT saves | "
-             "mitsuba ms | A-Buffer / mitsuba | A-PIT / mitsuba | paper A-Buffer / A-PIT ms | "
-             "paper speed-up | A-PIT hybrid ms | hybrid / A-Buffer speed-up |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-    for s in PAPER:
-        mit = _cell(recs, s, "mitsuba", None)
-        for n in (64, 128, 256):
-            ab, ap = _cell(recs, s, "abuffer", n), _cell(recs, s, "apit", n)
-            pa, pp = PAPER[s][n]
-            if ab and ap:
-                sp = ab["ms_per_frame_median"] / ap["ms_per_frame_median"]
-                speed, save = f"{sp:.2f}x", f"{100 * (1 - 1 / sp):.0f} %"
-            else:
-                speed = save = "not measured"
-            rat = [f"{x['ms_per_frame_median'] / mit['ms_per_frame_median']:.1f}x"
-                   if (x and mit) else "not measured" for x in (ab, ap)]
-            hy = _cell(recs, s, "apit_hybrid", n)
-            hsp = (f"{ab['ms_per_frame_median'] / hy['ms_per_frame_median']:.2f}x"
-                   if (ab and hy) else "not measured")
-            lines.append(f"| {TITLES[s]} | {n} | {_ms(ab)} | {_ms(ap)} | {speed} | {save} | "
-                         f"{_ms(mit)} | {rat[0]} | {rat[1]} | {pa} / {pp} | {pa / pp:.2f}x | "
-                         f"{_ms(hy)} | {hsp} |")
+    """The ms-per-frame table, one column group per backend present in ``recs``."""
+    bs = backends_in(recs)
+    custom = [b for b in bs if b != REFERENCE]
+    faster = [b for b in custom if b != BASELINE]
+    head = (["scene", "N"] + [f"{_label(b)} ms" for b in custom]
+            + [f"{_label(b)} / {_label(BASELINE)} speed-up" for b in faster]
+            + [f"{_label(REFERENCE)} ms"] + [f"{_label(b)} / {_label(REFERENCE)}" for b in custom]
+            + ["paper A-Buffer / A-PIT ms", "paper speed-up"])
+    lines = [f"### {title}", "", "| " + " | ".join(head) + " |",
+             "|---|" + "---:|" * (len(head) - 1)]
+    for s in scenes_in(recs):
+        mit = _cell(recs, s, REFERENCE, None)
+        for n in resolutions_in(recs):
+            cells = [_ms(_cell(recs, s, b, n)) for b in custom]
+            for b in faster:
+                sp = speedup(recs, s, b, n)
+                cells.append("not measured" if sp is None else f"{sp:.2f}x")
+            cells.append(_ms(mit))
+            for b in custom:
+                x = _cell(recs, s, b, n)
+                cells.append(f"{x['ms_per_frame_median'] / mit['ms_per_frame_median']:.1f}x"
+                             if (x and mit) else "not measured")
+            pa, pp = PAPER.get(s, {}).get(n, (None, None))
+            cells += ([f"{pa} / {pp}", f"{pa / pp:.2f}x"] if pa else ["-", "-"])
+            lines.append(f"| {TITLES.get(s, s)} | {n} | " + " | ".join(cells) + " |")
     return lines + [""]
 
 
@@ -195,6 +235,119 @@ def structure_table(recs) -> list:
                      f"{st.get('empty_pixels', '-'):,} / {st.get('pixels', 0):,} | "
                      f"{st.get('bytes', 0):,} | {r['build_ms']:.0f} | {r['compile_ms']:.0f} |")
     return lines + [""]
+
+
+#: What each scene is, without numbers (the numbers come from the json).
+SCENE_NOTES = {
+    "paper_bunny": "a closed box puts a wall fragment in every pixel and the bunny adds few",
+    "paper_armadillo": "open to the sky; the armadillo's pixels are the deepest",
+    "paper_buddha": "four walls and a glass Buddha of 100,000 small triangles",
+}
+
+#: A run this discussion quotes that is no longer in ``table1.json`` (its json is in git
+#: history): quoted as it was measured, with its date.
+HISTORY = """\
+**Quoted from the first run of this table** (2026-12-13, git history of
+`reports/table1.json`; the walk's nested loop): A-PIT / A-Buffer 0.62x / 0.76x / 0.92x on the
+bunny, 5.5x / 3.9x / 2.4x on the Armadillo, 2.5x / 2.1x / 1.9x on the Buddha at N = 64 / 128 /
+256; Mitsuba's Embree took 77 ms per bunny frame that day. The nested loop (an inner loop
+finds each ray's next candidate, the outer loop tests it) makes the lanes of a SIMD packet
+that found a candidate wait for the others; the flat loop (`apit_drjit/walk.py`, `LOOP`;
+`bench_loop_form.md`) removed that wait. Absolute times of two runs are not comparable (the
+machine's speed varied between days, as Embree's time shows); ratios within one run are."""
+
+
+def _join(xs, fmt):
+    return " / ".join("-" if x is None else format(x, fmt) for x in xs)
+
+
+def _fig6_ratio(fig6, scene, n):
+    """Figure 6's mean per-pixel complexity, A-Buffer over A-PIT, or None."""
+    ab = [r for r in fig6 if r["scene"] == scene and r["method"] == "abuffer" and r["resolution"] == n]
+    pt = [r for r in fig6 if r["scene"] == scene and r["method"] in ("apit", "pit")
+          and r["resolution"] == n]
+    return ab[0]["mean"] / pt[0]["mean"] if ab and pt and pt[0]["mean"] else None
+
+
+def _trend(xs):
+    xs = [x for x in xs if x is not None]
+    if len(xs) < 2:
+        return "one cell only"
+    if all(b < a for a, b in zip(xs, xs[1:])):
+        return "falls as N grows"
+    if all(b > a for a, b in zip(xs, xs[1:])):
+        return "grows as N grows"
+    return "is not monotonic in N"
+
+
+def discussion(recs, fig6) -> str:
+    """The discussion of the Table 1 run in ``recs`` (and Figure 6's run in ``fig6``):
+    every number computed here from those records, for every backend present."""
+    ns = resolutions_in(recs)
+    bs = [b for b in backends_in(recs) if b not in (REFERENCE, BASELINE)]
+    dates = sorted({r.get("machine", {}).get("date", "?") for r in recs})
+    m = recs[0].get("machine", {})
+    fdates = sorted({r.get("machine", {}).get("date", "?") for r in fig6})
+    nn = " / ".join(map(str, ns))
+    lines = [
+        "## Discussion: does the A-PIT's advantage hold?", "",
+        f"Generated by `experiments/table1.py` from `reports/table1.json` ("
+        + (f"cells measured {', '.join(dates)}; " if len(dates) > 1 else "")
+        + f"{machine_line(m)})"
+        + (f" and `reports/figure6.json` (measured {', '.join(fdates)})" if fig6 else "")
+        + ": a rerun rewrites every number below. Speed-up: A-Buffer ms / backend ms per "
+        "frame (medians, the table above); complexity: Figure 6's mean per-pixel measure "
+        "(frusta + fragments over the whole path), A-Buffer over A-PIT; fragments per pixel: "
+        "fragments / pixels of the structure; N = " + nn + ".", ""]
+    first = ns[0] if ns else None
+    scenes = sorted(scenes_in(recs), key=lambda s: -((_cell(recs, s, BASELINE, first) or {})
+                                                     .get("structure", {})
+                                                     .get("max_fragments_per_pixel", 0)))
+    for s in scenes:
+        st = [(_cell(recs, s, BASELINE, n) or {}).get("structure", {}) for n in ns]
+        tree = [(_cell(recs, s, "apit", n) or {}).get("structure", {}) for n in ns]
+        parts = []
+        for b in bs:
+            sps = [speedup(recs, s, b, n) for n in ns]
+            parts.append(f"{_label(b)} {_join(sps, '.2f')}x ({_trend(sps)})")
+        paper = [PAPER[s][n][0] / PAPER[s][n][1] if s in PAPER and n in PAPER[s] else None
+                 for n in ns]
+        text = (f"- **{TITLES.get(s, s)}** ({SCENE_NOTES.get(s, 'no note')}): speed-up over "
+                f"the A-Buffer " + "; ".join(parts) + f" (paper, A-PIT: {_join(paper, '.2f')}x). "
+                f"Max fragments per pixel {_join([x.get('max_fragments_per_pixel') for x in st], ',')}, "
+                f"mean {_join([x['fragments'] / x['pixels'] if x.get('pixels') else None for x in st], '.2f')}; "
+                f"A-PIT mean tree height {_join([x.get('mean_height') for x in tree], '.2f')}")
+        cx = [_fig6_ratio(fig6, s, n) for n in ns]
+        if any(c is not None for c in cx):
+            text += f"; complexity {_join(cx, '.2f')}x lower for the A-PIT"
+            if all(c is not None and c < TARGET for c in cx):
+                text += (f" (below {TARGET:g}x at every N: on the paper's own measure the "
+                         f"A-PIT cannot reach {TARGET:g}x here at equal cost per step)")
+        lines.append(text + ".")
+    lines.append("")
+    for b in bs:
+        cells = [(s, n, speedup(recs, s, b, n)) for s in scenes_in(recs) for n in ns]
+        cells = [c for c in cells if c[2] is not None]
+        met = [c for c in cells if c[2] >= TARGET]
+        miss = [c for c in cells if c[2] < TARGET]
+        lines.append(f"**Target ({_label(b)} at least {TARGET:g}x the A-Buffer in every cell): "
+                     + ("met in every cell" if not miss else f"met in {len(met)} of {len(cells)} cells")
+                     + "**" + (("; not met in " + ", ".join(
+                         f"{TITLES.get(s, s).split(' (')[0]} N = {n} ({x:.2f}x)" for s, n, x in miss))
+                         if miss else "") + ".")
+    lines.append("")
+    slow = []
+    for b in [BASELINE] + bs:
+        r = [(_cell(recs, s, b, n), _cell(recs, s, REFERENCE, None))
+             for s in scenes_in(recs) for n in ns]
+        r = [x["ms_per_frame_median"] / y["ms_per_frame_median"] for x, y in r if x and y]
+        if r:
+            slow.append(f"{_label(b)} {min(r):.1f}-{max(r):.1f}x")
+    if slow:
+        lines += ["Against Mitsuba's Embree (the `mitsuba` backend, same integrator and rays), "
+                  "per frame: " + ", ".join(slow) + " slower on this machine.", ""]
+    lines += [HISTORY, ""]
+    return "\n".join(lines)
 
 
 def write_markdown(out: Path):
@@ -226,9 +379,9 @@ def write_markdown(out: Path):
                          if path.endswith("cuda") else "Run `experiments/table1.py`."), ""]
     if llvm:
         lines += structure_table(llvm)
-    discussion = out / "table1_discussion.md"
-    if discussion.is_file():
-        lines += [discussion.read_text().rstrip(), ""]
+        text = discussion(llvm, _load(out / "figure6.json"))
+        (out / "table1_discussion.md").write_text(text)
+        lines += [text.rstrip(), ""]
     (out / "table1.md").write_text("\n".join(lines) + "\n")
 
 
