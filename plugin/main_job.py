@@ -66,6 +66,8 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
     with the reference (``mitsuba``); ``broken`` lists the others that differ from it in a
     pixel its rays do not explain."""
     t_start = time.perf_counter()
+    load_start = os.getloadavg()[0]
+    date = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     out_dir = Path(out_dir)
     img_dir = out_dir / "main_job"
     img_dir.mkdir(parents=True, exist_ok=True)
@@ -116,7 +118,8 @@ def run(out_dir="reports", spp: int = 32, resolution: int = 128, film=(256, 256)
         "max_depth": max_depth, "split_depth": split_depth, "seed": seed,
         "variant": mi.variant(),
         "machine": {"cpu": platform.processor() or platform.machine(),
-                    "cores": os.cpu_count(), "python": platform.python_version()},
+                    "cores": os.cpu_count(), "python": platform.python_version(),
+                    "date": date, "load_average_1min": [load_start, os.getloadavg()[0]]},
         "runs": runs, "kernels": kernel_rows, "total_s": total_s,
         "max_differing_fraction": MAX_DIFFERING_FRACTION, "agreement_failed": failed,
         "broken": broken,
@@ -180,6 +183,20 @@ def _explanation_lines(r: dict) -> list[str]:
         lines.append(f"| `{b}` | {e['pixels']} | {e['explained_pixels']} | "
                      f"{e['unexplained_pixels']} | {fmt(pc)} | {fmt(rc)} | "
                      f"{e['rays_replayed']} | {_fmt(e.get('seconds'))} |")
+    pixels = [(b, x) for b, info in runs.items() for x in info["explanation"]["examples"]]
+    if pixels:
+        lines += ["", "Where (the first examples the replay kept, per backend): pixel (x, y), "
+                  "frame, class" + (" (for `rounding_flip`, the class of the pair of nearly "
+                                    "equal rays)" if any("sub" in x for _, x in pixels) else "")
+                  + ", the ray:", ""]
+        for b, x in pixels:
+            what = (f"{x['kind']} ray of `{x['path']}`'s path" if x.get("path") != "both" else
+                    f"batch {x['batch']} of the two paths"
+                    + (f" ({x['kind']} ray)" if "kind" in x else "")
+                    + (f": {x['why']}" if "why" in x else ""))
+            lines.append(f"- `{b}` ({x['pixel'][0]}, {x['pixel'][1]}), frame {x['frame']}: "
+                         f"`{x['class']}`" + (f" / `{x['sub']}`" if "sub" in x else "")
+                         + f", {what}")
     if seen:
         lines += ["", "Classes found:", ""]
         lines += [f"- `{c}`: {agreement.CLASS_TEXT[c]}" for c in agreement.PIXEL_CLASSES
@@ -191,14 +208,28 @@ def _explanation_lines(r: dict) -> list[str]:
     return lines
 
 
+def _load_text(m: dict) -> str:
+    """The machine's 1-minute load average at the start and end of the run, and what it
+    means for the times (measured, not assumed idle)."""
+    load = m.get("load_average_1min")
+    if not load:
+        return ""
+    text = f"; 1-minute load average {load[0]:.1f} at the start, {load[1]:.1f} at the end"
+    if max(load) > m["cores"]:
+        text += (f" (above the {m['cores']} cores: other processes shared them, so every time "
+                 "below is longer than on an idle machine)")
+    return text
+
+
 def _markdown(r: dict) -> str:
     w, h = r["film"]
     runs = r["runs"]
     lines = [
         "# Main job: accumulative Whitted ray tracing on the built-in default scene",
         "",
-        f"Written by `apit main` in {r['total_s']:.1f} s on {r['machine']['cores']} CPU cores "
-        f"({r['machine']['cpu']}), Mitsuba variant `{r['variant']}`.",
+        f"Written by `apit main` on {r['machine'].get('date', '?')} in {r['total_s']:.1f} s on "
+        f"{r['machine']['cores']} CPU cores ({r['machine']['cpu']}), Mitsuba variant "
+        f"`{r['variant']}`" + _load_text(r["machine"]) + ".",
         "",
         f"Scene `default` (generated in code, `plugin/scenes.py`): a closed box with "
         f"checkerboard-textured diffuse walls, a mirror in the back-right corner, a glass "
