@@ -205,7 +205,44 @@ def markdown(rec: Records, meta: dict) -> str:
                 out.append(f"| {m} | {rs[0]['triangles']:,} -> {rs[-1]['triangles']:,} | "
                            f"{ratio(rs[-1]['mrays_per_s'], rs[0]['mrays_per_s'])} | {ft} |")
         out.append("")
+    out += targets(items)
     return "\n".join(out)
+
+
+def targets(items) -> list:
+    """The issue's targets, each with the figure measured here and whether it is met
+    (computed from the records, so a rerun rewrites the verdicts)."""
+    idx = {(r["study"], r["scene"], r["ray_set"], r["method"]): r for r in items}
+    rows = []
+
+    def get(study, scene, rs, m, key="mrays_per_s"):
+        r = idx.get((study, scene, rs, m))
+        return None if r is None else (r[key] if key in r else r["mean_counters"].get(key))
+
+    for rs in ("incoherent", "surface"):
+        f, e = get("ablation", "bunny", rs, "fast"), get("ablation", "bunny", rs, "mitsuba")
+        if f and e:
+            rows.append((f"`fast` / Embree, bunny box, {rs} rays", ">= 0.2", f / e))
+    for rs in ("incoherent", "surface", "shadow"):
+        f, p = get("ablation", "bunny", rs, "fast"), get("ablation", "bunny", rs, "pit")
+        if f and p:
+            rows.append((f"`fast` / `pit`, bunny box, {rs} rays", ">= 3", f / p))
+    sc = sorted((r for r in items if r["study"] == "scaling" and r["method"] == "fast"),
+                key=lambda r: r["triangles"])
+    if len(sc) >= 2:
+        rows.append((f"`fast` throughput at {sc[-1]['triangles']:,} / at {sc[0]['triangles']:,} "
+                     "triangles", ">= 0.5", sc[-1]["mrays_per_s"] / sc[0]["mrays_per_s"]))
+        c = sc[-1]["mean_counters"]
+        rows.append((f"`fast` fragments examined / triangle tests at {sc[-1]['triangles']:,}",
+                     "<= 4", c["fragments"] / c["tests"] if c.get("tests") else float("inf")))
+    if not rows:
+        return []
+    out = ["## Targets", "", "| target | wanted | measured | |", "|---|---:|---:|---|"]
+    for name, want, got in rows:
+        op, bound = want.split()
+        ok = got >= float(bound) if op == ">=" else got <= float(bound)
+        out.append(f"| {name} | {want} | {got:.3g} | {'met' if ok else 'missed'} |")
+    return out + [""]
 
 
 def main(argv=None):

@@ -29,7 +29,7 @@ from apit_mitsuba import whitted
 
 from apit_ref.cases import record
 
-BACKEND_OF = {"pit": "apit", "abuffer": "abuffer"}
+BACKEND_OF = {"pit": "apit", "abuffer": "abuffer", "fast": "apit_fast"}
 MIRROR = {"type": "conductor", "material": "none"}
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import brute, hit_compare, meshes
 
-METHODS = ("pit", "abuffer")
+METHODS = ("pit", "abuffer", "fast")
 STD = ("suite criteria: 0 leaks, hit/miss >= 99.99% (edges 0.1%), t within 1e-4 D "
        "+ grazing term, prim or tie, (prim,u,v) consistent, 0 capped")
 #: Spawn offset of secondary rays, as Mitsuba's ``spawn_ray``: along the normal by

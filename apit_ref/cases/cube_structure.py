@@ -136,6 +136,26 @@ def small_sphere_around_center(method, fast):
             f"[{r_in:.4g}, {r_out:.4g}]; near list {acc.stats['near_triangles']} triangles",
             leaks == 0 and ok.all(),
             "" if ok.all() else f"t range seen: [{np.nanmin(t):.4g}, {np.nanmax(t):.4g}]"))
+        # Origins within r/2 of the centre, and origins far away (0.3 .. 0.9 D) aimed at
+        # the sphere's centre: every ray meets the sphere, at the brute force's t.
+        near_o = CUBE_CENTER + _unit(rng.normal(size=(n, 3))) * (r / 2) * rng.uniform(0, 1, (n, 1))
+        far_o = CUBE_CENTER + _unit(rng.normal(size=(n, 3))) * D * rng.uniform(0.3, 0.9, (n, 1))
+        far_o = np.clip(far_o, lo + 0.01, hi - 0.01)
+        for label, oo, dd in (("within r/2", near_o, d),
+                              ("far, aimed at it", far_o, CUBE_CENTER - far_o)):
+            oo, dd = oo.astype(np.float32), dd.astype(np.float32)
+            ref = brute.intersect(v, f, oo, dd)
+            h = acc.intersect(oo, dd)
+            tt, pp = np.asarray(h.t, np.float64), np.asarray(h.prim)
+            missed = int(((pp < 0) | (pp >= len(sf))).sum())
+            both = ref.hit & (pp >= 0)
+            t_off = int((np.abs(tt[both] - ref.t[both]) > 1e-4 * ref.t[both] + 1e-7 * D).sum())
+            out.append(record(
+                f"cube/small_sphere_r{rel:g}D/{label}", method,
+                f"rays from {label} all hit the sphere (none reaches the walls) at the float64 "
+                f"brute force's t (within 1e-4 t)",
+                f"{n} rays: {missed} missed the sphere, {t_off} with t off",
+                missed == 0 and t_off == 0))
     return out
 
 
