@@ -48,7 +48,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
 from apit_mitsuba import agreement, backends, compare, images  # noqa: E402
-from apit_mitsuba.cli import make_integrator  # noqa: E402
+from apit_mitsuba.render import make_integrator  # noqa: E402
 from apit_mitsuba.render import _History, _kernel_info, frame_seed, render_progressive  # noqa
 from apit_mitsuba.scenes import PAPER_SCENES, load_scene  # noqa: E402
 

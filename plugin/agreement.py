@@ -43,8 +43,8 @@ class RecordingBackend(backends.IntersectionBackend):
         self.inner, self.calls = inner, []
         self.name = inner.name
 
-    def prepare(self, scene):
-        self.inner.prepare(scene)
+    def prepare(self, scene, parts=None):
+        self.inner.prepare(scene, parts)
 
     def intersect(self, scene, ray, active, coherent=False):
         self.calls.append(("closest", mi.Ray3f(ray), mi.Bool(active)))
@@ -61,7 +61,7 @@ def record_rays(scene: mi.Scene, backend: str = "mitsuba", max_depth: int = 8, s
     tmax (R,))`` NumPy batches in the order the integrator traced them (``kind`` is
     ``"closest"`` or ``"shadow"``). The bounce loop runs in evaluated mode so that each
     bounce is one batch."""
-    from .cli import make_integrator
+    from .render import make_integrator
 
     integ = make_integrator(backend, max_depth=max_depth, loop="evaluated")
     integ.prepare(scene)

@@ -25,7 +25,6 @@ Conventions: a ray is ``o + t d`` with ``t`` in units of ``d`` (Mitsuba's ``spaw
 """
 from __future__ import annotations
 
-import inspect
 import time
 from typing import Callable
 
@@ -33,6 +32,8 @@ import numpy as np
 
 import drjit as dr
 import mitsuba as mi
+
+from .shapes import SceneElementError, part_triangles, registry_id, scene_parts
 
 
 class BackendError(RuntimeError):
@@ -51,8 +52,16 @@ class IntersectionBackend:
     #: Name used by :func:`make_backend`, the CLI and reports.
     name = "abstract"
 
-    def prepare(self, scene: mi.Scene) -> None:
-        """Build (or rebuild, when the scene's geometry changed) the backend's structure."""
+    def prepare(self, scene: mi.Scene, parts: list | None = None) -> None:
+        """Build (or rebuild, when the scene's geometry changed) the backend's structure
+        from ``parts`` (:func:`.shapes.scene_parts`, which the integrator has already
+        computed; default: computed here)."""
+
+    #: Closest-hit rays since the last reset that stopped at a step cap (0 without a cap).
+    capped = 0
+
+    def reset_capped(self) -> None:
+        """Start counting capped rays afresh (no-op without a cap)."""
 
     def intersect(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
                   coherent: bool = False) -> mi.PreliminaryIntersection3f:
@@ -105,40 +114,40 @@ class MitsubaBackend(IntersectionBackend):
 # Structures built from the scene's triangles (apit, abuffer, bruteforce)
 # --------------------------------------------------------------------------------------
 
-def scene_triangles(scene: mi.Scene) -> dict:
-    """World-space triangles of every shape of ``scene``, concatenated.
+def scene_triangles(scene: mi.Scene, parts: list | None = None) -> dict:
+    """World-space triangles of every mesh a ray can hit, concatenated.
 
-    Returns a dict with ``vertices`` float32 ``(V, 3)``, ``faces`` int32 ``(F, 3)`` (indices
-    into the concatenated vertices), ``prim_shape`` uint32 ``(F,)`` (index of the triangle's
-    shape in ``scene.shapes_dr()``, the same order as ``scene.shapes()`` within one process)
-    and ``prim_local`` uint32 ``(F,)`` (the triangle's index inside its own mesh).
+    ``parts`` (default :func:`.shapes.scene_parts`) are the top-level meshes and the meshes
+    of every instance. Returns a dict with ``vertices`` float32 ``(V, 3)``, ``faces`` int32
+    ``(F, 3)`` (indices into the concatenated vertices), ``prim_part`` uint32 ``(F,)`` (index
+    of the triangle's part in ``parts``), ``prim_local`` uint32 ``(F,)`` (the triangle's index
+    inside its own mesh) and ``parts``.
 
-    Every shape must be a triangle mesh (Mitsuba's ``rectangle``, ``cube``, ``ply``, ``obj``
-    and in-memory ``mi.Mesh`` are; ``sphere``, ``disk``, ``cylinder`` and instances are not):
-    anything else is a :class:`BackendError` naming the shape.
+    Shapes that are not triangle meshes are a :class:`BackendError` naming the shape (see
+    :mod:`.shapes`).
     """
-    verts, faces, prim_shape, prim_local = [], [], [], []
+    if parts is None:
+        try:
+            parts = scene_parts(scene)
+        except SceneElementError as e:
+            raise BackendError(str(e)) from None
+    verts, faces, prim_part, prim_local = [], [], [], []
     offset = 0
-    for index, shape in enumerate(scene.shapes()):
-        if not shape.is_mesh():
-            raise BackendError(
-                f"shape {shape.id()!r} is a {shape.class_name()}, not a triangle mesh; the "
-                f"A-PIT backends intersect triangles only (use a mesh, e.g. a 'ply' or an "
-                f"in-memory mi.Mesh, or the 'mitsuba' backend)")
-        v = np.asarray(shape.vertex_positions_buffer(), dtype=np.float32).reshape(-1, 3)
-        f = np.asarray(shape.faces_buffer(), dtype=np.int64).reshape(-1, 3)
+    for index, part in enumerate(parts):
+        v, f = part_triangles(part)
         verts.append(v)
         faces.append(f + offset)
-        prim_shape.append(np.full(len(f), index, np.uint32))
+        prim_part.append(np.full(len(f), index, np.uint32))
         prim_local.append(np.arange(len(f), dtype=np.uint32))
         offset += len(v)
-    if not faces:
+    if not faces or offset == 0:
         raise BackendError("the scene has no shapes to build an intersection structure from")
     return {
         "vertices": np.concatenate(verts),
         "faces": np.concatenate(faces).astype(np.int32),
-        "prim_shape": np.concatenate(prim_shape),
+        "prim_part": np.concatenate(prim_part),
         "prim_local": np.concatenate(prim_local),
+        "parts": parts,
     }
 
 
@@ -165,7 +174,8 @@ def geometry_key(scene: mi.Scene) -> tuple:
             vb, fb = shape.vertex_positions_buffer(), shape.faces_buffer()
             key.append((vb.index, dr.width(vb), fb.index, dr.width(fb)))
         else:
-            key.append((shape.class_name(), id(shape)))
+            # Instances: their transform may change; the group's meshes are read again.
+            key.append((shape.class_name(), id(shape), str(shape)))
     return tuple(key)
 
 
@@ -180,10 +190,6 @@ def _core_build(method: str, **options) -> Callable:
     def build(vertices, faces, center, resolution):
         import apit_drjit
 
-        if not hasattr(apit_drjit, "build"):
-            raise BackendError(
-                "apit_drjit.build is not available yet (the core A-PIT structure has not "
-                "landed in this checkout); use --backend mitsuba")
         return apit_drjit.build(vertices, faces, center, resolution=resolution, method=method,
                                 **options)
 
@@ -217,12 +223,14 @@ class StructureBackend(IntersectionBackend):
 
     # --- Build --------------------------------------------------------------------
 
-    def prepare(self, scene):
+    def prepare(self, scene, parts: list | None = None):
+        """Build the structure from ``parts`` (default: :func:`.shapes.scene_parts`), or keep
+        the one built for the same geometry and centre."""
         key = (id(scene), geometry_key(scene),
                None if self.center is None else tuple(self.center))
         if self._accel is not None and key == self._key:
             return
-        tris = scene_triangles(scene)
+        tris = scene_triangles(scene, parts)
         center = self.center if self.center is not None else sensor_position(scene)
         t0 = time.perf_counter()
         accel = self._build_fn(tris["vertices"], tris["faces"], center, self.resolution)
@@ -230,21 +238,50 @@ class StructureBackend(IntersectionBackend):
         dr.sync_thread()
         self._build_ms = (time.perf_counter() - t0) * 1e3
         self._accel = accel
-        self._intersect_active = "active" in _parameters(accel.intersect)
-        self._occluded_active = "active" in _parameters(accel.occluded)
         self._counted = hasattr(accel, "occluded_counted")
-        self._prim_shape = mi.UInt32(tris["prim_shape"])
+        parts = tris["parts"]
+        # Per part: the mesh that shades the hit, its instance (null for top-level meshes)
+        # and its index inside the shape group, as an Embree hit reports them.
+        self._part_shape = dr.reinterpret_array(mi.ShapePtr, mi.UInt32(
+            [registry_id(p.mesh, mi.ShapePtr) for p in parts]))
+        self._part_instance = dr.reinterpret_array(mi.ShapePtr, mi.UInt32(
+            [0 if p.instance is None else registry_id(p.instance, mi.ShapePtr)
+             for p in parts]))
+        index_of = {id(s): k for k, s in enumerate(scene.shapes())}
+        self._part_index = mi.UInt32([index_of.get(id(p.mesh), 0) if p.instance is None
+                                      else p.shape_index for p in parts])
+        self._prim_part = mi.UInt32(tris["prim_part"])
         self._prim_local = mi.UInt32(tris["prim_local"])
         self._triangles = len(tris["faces"])
+        self._instances = sum(p.instance is not None for p in parts)
         self._center_used = np.asarray(center, np.float64)
         self._key = key
-        self._kept = [(s.vertex_positions_buffer(), s.faces_buffer())
-                      for s in scene.shapes() if s.is_mesh()]
+        self._kept = [(p.mesh.vertex_positions_buffer(), p.mesh.faces_buffer()) for p in parts]
         self.builds += 1
+        self.reset_capped()
 
     def _require(self):
         if self._accel is None:
             raise BackendError(f"backend {self.name!r}: prepare(scene) was not called")
+
+    # --- Capped rays ----------------------------------------------------------------
+
+    def reset_capped(self):
+        """Zero the count of rays that reached the walk's frustum-step cap."""
+        self._capped = dr.zeros(mi.UInt32, 1)
+
+    @property
+    def capped(self) -> int:
+        """Closest-hit rays traced since :meth:`reset_capped` that stopped at the walk's
+        frustum-step cap (``apit_drjit`` flags them ``Hits.capped``): their answer may be a
+        miss or a farther hit than the true one. Should be 0."""
+        return int(self._capped[0])
+
+    def _count_capped(self, hits, active):
+        flag = getattr(hits, "capped", None)
+        if flag is None:
+            return
+        dr.scatter_add(self._capped, mi.UInt32(1), mi.UInt32(0), active & mi.Bool(flag))
 
     # --- Queries ------------------------------------------------------------------
 
@@ -253,10 +290,7 @@ class StructureBackend(IntersectionBackend):
         active = mi.Bool(active)
         # Inactive lanes get an empty interval: the walk stops before its first frustum.
         tmax = dr.select(active, ray.maxt, 0.0)
-        if self._intersect_active:
-            hits = self._accel.intersect(ray.o, ray.d, tmax, active=active)
-        else:
-            hits = self._accel.intersect(ray.o, ray.d, tmax)
+        hits = self._accel.intersect(ray.o, ray.d, tmax)
         return self._preliminary(scene, hits, active)
 
     def intersect_cost(self, scene, ray, active, coherent=False):
@@ -270,30 +304,29 @@ class StructureBackend(IntersectionBackend):
         return self._preliminary(scene, hits, active), dr.select(active, cost, 0)
 
     def _preliminary(self, scene, hits, active):
-        """The structure's hits as Mitsuba's ``PreliminaryIntersection3f``."""
+        """The structure's hits as Mitsuba's ``PreliminaryIntersection3f`` (instance hits
+        as Embree reports them: the instance, the mesh's index in its group)."""
+        self._count_capped(hits, active)
         prim = mi.Int32(hits.prim)
         valid = active & (prim >= 0) & dr.isfinite(mi.Float(hits.t))
         gprim = mi.UInt32(dr.select(valid, prim, 0))
-        shape_index = dr.gather(mi.UInt32, self._prim_shape, gprim, valid)
+        part = dr.gather(mi.UInt32, self._prim_part, gprim, valid)
         pi = dr.zeros(mi.PreliminaryIntersection3f)
         pi.valid = valid
         pi.t = dr.select(valid, mi.Float(hits.t), dr.inf)
         pi.prim_uv = mi.Point2f(dr.select(valid, mi.Float(hits.u), 0.0),
                                 dr.select(valid, mi.Float(hits.v), 0.0))
         pi.prim_index = dr.gather(mi.UInt32, self._prim_local, gprim, valid)
-        pi.shape_index = shape_index
-        pi.shape = dr.gather(mi.ShapePtr, scene.shapes_dr(), shape_index, valid)
+        pi.shape_index = dr.gather(mi.UInt32, self._part_index, part, valid)
+        pi.shape = dr.gather(mi.ShapePtr, self._part_shape, part, valid)
+        pi.instance = dr.gather(mi.ShapePtr, self._part_instance, part, valid)
         return pi
 
     def occluded(self, scene, ray, active):
         self._require()
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        if self._occluded_active:
-            occ = self._accel.occluded(ray.o, ray.d, tmax, active=active)
-        else:
-            occ = self._accel.occluded(ray.o, ray.d, tmax)
-        return active & mi.Bool(occ)
+        return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax))
 
     def occluded_cost(self, scene, ray, active):
         self._require()
@@ -315,17 +348,11 @@ class StructureBackend(IntersectionBackend):
     def stats(self):
         if self._accel is None:
             return {}
-        out = {"triangles": int(self._triangles), "resolution": self.resolution,
+        out = {"triangles": int(self._triangles), "instanced_meshes": int(self._instances),
+               "resolution": self.resolution,
                "center": [float(c) for c in self._center_used], "builds": self.builds}
         out.update(_plain(getattr(self._accel, "stats", {}) or {}))
         return out
-
-
-def _parameters(fn) -> set:
-    try:
-        return set(inspect.signature(fn).parameters)
-    except (TypeError, ValueError):
-        return set()
 
 
 def _plain(value):

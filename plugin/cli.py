@@ -1,7 +1,7 @@
 """The ``apit`` command.
 
-``apit render SCENE --backend {mitsuba,abuffer,apit} --resolution N --spp S [--max-depth K]
-[--seed S] -o OUT.exr`` renders SCENE (a built-in scene name, see ``apit scenes``, or a Mitsuba
+``apit render SCENE [--backend {mitsuba,abuffer,apit,apit_hybrid}] [--resolution N] [--spp S]
+[--max-depth K] [--seed S] [--tessellate EPS] [-D key=value ...] [-o OUT.exr]`` renders SCENE (a built-in scene name, see ``apit scenes``, or a Mitsuba
 XML file, whose own integrator is replaced by ``apit_whitted``) and writes ``OUT.exr``,
 ``OUT.png`` (sRGB preview) and ``OUT.json`` (settings, timings, kernel sizes, structure
 statistics). ``N`` is the A-Buffer's pixels per cube-face side (ignored by ``mitsuba``); the
@@ -22,110 +22,73 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 import apit_mitsuba  # noqa: F401  (libLLVM, variant, plugin registration)
 
-import mitsuba as mi  # noqa: E402
-
-from . import images, scenes  # noqa: E402
+from . import scenes  # noqa: E402
 from .backends import BACKENDS  # noqa: E402
-from .render import full_kernel_ops, render_progressive  # noqa: E402
+from .render import render_to_files  # noqa: E402
+from .shapes import SceneElementError  # noqa: E402
+from .whitted import DEFAULT_BACKEND  # noqa: E402
 
-#: Backends offered on the command line (``bruteforce`` is for tests on tiny scenes).
-CLI_BACKENDS = ("mitsuba", "abuffer", "apit", "apit_hybrid")
-
-
-def make_integrator(backend: str = "mitsuba", resolution: int = 128, max_depth: int = 8,
-                    fresnel: str = "schlick", split_depth: int = 0, center=None,
-                    specialize: bool = True, loop: str = "symbolic",
-                    hit_signature: bool = False, complexity: bool = False,
-                    cutoff: float = 0.0):
-    """An ``apit_whitted`` integrator with these settings (see its parameter table)."""
-    d = {"type": "apit_whitted", "backend": backend, "resolution": int(resolution),
-         "max_depth": int(max_depth), "fresnel": fresnel, "split_depth": int(split_depth),
-         "specialize": bool(specialize), "loop": loop, "hit_signature": bool(hit_signature),
-         "complexity": bool(complexity), "cutoff": float(cutoff)}
-    if center is not None:
-        d["center"] = mi.ScalarPoint3f(*[float(c) for c in center])
-    return mi.load_dict(d)
+#: Backends offered on the command line: every registered one except ``bruteforce``
+#: (every ray against every triangle: a reference for tests on tiny scenes).
+TEST_ONLY_BACKENDS = ("bruteforce",)
 
 
-def render_to_files(scene: str, out: str | Path, backend: str = "mitsuba",
-                    resolution: int = 128, spp: int = 16, spp_per_frame: int = 1,
-                    max_depth: int = 8, seed: int = 0, fresnel: str = "schlick",
-                    split_depth: int = 0, center=None, film=None, specialize: bool = True,
-                    compare_full_kernel: bool = True, progress: bool = True,
-                    loaded_scene: mi.Scene | None = None) -> dict:
-    """Render and write ``OUT.exr``, ``OUT.png`` and ``OUT.json``; returns the JSON dict
-    (plus the image under the key ``"_image"``, not written to the JSON)."""
-    out = Path(out)
-    if out.suffix.lower() != ".exr":
-        out = out.with_suffix(".exr")
-    t_load = time.perf_counter()
-    width, height = (film if film is not None else (None, None))
-    sc = loaded_scene if loaded_scene is not None else scenes.load_scene(scene, width, height)
-    load_ms = (time.perf_counter() - t_load) * 1e3
-    integ = make_integrator(backend, resolution, max_depth, fresnel, split_depth, center,
-                            specialize)
+def cli_backends() -> list:
+    return sorted(b for b in BACKENDS if b not in TEST_ONLY_BACKENDS)
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=spp // spp_per_frame, desc=f"{Path(str(scene)).stem}/{backend}",
-                   unit="frame", file=sys.stderr, leave=False)
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad option is one line (``apit: argument --x: ...``), exit status 2."""
+
+    def error(self, message):
+        self.exit(2, f"apit: {message}\n")
+
+
+def _int_at_least(low: int, name_extra: str = ""):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}{name_extra}, "
+                                             f"got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}{name_extra}, got {value}")
+        return value
+    return parse
+
+
+def _max_depth(text: str) -> int:
     try:
-        res = render_progressive(sc, integ, spp, spp_per_frame, seed,
-                                 progress=(lambda n: bar.update(1)) if bar else None)
-    finally:
-        if bar is not None:
-            bar.close()
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 or -1 (unbounded), got "
+                                         f"{text!r}") from None
+    if value == 0 or value < -1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, or -1 for unbounded paths, got {value}")
+    return value
 
-    kernel = res.kernel.as_dict()
-    if compare_full_kernel:
-        full = full_kernel_ops(sc, integ)
-        kernel["ops_full"] = full.ops
-        kernel["compile_ms_full"] = full.compile_ms
-        kernel["ops_saved_fraction"] = (1.0 - res.kernel.ops / full.ops) if full.ops else None
 
-    h, w = res.image.shape[:2]
-    info = {
-        "scene": str(scene),
-        "film": [w, h],
-        "backend": backend,
-        "resolution": int(resolution) if backend != "mitsuba" else None,
-        "spp": res.spp,
-        "spp_per_frame": res.spp_per_frame,
-        "frames": res.frames,
-        "seed": res.seed,
-        "max_depth": int(max_depth),
-        "fresnel": fresnel,
-        "split_depth": int(split_depth),
-        "specialize": bool(specialize),
-        "variant": mi.variant(),
-        "load_ms": load_ms,
-        "build_ms": res.build_ms,
-        "compile_ms": res.compile_ms,
-        "render_ms": res.render_ms,
-        "ms_per_frame": res.ms_per_frame,
-        "frame_ms": res.frame_ms,
-        "left_out": res.left_out,
-        "kernel": kernel,
-        "structure": res.stats,
-        "machine": {"cpu": platform.processor() or platform.machine(),
-                    "python": platform.python_version()},
-        "images": {"exr": str(out), "png": str(out.with_suffix(".png"))},
-    }
-    images.write_exr(out, res.image, metadata={k: info[k] for k in (
-        "scene", "backend", "resolution", "spp", "max_depth", "seed", "variant")})
-    images.write_png(out.with_suffix(".png"), res.image)
-    out.with_suffix(".json").write_text(json.dumps(info, indent=2) + "\n")
-    info["_image"] = res.image
-    return info
+def _accuracy(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 1) (relative to the radius), got "
+                                         f"{value}")
+    return value
+
+
+def _define(text: str):
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key, value
 
 
 def _center(text: str):
@@ -137,11 +100,17 @@ def _center(text: str):
 
 def _film(text: str):
     w, _, h = text.lower().partition("x")
-    return int(w), int(h or w)
+    try:
+        size = int(w), int(h or w)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH (e.g. 256x256), got {text!r}") from None
+    if min(size) < 1:
+        raise argparse.ArgumentTypeError(f"width and height must be >= 1, got {text!r}")
+    return size
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="apit", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="apit", description=__doc__.split("\n\n")[0])
     p.add_argument("--data-dir", default=None,
                    help=f"folder holding the paper's .ply meshes (sets ${scenes.DATA_DIR_ENV}; "
                         f"default: ${scenes.DATA_DIR_ENV}, else ../shared/data/meshes)")
@@ -150,19 +119,30 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render a built-in scene or an XML file")
     r.add_argument("scene", help=f"built-in scene ({', '.join(scenes.SCENES)}), paper scene "
                    f"({', '.join(scenes.PAPER_SCENES)}) or XML file")
-    r.add_argument("--backend", choices=sorted(set(CLI_BACKENDS) | set(BACKENDS)),
-                   default="apit")
-    r.add_argument("--resolution", type=int, default=128,
-                   help="A-Buffer pixels per cube-face side (ignored by mitsuba)")
-    r.add_argument("--spp", type=int, default=16, help="samples per pixel in all")
-    r.add_argument("--spp-per-frame", type=int, default=1,
-                   help="samples per pixel of one frame (spp must be a multiple)")
-    r.add_argument("--max-depth", type=int, default=8,
-                   help="path segments incl. the shadow segment (2 = direct light only)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--backend", choices=cli_backends(), default=DEFAULT_BACKEND)
+    r.add_argument("--resolution", type=_int_at_least(1), default=128,
+                   help="A-Buffer pixels per cube-face side, >= 1 (ignored by mitsuba)")
+    r.add_argument("--spp", type=_int_at_least(1), default=16,
+                   help="samples per pixel in all, >= 1")
+    r.add_argument("--spp-per-frame", type=_int_at_least(1), default=1,
+                   help="samples per pixel of one frame, >= 1 (spp must be a multiple)")
+    r.add_argument("--max-depth", type=_max_depth, default=8,
+                   help="path segments incl. the shadow segment (2 = direct light only; "
+                        "-1 = unbounded, with Russian roulette)")
+    r.add_argument("--rr-depth", type=_int_at_least(1), default=5,
+                   help="unbounded paths play Russian roulette from this depth, >= 1")
+    r.add_argument("--no-mis", action="store_true",
+                   help="area / environment lights by light sampling only (no MIS)")
+    r.add_argument("--seed", type=_int_at_least(0), default=0)
     r.add_argument("--fresnel", choices=("schlick", "exact"), default="schlick")
-    r.add_argument("--split-depth", type=int, default=0,
-                   help="take both branches at the first K vertices")
+    r.add_argument("--split-depth", type=_int_at_least(0), default=0,
+                   help="take both branches at the first K vertices, >= 0")
+    r.add_argument("--tessellate", type=_accuracy, default=None, metavar="EPS",
+                   help="turn analytic shapes (sphere, disk, cylinder) into meshes whose "
+                        "circles lie within EPS x radius of the true ones, for every backend")
+    r.add_argument("-D", dest="defines", type=_define, action="append", default=[],
+                   metavar="KEY=VALUE",
+                   help="set a <default> parameter of an XML scene, as Mitsuba's -D")
     r.add_argument("--center", type=_center, default=None,
                    help="A-PIT cube centre x,y,z (default: the camera position)")
     r.add_argument("--film", type=_film, default=None,
@@ -173,14 +153,16 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--no-full-kernel", action="store_true",
                    help="skip measuring the full kernel's size for comparison")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
-    r.add_argument("-o", "--output", required=True, help="OUT.exr (OUT.png, OUT.json beside)")
+    r.add_argument("-o", "--output", default=None,
+                   help="OUT.exr (OUT.png, OUT.json beside); default: beside an XML scene, "
+                        "with its name (as Mitsuba does), or NAME.exr here for a built-in")
 
     m = sub.add_parser("main", help="the main job: default scene, every backend, report")
     m.add_argument("--out", default="reports", help="report folder (default: reports)")
-    m.add_argument("--spp", type=int, default=32)
-    m.add_argument("--resolution", type=int, default=128)
+    m.add_argument("--spp", type=_int_at_least(1), default=32)
+    m.add_argument("--resolution", type=_int_at_least(1), default=128)
     m.add_argument("--film", type=_film, default=(256, 256))
-    m.add_argument("--split-depth", type=int, default=2)
+    m.add_argument("--split-depth", type=_int_at_least(0), default=2)
     m.add_argument("--quiet", action="store_true")
 
     sub.add_parser("scenes", help="list the built-in scenes")
@@ -269,6 +251,21 @@ def main(argv=None) -> int:
         report = run(out_dir=args.out, spp=args.spp, resolution=args.resolution,
                      film=args.film, split_depth=args.split_depth, progress=not args.quiet)
         return 1 if report["broken"] else 0
+    return _render_command(args)
+
+
+def default_output(scene: str) -> Path:
+    """Where ``apit render SCENE`` writes without ``-o``: beside an XML file, with its name
+    (as Mitsuba's ``mitsuba scene.xml`` writes ``scene.exr``), else ``NAME.exr`` here."""
+    xml = scenes.scene_path(scene)
+    return Path(f"{scene}.exr") if xml is None else xml.with_suffix(".exr")
+
+
+def _render_command(args) -> int:
+    if args.spp % args.spp_per_frame:
+        print(f"apit: argument --spp: must be a multiple of --spp-per-frame "
+              f"({args.spp_per_frame}), got {args.spp}", file=sys.stderr)
+        return 2
     xml = scenes.scene_path(args.scene)
     resizable = args.scene in scenes.SCENES or (
         xml is not None and xml.is_file() and {"resx", "resy"} <= scenes.xml_parameters(xml))
@@ -277,15 +274,23 @@ def main(argv=None) -> int:
               "parameters resx and resy (the paper's scenes do); this file has its own film",
               file=sys.stderr)
         return 2
+    if args.defines and xml is None:
+        print(f"apit: -D sets parameters of XML scenes; the built-in scene {args.scene!r} has "
+              f"none", file=sys.stderr)
+        return 2
+    out = args.output or default_output(args.scene)
     try:
         info = render_to_files(
-            args.scene, args.output, backend=args.backend, resolution=args.resolution,
+            args.scene, out, backend=args.backend, resolution=args.resolution,
             spp=args.spp, spp_per_frame=args.spp_per_frame, max_depth=args.max_depth,
             seed=args.seed, fresnel=args.fresnel, split_depth=args.split_depth,
             center=args.center, film=args.film, specialize=not args.no_specialize,
-            compare_full_kernel=not args.no_full_kernel, progress=not args.quiet)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
-        print(f"apit: {e}", file=sys.stderr)
+            compare_full_kernel=not args.no_full_kernel, progress=not args.quiet,
+            rr_depth=args.rr_depth, mis=not args.no_mis, tessellate=args.tessellate,
+            defines=dict(args.defines))
+    except (SceneElementError, ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"apit: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
+              file=sys.stderr)
         return 1
     if not args.quiet:
         k = info["kernel"]
@@ -293,7 +298,8 @@ def main(argv=None) -> int:
         print(f"{info['images']['exr']}: {info['film'][0]}x{info['film'][1]}, {info['spp']} spp, "
               f"backend {info['backend']}: build {info['build_ms']:.0f} ms, compile "
               f"{info['compile_ms']:.0f} ms, {info['ms_per_frame']:.1f} ms/frame; kernel "
-              f"{k['ops']} ops{full}; left out: {', '.join(info['left_out']) or 'nothing'}")
+              f"{k['ops']} ops{full}; capped rays {info['capped_rays']}; left out: "
+              f"{', '.join(info['left_out']) or 'nothing'}")
     return 0
 
 

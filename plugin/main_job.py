@@ -29,7 +29,7 @@ from pathlib import Path
 import mitsuba as mi
 
 from . import images, scenes
-from .cli import make_integrator, render_to_files
+from .render import make_integrator, render_to_files
 from .render import full_kernel_ops, render_progressive
 
 BACKEND_ORDER = ("mitsuba", "apit", "abuffer")

@@ -20,14 +20,21 @@ Kernel size is the operation count Dr.Jit reports for the largest kernel of the 
 """
 from __future__ import annotations
 
+import json
+import platform
+import sys
 import time
+import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 import drjit as dr
 import mitsuba as mi
+
+from . import images, scenes
 
 
 def frame_seed(seed: int, frame: int) -> int:
@@ -101,6 +108,9 @@ class RenderResult:
     signature: np.ndarray | None = None
     #: (H, W) per-pixel mean over samples of the paper's cost measure (``complexity=true``)
     complexity: np.ndarray | None = None
+    #: closest-hit rays of this render that stopped at the A-PIT walk's step cap (their
+    #: answer may be wrong; 0 for backends without a cap)
+    capped: int = 0
 
 
 def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int = 1,
@@ -110,8 +120,9 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
 
     ``integrator`` is an ``apit_whitted`` instance (``mi.load_dict({"type":
     "apit_whitted", ...})``); its structure is built (or reused) before the first frame so
-    that the build is timed apart. ``progress(n)`` is called after each frame with the
-    number of frames done.
+    that the build is timed apart. ``progress(n, capped)`` is called after each frame with
+    the number of frames done and the capped rays so far (see :attr:`RenderResult.capped`;
+    a render with capped rays also warns).
     """
     spp, spp_per_frame = int(spp), int(spp_per_frame)
     if spp < 1 or spp_per_frame < 1:
@@ -124,6 +135,7 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
     integrator.prepare(scene)
     built_now = getattr(integrator.backend, "builds", 0) != builds_before
     build_ms = float(integrator.backend.build_ms) if built_now else 0.0
+    integrator.backend.reset_capped()
 
     names = list(integrator.aov_names())
     sig_channel = sig_acc = None
@@ -155,8 +167,13 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
             frame_sig = np.asarray(img, np.float64)[:, :, sig_channel].astype(np.uint64)
             sig_acc = frame_sig if sig_acc is None else sig_acc * np.uint64(1000003) + frame_sig
         if progress is not None:
-            progress(f + 1)
+            progress(f + 1, int(integrator.backend.capped))
     render_ms = (time.perf_counter() - t_all) * 1e3
+    capped = int(integrator.backend.capped)
+    if capped:
+        warnings.warn(f"apit_whitted: {capped} ray(s) of this render reached the "
+                      f"{integrator.backend_name} walk's frustum-step cap; their hits may be "
+                      f"wrong (see RenderResult.capped)", RuntimeWarning, stacklevel=2)
     if frames > 1:
         ms_per_frame = float(np.mean(frame_ms[1:]))
     else:
@@ -175,7 +192,7 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
                         render_ms=render_ms, ms_per_frame=ms_per_frame, frame_ms=frame_ms,
                         kernel=kernel, left_out=integrator.left_out,
                         stats=dict(integrator.backend.stats), signature=signature,
-                        complexity=aov("complexity"))
+                        complexity=aov("complexity"), capped=capped)
 
 
 def full_kernel_ops(scene: mi.Scene, integrator, sensor: int = 0) -> KernelInfo:
@@ -188,10 +205,124 @@ def full_kernel_ops(scene: mi.Scene, integrator, sensor: int = 0) -> KernelInfo:
         "type": "apit_whitted", "backend": integrator.backend_name,
         "resolution": integrator.resolution, "max_depth": integrator.max_depth,
         "fresnel": integrator.fresnel, "split_depth": integrator.split_depth,
-        "loop": integrator.loop, "specialize": False})
+        "loop": integrator.loop, "specialize": False, "rr_depth": integrator.rr_depth,
+        "mis": integrator.mis})
     full.backend = integrator.backend
     full.prepare(scene)
     with _History() as h:
         img = mi.render(scene, integrator=full, sensor=sensor, seed=0, spp=1)
         dr.eval(img)
     return _kernel_info(h.history)
+
+
+def make_integrator(backend: str = "apit", resolution: int = 128, max_depth: int = 8,
+                    fresnel: str = "schlick", split_depth: int = 0, center=None,
+                    specialize: bool = True, loop: str = "symbolic",
+                    hit_signature: bool = False, complexity: bool = False,
+                    cutoff: float = 0.0, rr_depth: int = 5, mis: bool = True):
+    """An ``apit_whitted`` integrator with these settings (see its parameter table)."""
+    d = {"type": "apit_whitted", "backend": backend, "resolution": int(resolution),
+         "max_depth": int(max_depth), "fresnel": fresnel, "split_depth": int(split_depth),
+         "specialize": bool(specialize), "loop": loop, "hit_signature": bool(hit_signature),
+         "complexity": bool(complexity), "cutoff": float(cutoff), "rr_depth": int(rr_depth),
+         "mis": bool(mis)}
+    if center is not None:
+        d["center"] = mi.ScalarPoint3f(*[float(c) for c in center])
+    return mi.load_dict(d)
+
+
+def render_to_files(scene: str, out: str | Path, backend: str = "apit",
+                    resolution: int = 128, spp: int = 16, spp_per_frame: int = 1,
+                    max_depth: int = 8, seed: int = 0, fresnel: str = "schlick",
+                    split_depth: int = 0, center=None, film=None, specialize: bool = True,
+                    compare_full_kernel: bool = True, progress: bool = True,
+                    loaded_scene: mi.Scene | None = None, rr_depth: int = 5,
+                    mis: bool = True, tessellate: float | None = None,
+                    defines: dict | None = None) -> dict:
+    """Render and write ``OUT.exr``, ``OUT.png`` and ``OUT.json``; returns the JSON dict
+    (plus the image under the key ``"_image"``, not written to the JSON).
+
+    ``defines`` set ``<default>`` parameters of an XML scene (``apit render -D``);
+    ``tessellate`` turns analytic shapes into meshes first (:mod:`.tessellate`). The scene
+    is checked (:func:`.plan.plan_scene`) before anything renders, so an unsupported element
+    is one :class:`~.shapes.SceneElementError` naming it. Rays that reached the A-PIT walk's
+    step cap are counted (``capped_rays``) and warned about."""
+    out = Path(out)
+    if out.suffix.lower() != ".exr":
+        out = out.with_suffix(".exr")
+    t_load = time.perf_counter()
+    width, height = (film if film is not None else (None, None))
+    sc = loaded_scene if loaded_scene is not None else scenes.load_scene(
+        scene, width, height, **(defines or {}))
+    if tessellate:
+        from .tessellate import tessellate_scene
+
+        sc = tessellate_scene(sc, tessellate)
+    load_ms = (time.perf_counter() - t_load) * 1e3
+    integ = make_integrator(backend, resolution, max_depth, fresnel, split_depth, center,
+                            specialize, rr_depth=rr_depth, mis=mis)
+    integ.prepare(sc)      # errors about the scene here, before any render
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=spp // spp_per_frame, desc=f"{Path(str(scene)).stem}/{backend}",
+                   unit="frame", file=sys.stderr, leave=False)
+    try:
+        def step(n, capped):
+            bar.set_postfix_str(f"capped rays {capped}", refresh=False)
+            bar.update(1)
+
+        res = render_progressive(sc, integ, spp, spp_per_frame, seed,
+                                 progress=step if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    kernel = res.kernel.as_dict()
+    if compare_full_kernel:
+        full = full_kernel_ops(sc, integ)
+        kernel["ops_full"] = full.ops
+        kernel["compile_ms_full"] = full.compile_ms
+        kernel["ops_saved_fraction"] = (1.0 - res.kernel.ops / full.ops) if full.ops else None
+
+    h, w = res.image.shape[:2]
+    info = {
+        "scene": str(scene),
+        "film": [w, h],
+        "backend": backend,
+        "resolution": int(resolution) if backend != "mitsuba" else None,
+        "spp": res.spp,
+        "spp_per_frame": res.spp_per_frame,
+        "frames": res.frames,
+        "seed": res.seed,
+        "max_depth": int(max_depth),
+        "rr_depth": int(rr_depth),
+        "mis": bool(mis),
+        "tessellate": tessellate,
+        "defines": dict(defines or {}),
+        "capped_rays": res.capped,
+        "fresnel": fresnel,
+        "split_depth": int(split_depth),
+        "specialize": bool(specialize),
+        "variant": mi.variant(),
+        "load_ms": load_ms,
+        "build_ms": res.build_ms,
+        "compile_ms": res.compile_ms,
+        "render_ms": res.render_ms,
+        "ms_per_frame": res.ms_per_frame,
+        "frame_ms": res.frame_ms,
+        "left_out": res.left_out,
+        "kernel": kernel,
+        "structure": res.stats,
+        "machine": {"cpu": platform.processor() or platform.machine(),
+                    "python": platform.python_version()},
+        "images": {"exr": str(out), "png": str(out.with_suffix(".png"))},
+    }
+    images.write_exr(out, res.image, metadata={k: info[k] for k in (
+        "scene", "backend", "resolution", "spp", "max_depth", "seed", "variant")})
+    images.write_png(out.with_suffix(".png"), res.image)
+    out.with_suffix(".json").write_text(json.dumps(info, indent=2) + "\n")
+    info["_image"] = res.image
+    return info

@@ -273,6 +273,10 @@ SCENES: dict[str, Callable[..., dict]] = {
     "diffuse": diffuse_scene,
 }
 
+from .gallery import GALLERY  # noqa: E402  (the gallery builds on the pieces above)
+
+SCENES.update(GALLERY)
+
 
 def scene_dict(name: str, width: int | None = None, height: int | None = None) -> dict:
     """The ``mi.load_dict`` dictionary of the built-in scene ``name`` (film size optional)."""

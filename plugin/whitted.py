@@ -1,295 +1,86 @@
 """The accumulative Whitted integrator (``apit_whitted``), a Mitsuba 3 plugin.
 
-One path per sample (docs/apit.md, section 6): at a mirror the path reflects; at a dielectric
-it reflects with probability R (Fresnel) and refracts with probability 1 - R, drawn from the
-sampler; at a diffuse surface it ends with the direct light of the scene's point lights, each
-tested with a shadow ray. Averaging samples converges to the full Whitted tree, and for the
-first ``split_depth`` bounces the integrator can take both branches instead (the paper's
-option), weighting them by R and 1 - R.
+Whitted's rule, per path vertex (docs/apit.md, section 6), asking the BSDF what it is
+(``bsdf.flags()``, :mod:`.materials`) and never its class:
 
-The accumulated sums of the paper (eq. 4 and the corrected eq. 7), per vertex ``x_k``:
-``R_k = R_{k-1} R(x_k)`` and ``L_k = L_{k-1} + R_{k-1} (1 - R(x_k)) I(x_k)``; with the branch
-chosen at random, the factors R and 1 - R are absorbed into the choice, so a path adds
-``beta * I(x_k)`` once, at its diffuse end, where ``beta`` is the product of the specular
-weights (conductor Fresnel times its reflectance; a dielectric's specular reflectance or
-transmittance).
+- **Emission**: a camera ray, or a ray after delta bounces, that hits an area emitter or
+  escapes to the environment adds the emitted radiance (``si.emitter(scene).eval``).
+- **Direct light at smooth components** (diffuse, glossy): for each delta light (point, spot,
+  directional) one shadow ray, and for each area / environment light one
+  ``emitter.sample_direction`` sample (:mod:`.lights`), each weighted by ``bsdf.eval`` of the
+  non-delta components and tested through the backend's ``occluded``; with ``mis=true`` also
+  one BSDF sample of those components, traced through the backend, that adds the radiance
+  of the emitter it hits; the two are combined by the power heuristic, as Mitsuba's
+  ``direct`` does. The path does not continue along smooth components.
+- **Delta components** (mirror, glass, the coat of ``plastic``): the path follows them. A
+  vertex with one delta lobe follows it with its weight; with two (reflection and
+  transmission) the BSDF chooses one by its weight (``bsdf.sample`` restricted to the delta
+  components: for a dielectric, reflection with probability R), or, for the first
+  ``split_depth`` vertices, both branches are taken and weighted (the paper's option). A
+  ``Null`` component (``thindielectric``'s transmission, ``mask``) counts as a delta
+  transmission straight through. With
+  ``fresnel='schlick'`` the paper's Schlick approximation replaces the Fresnel term of the
+  smooth ``dielectric`` (:mod:`.fresnel`).
+
+The accumulated sums of the paper (eq. 4 and the corrected eq. 7): with branches chosen at
+random the factors R and 1 - R are absorbed into the choice, so a path adds ``beta * I(x_k)``
+at each vertex, ``beta`` the product of the delta weights so far.
 
 Intersection goes through :mod:`.backends` only; shading is Mitsuba's own
-``compute_surface_interaction``, so images differ between backends only where hits differ.
+``compute_surface_interaction`` and BSDF / emitter interfaces, so images differ between
+backends only where hits differ.
 
-Depth follows Mitsuba's ``path`` integrator: ``max_depth`` counts path segments including the
-last (shadow) one. ``max_depth = 2`` is direct light at the first hit only; every further unit
-allows one more specular bounce. Direct light at vertex ``j`` (0 = the camera ray's hit) needs
-``j + 1 < max_depth``; a bounce from vertex ``j`` is traced only when ``j + 2 < max_depth``
-(the next vertex could not contribute otherwise).
+Depth follows Mitsuba's ``path``: ``max_depth`` counts path segments including the last
+(shadow or emitter) one. ``max_depth = 1`` shows emitters only, ``2`` is direct light at
+the first hit, every further unit one more delta bounce; ``-1`` is unbounded, with Russian
+roulette from ``rr_depth`` on (as ``path``: continue with probability ``min(max(beta),
+0.95)``). Bounded paths never play roulette, so the paper's images are deterministic given
+their samples.
 
-Trace-time specialisation: :func:`plan_scene` inspects the scene once per frame (in Python,
-before the kernel is traced) and the kernel contains only what the scene uses; what it left out
-is listed in :attr:`WhittedIntegrator.left_out` and measured by the CLI as Dr.Jit operation
-counts against the kernel traced with ``specialize=false``.
+Radiance scaling by ``eta^2`` at refraction (Mitsuba's dielectric does it in radiance mode)
+is not applied, as in the paper (delta lobes are sampled in importance mode); it cancels on
+every path that leaves the dielectric again, which is every path that reaches a light
+outside it.
 
-Radiance scaling by ``eta^2`` at refraction (Mitsuba's dielectric does it in radiance mode) is
-not applied, as in the paper; it cancels on every path that leaves the dielectric again, which
-is every path that reaches a light outside it.
+Trace-time specialisation: :func:`.plan.plan_scene` inspects the scene once per frame and
+the kernel contains only what the scene uses.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 import drjit as dr
 import mitsuba as mi
 
-from .backends import IntersectionBackend, make_backend, BACKENDS
+from .backends import BACKENDS, IntersectionBackend, make_backend
+from .materials import DELTA, DELTA_TRANSMISSION, has_any
+from .fresnel import FRESNEL_MODES, fresnel_exact, fresnel_schlick  # noqa: F401
+from .plan import ScenePlan, UnsupportedSceneError, plan_scene  # noqa: F401
 
-# Material kinds in the per-material tables (0: no material / miss).
-NONE, DIFFUSE, CONDUCTOR, DIELECTRIC = 0, 1, 2, 3
-
-#: Mitsuba BSDF classes the integrator understands, by the kind it maps them to.
-SUPPORTED_BSDFS = {"SmoothDiffuse": DIFFUSE, "SmoothConductor": CONDUCTOR,
-                   "SmoothDielectric": DIELECTRIC}
-
-FRESNEL_MODES = ("schlick", "exact")
 LOOP_MODES = ("symbolic", "evaluated")
+#: The default backend of the integrator and of ``apit render``.
+DEFAULT_BACKEND = "apit"
+
+BF = mi.BSDFFlags
 
 
-class UnsupportedSceneError(ValueError):
-    """The scene uses a material, light or shape that the Whitted integrator does not handle."""
+def mis_weight(pdf_a, pdf_b):
+    """Power heuristic (as Mitsuba's integrators): ``a^2 / (a^2 + b^2)``, 0 where undefined."""
+    a2 = dr.square(pdf_a)
+    w = a2 / (a2 + dr.square(pdf_b))
+    return dr.select(dr.isfinite(w), w, 0.0)
 
-
-# --------------------------------------------------------------------------------------
-# Fresnel
-# --------------------------------------------------------------------------------------
-
-def fresnel_schlick(cos_theta_i, eta):
-    """Schlick's approximation with Mitsuba's conventions (the paper's choice).
-
-    ``cos_theta_i`` is the local cosine of the incident direction (positive on the side the
-    normal points to), ``eta`` the relative index ``n_inside / n_outside``. Returns
-    ``(F, cos_theta_t, eta_it, eta_ti)`` like ``mi.fresnel``: ``F = R0 + (1 - R0)(1 - c)^5``
-    with ``R0 = ((eta - 1) / (eta + 1))^2`` and ``c`` the cosine on the side of the less
-    dense medium, and ``F = 1`` under total internal reflection; ``cos_theta_t`` carries the
-    sign opposite to ``cos_theta_i``, as ``mi.refract`` expects.
-    """
-    outside = cos_theta_i >= 0
-    eta_it = dr.select(outside, eta, dr.rcp(eta))
-    eta_ti = dr.select(outside, dr.rcp(eta), eta)
-    cos_i = dr.abs(cos_theta_i)
-    cos_t_sqr = 1.0 - eta_ti * eta_ti * (1.0 - cos_i * cos_i)
-    tir = cos_t_sqr <= 0
-    cos_t = dr.safe_sqrt(cos_t_sqr)
-    r0 = dr.square((eta - 1.0) / (eta + 1.0))
-    # eta_it > 1: travelling into the denser medium, so the incident side is the less dense.
-    c = dr.select(eta_it > 1.0, cos_i, cos_t)
-    f = r0 + (1.0 - r0) * dr.power(1.0 - c, 5)
-    f = dr.select(tir, 1.0, f)
-    cos_theta_t = dr.select(outside, -cos_t, cos_t)
-    return f, cos_theta_t, eta_it, eta_ti
-
-
-def fresnel_exact(cos_theta_i, eta):
-    """Mitsuba's unpolarized dielectric Fresnel (what its ``dielectric`` BSDF uses)."""
-    return mi.fresnel(cos_theta_i, eta)
-
-
-# --------------------------------------------------------------------------------------
-# What the scene needs (trace-time, in Python)
-# --------------------------------------------------------------------------------------
-
-@dataclass
-class Material:
-    """One BSDF instance as the integrator sees it."""
-    index: int                  # row in the material tables (1-based; 0 is "none")
-    kind: int
-    bsdf: object
-    shapes: list
-    albedo: tuple = (0.0, 0.0, 0.0)   # diffuse constant reflectance
-    textured: bool = False            # diffuse reflectance is not a constant
-    eta: float = 1.0                  # dielectric n_inside / n_outside
-    spec_r: tuple = (1.0, 1.0, 1.0)   # dielectric specular reflectance
-    spec_t: tuple = (1.0, 1.0, 1.0)   # dielectric specular transmittance
-
-
-@dataclass
-class ScenePlan:
-    """Everything the kernel is specialised on, computed before tracing."""
-    materials: list
-    lights: list
-    refraction: bool
-    shadow: bool
-    bounce: bool
-    texture: bool
-    split: bool
-    left_out: list = field(default_factory=list)
-    # Dr.Jit tables (filled by _tables)
-    shape_material: object = None
-    kind: object = None
-    albedo: object = None
-    eta: object = None
-    spec_r: object = None
-    spec_t: object = None
-    textured: object = None
-
-    def features(self) -> dict:
-        return {"refraction": self.refraction, "shadow_rays": self.shadow,
-                "bounce_loop": self.bounce, "texture_lookups": self.texture,
-                "split_branches": self.split}
-
-
-def _rgb(value) -> tuple:
-    a = np.asarray(value, dtype=np.float64).ravel()
-    if a.size == 1:
-        a = np.repeat(a, 3)
-    if a.size != 3:
-        raise UnsupportedSceneError(f"expected a scalar or RGB value, got {a.size} numbers")
-    return tuple(float(x) for x in a)
-
-
-def _describe(shape, bsdf, index) -> Material:
-    name = bsdf.class_name()
-    if name not in SUPPORTED_BSDFS:
-        raise UnsupportedSceneError(
-            f"shape {shape.id()!r} has a BSDF of type {name} (id {bsdf.id()!r}); apit_whitted "
-            f"supports 'diffuse' (constant or textured reflectance), smooth 'conductor' (a "
-            f"mirror) and smooth 'dielectric' only")
-    kind = SUPPORTED_BSDFS[name]
-    params = mi.traverse(bsdf)
-    keys = set(params.keys())
-    m = Material(index=index, kind=kind, bsdf=bsdf, shapes=[shape])
-    if kind == DIFFUSE:
-        if keys == {"reflectance.value"}:
-            m.albedo = _rgb(params["reflectance.value"])
-        else:
-            m.textured = True
-    elif kind == DIELECTRIC:
-        m.eta = float(np.asarray(params["eta"]).ravel()[0])
-        for attr, key in (("spec_r", "specular_reflectance"), ("spec_t", "specular_transmittance")):
-            sub = {k for k in keys if k.startswith(key + ".")}
-            if sub == {key + ".value"}:
-                setattr(m, attr, _rgb(params[key + ".value"]))
-            elif sub:
-                raise UnsupportedSceneError(
-                    f"shape {shape.id()!r}: dielectric {bsdf.id()!r} has a textured {key}; "
-                    f"apit_whitted supports constant dielectric weights only")
-    return m
-
-
-def plan_scene(scene: mi.Scene, max_depth: int, split_depth: int = 0,
-               specialize: bool = True) -> ScenePlan:
-    """Inspect ``scene`` and decide which parts of the integrator its kernel needs.
-
-    Raises :class:`UnsupportedSceneError` naming the shape and its BSDF type for a material
-    other than diffuse / smooth conductor / smooth dielectric, and for lights that are not
-    point-like (area, environment, directional).
-    """
-    materials: dict[int, Material] = {}
-    for shape in scene.shapes():
-        if shape.emitter() is not None:
-            raise UnsupportedSceneError(
-                f"shape {shape.id()!r} is an area emitter; apit_whitted lights scenes with "
-                f"point lights ('point', 'spot') only")
-        bsdf = shape.bsdf()
-        key = id(bsdf)
-        if key in materials:
-            materials[key].shapes.append(shape)
-        else:
-            materials[key] = _describe(shape, bsdf, len(materials) + 1)
-    mats = list(materials.values())
-
-    lights = []
-    for e in scene.emitters():
-        if not mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition):
-            raise UnsupportedSceneError(
-                f"emitter {e.id()!r} is a {e.class_name()}; apit_whitted supports point-like "
-                f"lights ('point', 'spot') only")
-        lights.append(e)
-
-    kinds = {m.kind for m in mats}
-    need = {
-        "refraction": DIELECTRIC in kinds,
-        "shadow": bool(lights) and DIFFUSE in kinds and max_depth >= 2,
-        "bounce": bool(kinds & {CONDUCTOR, DIELECTRIC}) and max_depth >= 3,
-        "texture": any(m.textured for m in mats),
-        "split": split_depth > 0 and bool(kinds & {CONDUCTOR, DIELECTRIC}) and max_depth >= 3,
-    }
-    why = {
-        "refraction": "refraction (no dielectric BSDF)",
-        "shadow": ("shadow rays and direct light (no point light)" if not lights else
-                   "shadow rays and direct light (no diffuse BSDF)" if DIFFUSE not in kinds else
-                   "shadow rays and direct light (max_depth < 2)"),
-        "bounce": ("bounce loop beyond the first hit (no mirror or dielectric)"
-                   if not kinds & {CONDUCTOR, DIELECTRIC} else
-                   "bounce loop beyond the first hit (max_depth < 3)"),
-        "texture": "texture lookups (no textured diffuse BSDF)",
-    }
-    # Without lights there is nothing to shadow-test, specialised or not.
-    have = dict(need) if specialize else {k: True for k in need}
-    if not specialize:
-        have["shadow"] = bool(lights) and max_depth >= 2
-        have["split"] = split_depth > 0 and max_depth >= 3
-    # split_depth is the caller's choice, not a need of the scene: never listed as left out.
-    left_out = [why[k] for k in why if not have[k]]
-    plan = ScenePlan(materials=mats, lights=lights, refraction=have["refraction"],
-                     shadow=have["shadow"], bounce=have["bounce"], texture=have["texture"],
-                     split=have["split"], left_out=left_out)
-    _tables(scene, plan)
-    return plan
-
-
-def _tables(scene, plan: ScenePlan) -> None:
-    """Per-material rows (row 0 = "no material") and a shape registry id -> row table.
-
-    Every table has at least two rows so that Dr.Jit stores it in memory rather than as a
-    literal baked into the kernel: a changed albedo then reuses the compiled kernel.
-    """
-    n = len(plan.materials) + 1
-    kind = np.zeros(max(n, 2), np.uint32)
-    albedo = np.zeros((max(n, 2), 3), np.float32)
-    eta = np.ones(max(n, 2), np.float32)
-    spec_r = np.ones((max(n, 2), 3), np.float32)
-    spec_t = np.ones((max(n, 2), 3), np.float32)
-    textured = np.zeros(max(n, 2), bool)
-    for m in plan.materials:
-        textured[m.index] = m.textured
-        kind[m.index] = m.kind
-        albedo[m.index] = m.albedo
-        eta[m.index] = m.eta
-        spec_r[m.index] = m.spec_r
-        spec_t[m.index] = m.spec_t
-    ids = np.asarray(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()), np.int64).ravel()
-    shape_row = {}
-    for m in plan.materials:
-        for s in m.shapes:
-            shape_row[id(s)] = m.index
-    table = np.zeros(max(int(ids.max(initial=0)) + 1, 2), np.uint32)
-    for reg, s in zip(ids, scene.shapes()):
-        table[reg] = shape_row[id(s)]
-    plan.shape_material = mi.UInt32(table)
-    plan.kind = mi.UInt32(kind)
-    plan.albedo = mi.Color3f(*[mi.Float(albedo[:, c]) for c in range(3)])
-    plan.eta = mi.Float(eta)
-    plan.spec_r = mi.Color3f(*[mi.Float(spec_r[:, c]) for c in range(3)])
-    plan.spec_t = mi.Color3f(*[mi.Float(spec_t[:, c]) for c in range(3)])
-    plan.textured = mi.Bool(textured)
-
-
-# --------------------------------------------------------------------------------------
-# The integrator
-# --------------------------------------------------------------------------------------
 
 @dataclass
 class _Vertex:
-    """What one path vertex hands to the next: its direct light and specular branches."""
+    """One path vertex: its hit, what it adds, and what the delta branches need."""
     si: object
     hit: object
-    L: object           # direct light I(x) at diffuse vertices (0 elsewhere)
-    specular: object    # Bool: the path may continue (mirror or dielectric)
-    R: object           # probability of reflection (1 at mirrors)
-    wo_r: object        # local reflected direction and its weight
-    w_r: object
-    wo_t: object        # local refracted direction and its weight (dielectrics)
-    w_t: object
+    bsdf: object
+    L: object           # emission + direct light at this vertex
+    delta: object       # Bool: the path may continue along a delta component
     sig: object = None  # UInt32 hash of this vertex's hit and shadow answers (hit_signature)
     cost: object = None  # UInt32 frusta + fragments of this vertex's rays (complexity)
 
@@ -306,8 +97,8 @@ class WhittedIntegrator(mi.SamplingIntegrator):
      * - backend
        - |string|
        - Ray intersection backend: ``mitsuba`` (Embree / OptiX), ``apit`` or ``abuffer``
-         (the A-PIT structure and its tree-less baseline), or ``bruteforce`` (tests).
-         (Default: ``mitsuba``)
+         (the A-PIT structure and its tree-less baseline), ``apit_hybrid``, or
+         ``bruteforce`` (tests). (Default: ``apit``, as ``apit render``)
      * - resolution
        - |int|
        - A-Buffer pixels per cube-face side (ignored by ``mitsuba``). (Default: 128)
@@ -316,23 +107,32 @@ class WhittedIntegrator(mi.SamplingIntegrator):
        - Centre of the A-PIT cube. (Default: the position of the scene's first sensor)
      * - max_depth
        - |int|
-       - Longest path in segments, counting the final shadow segment, as in Mitsuba's
-         ``path``: 2 is direct light only, each further unit one more specular bounce.
-         Must be >= 1. (Default: 8)
+       - Longest path in segments, counting the final shadow or emitter segment, as in
+         Mitsuba's ``path``: 1 shows emitters only, 2 is direct light, each further unit
+         one more delta bounce; ``-1``: unbounded (Russian roulette). (Default: 8)
+     * - rr_depth
+       - |int|
+       - Unbounded paths (``max_depth = -1``) play Russian roulette from this many
+         segments on, as Mitsuba's ``path``. Must be >= 1. (Default: 5)
+     * - mis
+       - |bool|
+       - Combine light sampling of area / environment lights with one BSDF sample by
+         multiple importance sampling (as Mitsuba's ``direct``); ``false``: light sampling
+         only. (Default: ``true``)
      * - fresnel
        - |string|
-       - Dielectric Fresnel term: ``schlick`` (the paper) or ``exact`` (Mitsuba's
-         ``dielectric``). (Default: ``schlick``)
+       - Fresnel term of the smooth ``dielectric``: ``schlick`` (the paper) or ``exact``
+         (Mitsuba's own). Other BSDFs always use their own. (Default: ``schlick``)
      * - split_depth
        - |int|
-       - Take both branches (reflection and refraction, weighted by R and 1 - R) at the
+       - Take both delta branches (reflection and transmission, each with its weight) at the
          first ``split_depth`` vertices and sample one branch after that. The kernel grows
          as 2^split_depth. (Default: 0)
      * - specialize
        - |bool|
        - Leave out of the kernel whatever the scene does not need (refraction, shadow rays,
-         the bounce loop, texture lookups); ``false`` traces the full kernel, for
-         comparison. (Default: ``true``)
+         the bounce loop); ``false`` traces the full kernel, for comparison.
+         (Default: ``true``)
      * - loop
        - |string|
        - Dr.Jit mode of the bounce loop: ``symbolic`` (one kernel) or ``evaluated``.
@@ -348,19 +148,20 @@ class WhittedIntegrator(mi.SamplingIntegrator):
        - |float|
        - The paper's cut-off: a closest-hit ray (camera or bounce) stops looking for a hit
          farther than this distance from its origin (world units; ``ray.maxt`` is clamped),
-         on the premise that light from so far is negligible; the ray then counts as a
-         miss. Shadow rays are not cut. Applies to every backend alike. ``0`` (default)
-         turns it off.
+         the ray then counts as a miss. Shadow rays are not cut. ``0`` (default) turns it
+         off.
      * - complexity
        - |bool|
        - Add an AOV channel ``complexity``: per sample the paper's cost measure (Figure 6),
-         frusta crossed plus fragments examined, summed over every ray of the path (camera,
-         bounce and shadow rays), averaged per pixel. 0 for backends without counters
-         (``mitsuba``). (Default: ``false``)
+         frusta crossed plus fragments examined, summed over every ray of the path,
+         averaged per pixel. 0 for backends without counters (``mitsuba``).
+         (Default: ``false``)
 
-    Materials: ``diffuse`` (constant or textured reflectance), smooth ``conductor`` (a mirror,
-    weighted by its Fresnel reflectance) and smooth ``dielectric``; lights: ``point`` and
-    ``spot``. Anything else is an :class:`UnsupportedSceneError` naming the shape and type.
+    Scenes: triangle meshes (``rectangle``, ``cube``, ``ply``, ``obj``, in-memory
+    ``mi.Mesh``) and instances of shape groups of them; any BSDF (nested ones included);
+    any emitter. Analytic shapes need tessellating
+    (:mod:`apit_mitsuba.tessellate`); media are not rendered. Anything else is an
+    :class:`UnsupportedSceneError` from :meth:`prepare`, naming the element and its type.
 
     .. tabs::
 
@@ -374,35 +175,40 @@ class WhittedIntegrator(mi.SamplingIntegrator):
 
     def __init__(self, props: mi.Properties):
         super().__init__(props)
-        self.backend_name = str(props.get("backend", "mitsuba"))
+        self.backend_name = str(props.get("backend", DEFAULT_BACKEND))
         if self.backend_name not in BACKENDS:
             raise ValueError(f"apit_whitted: backend {self.backend_name!r} is not one of "
                              f"{sorted(BACKENDS)}")
         self.resolution = int(props.get("resolution", 128))
         if self.resolution < 1:
-            raise ValueError("apit_whitted: resolution must be >= 1")
+            raise ValueError(f"apit_whitted: resolution must be >= 1, got {self.resolution}")
         center = props.get("center", None)
         self.center = None if center is None else np.array(
             [float(center[0]), float(center[1]), float(center[2])])
         self.max_depth = int(props.get("max_depth", 8))
-        if self.max_depth < 1:
-            raise ValueError("apit_whitted: max_depth must be >= 1 (paths are not unbounded: "
-                             "two facing mirrors would never end)")
+        if self.max_depth == 0 or self.max_depth < -1:
+            raise ValueError(f"apit_whitted: max_depth must be >= 1, or -1 for unbounded "
+                             f"paths (Russian roulette), got {self.max_depth}")
+        self.rr_depth = int(props.get("rr_depth", 5))
+        if self.rr_depth < 1:
+            raise ValueError(f"apit_whitted: rr_depth must be >= 1, got {self.rr_depth}")
+        self.mis = bool(props.get("mis", True))
         self.fresnel = str(props.get("fresnel", "schlick"))
         if self.fresnel not in FRESNEL_MODES:
-            raise ValueError(f"apit_whitted: fresnel must be one of {FRESNEL_MODES}")
+            raise ValueError(f"apit_whitted: fresnel must be one of {FRESNEL_MODES}, got "
+                             f"{self.fresnel!r}")
         self.split_depth = int(props.get("split_depth", 0))
         if self.split_depth < 0:
-            raise ValueError("apit_whitted: split_depth must be >= 0")
+            raise ValueError(f"apit_whitted: split_depth must be >= 0, got {self.split_depth}")
         self.specialize = bool(props.get("specialize", True))
         self.loop = str(props.get("loop", "symbolic"))
+        if self.loop not in LOOP_MODES:
+            raise ValueError(f"apit_whitted: loop must be one of {LOOP_MODES}")
         self.hit_signature = bool(props.get("hit_signature", False))
         self.complexity = bool(props.get("complexity", False))
         self.cutoff = float(props.get("cutoff", 0.0))
         if not self.cutoff >= 0.0:
             raise ValueError("apit_whitted: cutoff must be >= 0 (0 turns it off)")
-        if self.loop not in LOOP_MODES:
-            raise ValueError(f"apit_whitted: loop must be one of {LOOP_MODES}")
         self.backend: IntersectionBackend = make_backend(
             self.backend_name, resolution=self.resolution, center=self.center)
         self.plan: ScenePlan | None = None
@@ -412,16 +218,32 @@ class WhittedIntegrator(mi.SamplingIntegrator):
     def prepare(self, scene: mi.Scene) -> ScenePlan:
         """Plan the kernel for ``scene`` and build (or reuse) the backend's structure.
 
-        :meth:`sample` calls this itself; call it first to time the structure build apart.
+        Raises :class:`UnsupportedSceneError` for what the integrator cannot render.
+        :meth:`sample` calls this itself; call it first to time the structure build apart
+        and to get errors before ``mi.render``.
         """
-        self.plan = plan_scene(scene, self.max_depth, self.split_depth, self.specialize)
-        self.backend.prepare(scene)
+        self.plan = plan_scene(scene, self.max_depth, self.split_depth, self.specialize,
+                               self.fresnel)
+        self.backend.prepare(scene, self.plan.parts)
         return self.plan
 
     @property
     def left_out(self) -> list:
         """What the last planned kernel left out (empty before the first frame)."""
         return [] if self.plan is None else list(self.plan.left_out)
+
+    # --- Depth rules ----------------------------------------------------------------
+
+    def _below(self, segments, limit_offset: int = 0):
+        """``segments + limit_offset < max_depth`` (always true for unbounded paths)."""
+        if self.max_depth < 0:
+            return True
+        return segments + limit_offset < self.max_depth
+
+    def _continues(self, plan, depth):
+        """A bounce from vertex ``depth`` can still add something at the next vertex: its
+        emission (one segment more) or its direct light (two)."""
+        return self._below(depth, 1 if plan.emission else 2)
 
     # --- Rendering ----------------------------------------------------------------------
 
@@ -452,34 +274,29 @@ class WhittedIntegrator(mi.SamplingIntegrator):
 
     def _path(self, scene, plan, sampler, ray, active, depth: int):
         """Radiance of the path that starts with ``ray`` at vertex ``depth`` (a Python int),
-        whether its first ray hit anything, and its hit signature."""
+        whether its first ray hit anything, its hit signature and its cost."""
         # --- First vertex of this (sub)path ---
-        v = self._vertex(scene, plan, ray, active, depth, coherent=depth == 0)
+        v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=depth == 0)
         L = mi.Color3f(v.L)
         sig = self._mix(mi.UInt32(2166136261), v.sig)
         cost = v.cost if self.complexity else mi.UInt32(0)
-        if not plan.bounce or depth + 2 >= self.max_depth:
+        if not plan.bounce or not self._continues(plan, depth):
             return L, v.hit, sig, cost
 
-        # --- The paper's split: both branches for the first split_depth vertices ---
+        # --- The paper's split: both delta branches for the first split_depth vertices ---
         if plan.split and depth < self.split_depth:
-            ray_r = v.si.spawn_ray(v.si.to_world(v.wo_r))
-            L_r, _, sig_r, cost_r = self._path(scene, plan, sampler, ray_r,
-                                               v.specular & (v.R > 0), depth + 1)
-            L += v.R * v.w_r * L_r
-            sig = self._mix(sig, sig_r)
-            cost = cost + cost_r
-            if plan.refraction:
-                ray_t = v.si.spawn_ray(v.si.to_world(v.wo_t))
-                L_t, _, sig_t, cost_t = self._path(scene, plan, sampler, ray_t,
-                                                   v.specular & (v.R < 1), depth + 1)
-                L += (1.0 - v.R) * v.w_t * L_t
-                sig = self._mix(sig, sig_t)
-                cost = cost + cost_t
+            for wo, w in self._branches(plan, sampler, v):
+                sub = v.si.spawn_ray(v.si.to_world(wo))
+                L_b, _, sig_b, cost_b = self._path(scene, plan, sampler, sub,
+                                                   v.delta & (dr.max(w) > 0), depth + 1)
+                L += w * L_b
+                sig = self._mix(sig, sig_b)
+                cost = cost + cost_b
             return L, v.hit, sig, cost
 
         # --- One sampled branch per vertex from here on ---
         ray_n, beta, cont, reflect = self._choose(plan, sampler, v, mi.Color3f(1.0))
+        beta, cont = self._roulette(sampler, beta, cont, depth)
         sig = self._mix(sig, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)))
         depth_n = mi.UInt32(depth + 1)
 
@@ -487,106 +304,189 @@ class WhittedIntegrator(mi.SamplingIntegrator):
             return active
 
         def body(sampler, ray, beta, L, depth, sig, cost, active):
-            v = self._vertex(scene, plan, ray, active, depth, coherent=False)
+            v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=False)
             L = L + beta * v.L
             sig = self._mix(sig, v.sig)
             cost = self._add_cost(cost, v.cost)
             ray, beta, cont, reflect = self._choose(plan, sampler, v, beta)
             sig = self._mix(sig, dr.select(cont, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)),
                                                 mi.UInt32(0)))
-            cont &= depth + 2 < self.max_depth
+            cont &= self._continues(plan, depth)
+            beta, cont = self._roulette(sampler, beta, cont, depth)
             return sampler, ray, beta, L, depth + 1, sig, cost, cont
 
         state = dr.while_loop((sampler, ray_n, beta, L, depth_n, sig, cost, cont), cond, body,
                               mode=self.loop, label="apit_whitted bounces")
         return state[3], v.hit, state[5], state[6]
 
+    def _roulette(self, sampler, beta, cont, depth):
+        """Russian roulette for unbounded paths, as Mitsuba's ``path``: from ``rr_depth``
+        segments on, go on with probability ``min(max(beta), 0.95)``."""
+        if self.max_depth >= 0:
+            return beta, cont
+        rr_active = depth + 1 >= self.rr_depth
+        rr_prob = dr.minimum(dr.max(beta), 0.95)
+        survive = sampler.next_1d(cont) < rr_prob
+        beta = dr.select(rr_active & cont, beta * dr.rcp(rr_prob), beta)
+        return beta, cont & (~rr_active | survive)
+
+    # --- Delta branches -------------------------------------------------------------
+
+    def _schlick(self, plan, v: _Vertex):
+        """Lanes at the paper's dielectric under Schlick: (mask, F, refracted wo, weights)."""
+        t = plan.tables
+        row = dr.reinterpret_array(mi.UInt32, v.bsdf)
+        sch = v.delta & dr.gather(mi.Bool, t["schlick"], row, v.delta)
+        eta = dr.gather(mi.Float, t["eta"], row, sch)
+        F, cos_t, _, eta_ti = fresnel_schlick(mi.Frame3f.cos_theta(v.si.wi),
+                                              dr.select(sch, eta, 1.5))
+        wo_t = mi.refract(v.si.wi, cos_t, eta_ti)
+        spec_r = dr.gather(mi.Color3f, t["spec_r"], row, sch)
+        spec_t = dr.gather(mi.Color3f, t["spec_t"], row, sch)
+        return sch, F, wo_t, spec_r, spec_t
+
     def _choose(self, plan, sampler, v: _Vertex, beta):
-        """Next ray of a sampled path: reflect with probability R, else refract."""
-        if plan.refraction:
-            u = sampler.next_1d(v.specular)
-            reflect = u <= v.R
-            wo = dr.select(reflect, v.wo_r, v.wo_t)
-            w = dr.select(reflect, v.w_r, v.w_t)
-        else:
-            wo, w = v.wo_r, v.w_r
-            reflect = mi.Bool(True)
-        beta = beta * w
-        cont = v.specular & (dr.max(beta) > 0)
+        """Next ray of a sampled path: the BSDF's delta lobes choose by their weight."""
+        u = sampler.next_1d(v.delta) if plan.choice else mi.Float(0.5)
+        ctx = mi.BSDFContext(mi.TransportMode.Importance)
+        ctx.type_mask = DELTA
+        bs, w = v.bsdf.sample(ctx, v.si, u, mi.Point2f(0.5, 0.5), v.delta)
+        wo = bs.wo
+        reflect = has_any(bs.sampled_type, BF.DeltaReflection)
+        if plan.schlick:
+            sch, F, wo_t, spec_r, spec_t = self._schlick(plan, v)
+            r = u <= F
+            wo = dr.select(sch, dr.select(r, mi.reflect(v.si.wi), wo_t), wo)
+            w = dr.select(sch, dr.select(r, spec_r, spec_t), w)
+            reflect = dr.select(sch, r, reflect)
+        beta = beta * dr.select(v.delta, w, 0.0)
+        cont = v.delta & (dr.max(beta) > 0)
         return v.si.spawn_ray(v.si.to_world(wo)), beta, cont, reflect
 
-    def _vertex(self, scene, plan: ScenePlan, ray, active, depth, coherent) -> _Vertex:
-        """Intersect ``ray``, then the direct light and specular branches at its hit."""
+    def _branches(self, plan, sampler, v: _Vertex):
+        """Both delta branches, ``[(wo_r, w_r), (wo_t, w_t)]`` with their full weights (R and
+        1 - R included), for the paper's split."""
+        out = []
+        lobes = [BF.DeltaReflection] + ([DELTA_TRANSMISSION] if plan.refraction else [])
+        # A BSDF choosing among children (blend, mask) needs a random choice to be unbiased.
+        u = sampler.next_1d(v.delta) if plan.mixed else mi.Float(0.5)
+        for lobe in lobes:
+            ctx = mi.BSDFContext(mi.TransportMode.Importance)
+            ctx.type_mask = lobe
+            bs, w = v.bsdf.sample(ctx, v.si, u, mi.Point2f(0.5, 0.5), v.delta)
+            out.append([bs.wo, dr.select(v.delta & (bs.pdf > 0), w, 0.0)])
+        if plan.schlick:
+            sch, F, wo_t, spec_r, spec_t = self._schlick(plan, v)
+            out[0][0] = dr.select(sch, mi.reflect(v.si.wi), out[0][0])
+            out[0][1] = dr.select(sch, F * spec_r, out[0][1])
+            if plan.refraction:
+                out[1][0] = dr.select(sch, wo_t, out[1][0])
+                out[1][1] = dr.select(sch, (1.0 - F) * spec_t, out[1][1])
+        return [tuple(b) for b in out]
+
+    # --- One vertex -----------------------------------------------------------------
+
+    def _trace(self, scene, ray, active, coherent, cost):
+        """Closest hit through the backend (plus its cost for the complexity AOV)."""
+        if self.complexity:
+            pi, c = self.backend.intersect_cost(scene, ray, active, coherent=coherent)
+            return pi, cost + c
+        return self.backend.intersect(scene, ray, active, coherent=coherent), cost
+
+    def _occluded(self, scene, ray, active, cost):
+        if self.complexity:
+            blocked, c = self.backend.occluded_cost(scene, ray, active)
+            return blocked, cost + c
+        return self.backend.occluded(scene, ray, active), cost
+
+    @staticmethod
+    def _emitted(scene, si, ray, active):
+        """Radiance emitted towards the ray's origin by what it hit (the environment where it
+        hit nothing)."""
+        si = mi.SurfaceInteraction3f(si)
+        si.wi = dr.select(si.is_valid(), si.wi, -ray.d)
+        return si.emitter(scene, active).eval(si, active)
+
+    def _vertex(self, scene, plan: ScenePlan, sampler, ray, active, depth,
+                coherent) -> _Vertex:
+        """Intersect ``ray``, then the emission and direct light at its hit."""
         # --- Intersection (the backend) and Mitsuba's shared surface interaction ---
-        cost = None
+        cost = mi.UInt32(0) if self.complexity else None
         if self.cutoff > 0.0:
             ray = mi.Ray3f(ray)
             ray.maxt = dr.minimum(ray.maxt, self.cutoff)
-        if self.complexity:
-            pi, cost = self.backend.intersect_cost(scene, ray, active, coherent=coherent)
-        else:
-            pi = self.backend.intersect(scene, ray, active, coherent=coherent)
+        pi, cost = self._trace(scene, ray, active, coherent, cost)
         si = pi.compute_surface_interaction(ray, mi.RayFlags.All, active)
         hit = active & si.is_valid()
-        reg = dr.reinterpret_array(mi.UInt32, si.shape)
-        mat = dr.gather(mi.UInt32, plan.shape_material, reg, hit)
-        kind = dr.gather(mi.UInt32, plan.kind, mat, hit)
-        cos_i = mi.Frame3f.cos_theta(si.wi)
+        bsdf = si.bsdf()
         sig = None
         if self.hit_signature:
             sig = dr.select(hit, pi.shape_index * 2654435761 + pi.prim_index + 1, mi.UInt32(0))
 
-        # --- Direct light from point lights, through shadow rays (diffuse vertices) ---
+        # --- Emission seen directly or through delta bounces ---
         L = mi.Color3f(0.0)
-        if plan.shadow:
-            diffuse = hit & (kind == DIFFUSE) & (depth + 1 < self.max_depth)
-            albedo = dr.gather(mi.Color3f, plan.albedo, mat, diffuse)
-            if plan.texture:
-                # Textured reflectance through the BSDF's own lookup (one virtual call over
-                # the scene's BSDFs); constant ones come from the table above.
-                textured = diffuse & dr.gather(mi.Bool, plan.textured, mat, diffuse)
-                albedo = dr.select(textured, si.bsdf().eval_diffuse_reflectance(si, textured),
-                                   albedo)
-            for light in plan.lights:
-                ds, Li = light.sample_direction(si, mi.Point2f(0.5, 0.5), diffuse)
-                cos_o = mi.Frame3f.cos_theta(si.to_local(ds.d))
-                lit = diffuse & (cos_i > 0) & (cos_o > 0) & (ds.pdf > 0)
-                if self.complexity:
-                    blocked, c = self.backend.occluded_cost(scene, si.spawn_ray_to(ds.p), lit)
-                    cost = cost + c
-                else:
-                    blocked = self.backend.occluded(scene, si.spawn_ray_to(ds.p), lit)
-                if self.hit_signature:
-                    sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
-                                              mi.UInt32(0))
-                L += dr.select(lit & ~blocked, albedo * dr.inv_pi * cos_o * Li, 0.0)
+        if plan.emission:
+            L += self._emitted(scene, si, ray, active)
 
-        # --- Specular branches: mirror reflection, dielectric reflection / refraction ---
-        zero3 = mi.Vector3f(0.0)
-        specular, R = mi.Bool(False), mi.Float(0.0)
-        wo_r, w_r, wo_t, w_t = zero3, mi.Color3f(0.0), zero3, mi.Color3f(0.0)
-        if plan.bounce:
-            wo_r = mi.reflect(si.wi)
-            mirror = hit & (kind == CONDUCTOR)
-            ctx = mi.BSDFContext()
-            for m in plan.materials:
-                if m.kind == CONDUCTOR:
-                    sel = mirror & (mat == m.index)
-                    _, weight = m.bsdf.sample(ctx, si, 0.0, mi.Point2f(0.5, 0.5), sel)
-                    w_r = dr.select(sel, weight, w_r)
-            specular = mirror
-            R = dr.select(mirror, 1.0, 0.0)
-            if plan.refraction:
-                glass = hit & (kind == DIELECTRIC)
-                eta = dr.gather(mi.Float, plan.eta, mat, glass)
-                fresnel = fresnel_schlick if self.fresnel == "schlick" else fresnel_exact
-                F, cos_t, _, eta_ti = fresnel(cos_i, dr.select(glass, eta, 1.5))
-                R = dr.select(glass, F, R)
-                w_r = dr.select(glass, dr.gather(mi.Color3f, plan.spec_r, mat, glass), w_r)
-                w_t = dr.select(glass, dr.gather(mi.Color3f, plan.spec_t, mat, glass), w_t)
-                wo_t = mi.refract(si.wi, cos_t, eta_ti)
-                specular = specular | glass
-        return _Vertex(si, hit, L, specular, R, wo_r, w_r, wo_t, w_t, sig, cost)
+        flags = bsdf.flags()
+        # --- Direct light at the smooth components ---
+        if plan.shadow:
+            rough = hit & has_any(flags, BF.Smooth) & self._below(depth, 1)
+            Ld, sig, cost = self._direct(scene, plan, sampler, si, bsdf, rough, sig, cost)
+            L += Ld
+
+        delta = hit & has_any(flags, DELTA) if plan.bounce else mi.Bool(False)
+        return _Vertex(si, hit, bsdf, L, delta, sig, cost)
+
+    def _direct(self, scene, plan, sampler, si, bsdf, rough, sig, cost):
+        """Direct light through the smooth components of ``bsdf`` at ``si`` (lanes ``rough``)."""
+        ctx = mi.BSDFContext()
+        ctx.type_mask = BF.Smooth
+        L = mi.Color3f(0.0)
+
+        # --- Delta lights: one shadow ray each ---
+        for light in plan.lights.delta:
+            ds, Li = light.sample_direction(si, mi.Point2f(0.5, 0.5), rough)
+            f = bsdf.eval(ctx, si, si.to_local(ds.d), rough)
+            lit = rough & (ds.pdf > 0) & (dr.max(f) > 0)
+            blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost)
+            if self.hit_signature:
+                sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
+                                          mi.UInt32(0))
+            L += dr.select(lit & ~blocked, f * Li, 0.0)
+
+        # --- Area and environment lights: one light sample each ---
+        for light in plan.lights.sampled:
+            ds, Li = light.sample_direction(si, sampler.next_2d(rough), rough)
+            f, pdf_bsdf = bsdf.eval_pdf(ctx, si, si.to_local(ds.d), rough)
+            lit = rough & (ds.pdf > 0) & (dr.max(f) > 0)
+            blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost)
+            if self.hit_signature:
+                sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
+                                          mi.UInt32(0))
+            w = mis_weight(ds.pdf, pdf_bsdf) if self.mis else 1.0
+            L += dr.select(lit & ~blocked, f * Li * w, 0.0)
+
+        # --- One BSDF sample that may hit an area light or the environment (MIS) ---
+        if plan.lights.sampled and self.mis:
+            bs, w_bsdf = bsdf.sample(ctx, si, sampler.next_1d(rough), sampler.next_2d(rough),
+                                     rough)
+            go = rough & (bs.pdf > 0) & (dr.max(w_bsdf) > 0)
+            ray_b = si.spawn_ray(si.to_world(bs.wo))
+            pi_b, cost = self._trace(scene, ray_b, go, False, cost)
+            si_b = pi_b.compute_surface_interaction(ray_b, mi.RayFlags.All, go)
+            if self.hit_signature:
+                sig = self._mix(sig, dr.select(go & si_b.is_valid(),
+                                               pi_b.shape_index * 2654435761 +
+                                               pi_b.prim_index + 1, mi.UInt32(0)))
+            si_e = mi.SurfaceInteraction3f(si_b)
+            si_e.wi = dr.select(si_b.is_valid(), si_b.wi, -ray_b.d)
+            emitter = si_e.emitter(scene, go)
+            Le = emitter.eval(si_e, go)
+            ds_b = mi.DirectionSample3f(scene, si_e, si)
+            pdf_light = emitter.pdf_direction(si, ds_b, go)
+            L += dr.select(go, w_bsdf * Le * mis_weight(bs.pdf, pdf_light), 0.0)
+        return L, sig, cost
 
     def to_string(self):
         return (f"WhittedIntegrator[backend={self.backend_name}, resolution={self.resolution}, "

@@ -13,7 +13,7 @@ import drjit as dr
 import mitsuba as mi
 
 from apit_mitsuba import agreement, backends, images, scenes
-from apit_mitsuba.cli import make_integrator
+from apit_mitsuba.render import make_integrator
 from apit_mitsuba.render import render_progressive
 
 

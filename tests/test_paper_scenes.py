@@ -16,7 +16,7 @@ import mitsuba as mi
 
 import apit_drjit
 from apit_mitsuba import images, scenes
-from apit_mitsuba.cli import make_integrator
+from apit_mitsuba.render import make_integrator
 from apit_mitsuba.render import frame_seed, render_progressive
 
 TRIANGLES = {"paper_bunny": ("bunny.ply", 4968), "paper_armadillo": ("armadillo.ply", 69188),

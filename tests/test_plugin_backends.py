@@ -105,13 +105,13 @@ def test_inactive_lanes_report_no_hit():
 
 def test_scene_triangles_concatenates_world_space_meshes():
     """Vertices are world-space, faces offset into the concatenation, and the per-triangle
-    table points back at (shape index in shapes_dr, local triangle)."""
+    table points back at (the part, i.e. the mesh, and its local triangle)."""
     scene = small_scene()
     tris = backends.scene_triangles(scene)
     shapes = scene.shapes()
     assert len(tris["faces"]) == sum(s.face_count() for s in shapes)
     for k in (0, len(tris["faces"]) // 2, len(tris["faces"]) - 1):
-        s = shapes[tris["prim_shape"][k]]
+        s = tris["parts"][tris["prim_part"][k]].mesh
         local = tris["prim_local"][k]
         f = np.array(s.faces_buffer()).reshape(-1, 3)[local]
         v = np.array(s.vertex_positions_buffer()).reshape(-1, 3)[f]
@@ -181,7 +181,7 @@ def test_hybrid_backend_is_the_pit_with_list_scans():
     """``apit_hybrid`` builds the A-PIT with ``linear_below`` set and renders like Embree."""
     from apit_mitsuba import images, scenes
     from apit_mitsuba.backends import HYBRID_LINEAR_BELOW, make_backend
-    from apit_mitsuba.cli import make_integrator
+    from apit_mitsuba.render import make_integrator
     from apit_mitsuba.render import render_progressive
 
     scene = scenes.load_scene("default", 48)

@@ -23,7 +23,8 @@ import mitsuba as mi
 
 import apit_drjit
 from apit_mitsuba import backends, images, scenes, whitted
-from apit_mitsuba.cli import main as cli_main, make_integrator
+from apit_mitsuba.cli import main as cli_main
+from apit_mitsuba.render import make_integrator
 from apit_mitsuba.render import full_kernel_ops, render_progressive
 
 CORE = hasattr(apit_drjit, "build")
@@ -252,7 +253,6 @@ def test_left_out_code_and_kernel_size():
     res = render_progressive(diffuse, integ, 1)
     assert any("refraction" in s for s in res.left_out)
     assert any("bounce loop" in s for s in res.left_out)
-    assert not any("texture" in s for s in res.left_out)     # the floor is textured
     full = full_kernel_ops(diffuse, integ)
     assert 0 < res.kernel.ops < 0.8 * full.ops, (res.kernel.ops, full.ops)
 
@@ -262,14 +262,12 @@ def test_left_out_code_and_kernel_size():
     assert res.left_out == []
     assert res.kernel.ops == full_kernel_ops(default, integ).ops
 
-    # No lights, no textures: shadow rays and texture lookups go too.
+    # No lights: shadow rays go too.
     d = scenes.scene_dict("diffuse", 16)
     del d["light"]
-    d["wall_floor"]["bsdf"] = scenes.diffuse((0.5, 0.5, 0.5))
     integ = make_integrator("mitsuba")
     res = render_progressive(mi.load_dict(d), integ, 1)
     assert any("shadow rays" in s for s in res.left_out)
-    assert any("texture" in s for s in res.left_out)
     assert np.all(res.image == 0)
 
 
@@ -277,35 +275,15 @@ def test_left_out_code_and_kernel_size():
 # Errors
 # --------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("bsdf, name", [({"type": "roughconductor"}, "RoughConductor"),
-                                         ({"type": "plastic"}, "SmoothPlastic"),
-                                         ({"type": "thindielectric"}, "ThinDielectric")])
-def test_unsupported_bsdf_is_a_clear_error(bsdf, name):
-    d = scenes.scene_dict("diffuse", 8)
-    d["block"]["bsdf"] = bsdf
-    scene = mi.load_dict(d)
-    integ = make_integrator("mitsuba")
-    with pytest.raises(whitted.UnsupportedSceneError, match=rf"'block'.*{name}"):
-        integ.prepare(scene)
-    # Through mi.render the same error is the cause of Mitsuba's wrapper exception.
-    with pytest.raises(Exception) as info:
-        mi.render(scene, integrator=integ, spp=1)
-    chain, e = [], info.value
-    while e is not None:
-        chain.append(str(e))
-        e = e.__cause__
-    assert any(name in s for s in chain)
-
-
-def test_unsupported_lights_and_parameters():
-    d = scenes.scene_dict("diffuse", 8)
-    d["sky"] = {"type": "constant"}
-    with pytest.raises(whitted.UnsupportedSceneError, match="point-like"):
-        make_integrator("mitsuba").prepare(mi.load_dict(d))
+def test_parameters_out_of_range_are_clear_errors():
     with pytest.raises(Exception, match="fresnel"):
         make_integrator("mitsuba", fresnel="fast")
     with pytest.raises(Exception, match="max_depth"):
         make_integrator("mitsuba", max_depth=0)
+    with pytest.raises(Exception, match="max_depth"):
+        make_integrator("mitsuba", max_depth=-2)
+    with pytest.raises(Exception, match="rr_depth"):
+        make_integrator("mitsuba", max_depth=-1, rr_depth=0)
     with pytest.raises(Exception, match="backend"):
         mi.load_dict({"type": "apit_whitted", "backend": "kdtree"})
 
@@ -369,13 +347,17 @@ def test_cli_renders_xml_replacing_its_integrator(tmp_path, backend):
 
 
 def test_cli_reports_errors_without_a_traceback(tmp_path, capsys):
-    xml = tmp_path / "rough.xml"
-    xml.write_text(XML.format(integrator="path").replace('<bsdf type="conductor"/>',
-                                                         '<bsdf type="roughconductor"/>'))
+    """An analytic sphere without --tessellate: one line naming the shape and the option."""
+    xml = tmp_path / "ball.xml"
+    xml.write_text(XML.format(integrator="path").replace(
+        '<bsdf type="conductor"/></shape>',
+        '<bsdf type="conductor"/></shape><shape type="sphere" id="ball"/>'))
     rc = cli_main(["render", str(xml), "--backend", "mitsuba", "--spp", "1",
                    "-o", str(tmp_path / "x.exr"), "--quiet"])
     assert rc == 1
-    assert "RoughConductor" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "'ball'" in err and "sphere" in err and "--tessellate" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     rc = cli_main(["render", "no_such_scene", "-o", str(tmp_path / "y.exr"), "--quiet"])
     assert rc == 1
 
