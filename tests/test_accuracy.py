@@ -12,8 +12,8 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from apit_mitsuba import agreement, backends, image_metrics, scenes
-from apit_mitsuba.cli import make_integrator
+from apit_mitsuba import agreement, backends, image_metrics, images, scenes
+from apit_mitsuba.render import make_integrator
 from apit_mitsuba.render import render_progressive
 
 
