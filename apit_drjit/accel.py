@@ -145,7 +145,6 @@ class Accel:
         self.stats: dict = {}
         self.method: str = ""
         self.resolution: int = 0
-        self.linear_below: int = 0
         self.tris: TriangleArrays | None = None
         self.near: NearList | None = None
         self.frags: FragmentArrays | None = None
@@ -245,26 +244,13 @@ def _validate(vertices, faces, center, resolution, method):
 def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *,
           max_bytes: int | None = None, nonfinite: str = "error", pad_uv: float = 2e-5,
           pad_w_rel: float = 1e-5, pad_w_abs_rel: float = 1e-6, near_rel: float = 1e-4,
-          linear_below: int = 0, fast: FastOptions | None = None) -> Accel:
+          fast: FastOptions | None = None) -> Accel:
     """Build the A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
 
     :param vertices: float32 (V, 3) world positions.
     :param faces: int (F, 3) vertex indices; ``prim`` in query results is a row of it.
     :param center: the cube's centre ``c`` (the observer), world units.
     :param resolution: N, pixels per cube-face side (6 N^2 frusta in all).
-    :param linear_below: ``pit`` only: pixels holding at most this many fragments are
-        scanned as a plain list (each fragment through the depth filter) instead of walking
-        their tree. ``0`` (default) is the paper's A-PIT: every pixel walks its tree. (With
-        the walk's nested loop this paid on shallow pixels; with the flat loop it measured
-        no faster than the tree on the paper's scenes: ``reports/table1.md``.)
-    :param max_bytes: memory budget of the build; the estimate is checked before each
-        large allocation and :class:`BudgetError` names both figures. Default:
-        :func:`default_max_bytes`.
-    :param nonfinite: ``"error"`` (default) raises on triangles with a NaN/inf vertex;
-        ``"exclude"`` leaves them out and counts them in ``stats["nonfinite_triangles"]``.
-    :param pad_uv: padding of pixel bounds in face coordinates (face spans 2).
-    :param pad_w_rel: relative padding of fragment (and ray) depth intervals.
-    :param pad_w_abs_rel: absolute padding of depth intervals, as a fraction of the extent.
     :param fast: ``method="fast"`` only: :class:`FastOptions` (default: every idea on).
     :param near_rel: triangles reaching within ``near_rel * extent`` of the centre
         (extent: largest vertex distance from it) go to the near list.
@@ -275,11 +261,6 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     t_all = time.perf_counter()
     phases = {}
     v, f, c = _validate(vertices, faces, center, resolution, method)
-    if not (isinstance(linear_below, (int, np.integer)) and 0 <= int(linear_below) < 2**31):
-        raise ValueError(f"linear_below: expected an integer >= 0, got {linear_below!r}")
-    if linear_below and method != "pit":
-        raise ValueError(f"linear_below={linear_below} applies to method 'pit' only, "
-                         f"not {method!r}")
     if fast is not None and method != "fast":
         raise ValueError(f"fast={fast!r} applies to method 'fast' only, not {method!r}")
     fast = FastOptions() if (method == "fast" and fast is None) else fast
@@ -320,7 +301,6 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
 
     acc = Accel()
     acc.method, acc.resolution = method, n
-    acc.linear_below = int(linear_below)
     acc.center = tuple(float(x) for x in c)
     flat = tri.reshape(-1, 3)
     px, py, pz = (T.Float(np.ascontiguousarray(flat[:, k])) for k in range(3))
@@ -429,8 +409,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         nonempty = npix - stats["empty_pixels"]
         stats.update(nodes=nnodes, max_height=int(dr.max(heights)[0]) if nnodes else 0,
                      mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
-                     insertion_order="increasing triangle index within each pixel",
-                     linear_below=int(linear_below))
+                     insertion_order="increasing triangle index within each pixel")
         nbytes = nfrag * 12 + npix * 12 + nnodes * 24 + occ_bytes
         if method == "fast":
             nbytes += nfrag * 12 if fast.sorted_lists else 0

@@ -282,19 +282,11 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     xd, yd, zd = to_face(d, f)
     t_out, m_out = pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
     pixel = (f * n + j) * n + i
-    linear = data.linear_below if pit else 0
     if pit:
         node = dr.gather(T.Int32, data.trees.entry, pixel, active)
         from_ = T.UInt32(FROM_PARENT)
         fcur = T.UInt32(0)
         fend = T.UInt32(0)
-        if linear:
-            # Shallow pixels: scan the pixel's fragments as a list, no tree.
-            pc = dr.gather(T.UInt32, data.pixels.count, pixel, active)
-            flat = active & (pc <= linear)
-            fcur = dr.select(flat, dr.gather(T.UInt32, data.pixels.offset, pixel, flat), fcur)
-            fend = dr.select(flat, fcur + pc, fend)
-            node = dr.select(flat, -1, node)
     else:
         node = T.Int32(-1)
         from_ = T.UInt32(0)
@@ -356,13 +348,6 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             enter = step & (plo <= hi) & (phi >= lo)
             node = dr.select(enter, dr.gather(T.Int32, data.trees.entry, pixel, enter), -1)
             from_ = T.UInt32(FROM_PARENT)
-            if linear:
-                pc = dr.gather(T.UInt32, data.pixels.count, pixel, enter)
-                flat = enter & (pc <= linear)
-                b0 = dr.gather(T.UInt32, data.pixels.offset, pixel, flat)
-                fcur = dr.select(flat, b0, fcur)
-                fend = dr.select(flat, b0 + pc, fend)
-                node = dr.select(flat, -1, node)
         else:
             b0 = dr.gather(T.UInt32, data.pixels.offset, pixel, step)
             fcur = dr.select(step, b0, fcur)

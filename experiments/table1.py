@@ -37,7 +37,7 @@ def _args(argv=None):
                                                    "paper_buddha"])
     p.add_argument("--resolutions", nargs="+", type=int, default=[64, 128, 256])
     p.add_argument("--backends", nargs="+",
-                   default=["mitsuba", "abuffer", "apit", "apit_hybrid"])
+                   default=["mitsuba", "abuffer", "apit", "apit_fast"])
     p.add_argument("--frames", type=int, default=5, help="timed frames per cell")
     p.add_argument("--warmup", type=int, default=1, help="untimed frames per cell")
     p.add_argument("--film", type=int, default=512, help="image width = height")
@@ -156,7 +156,7 @@ def _ms(r):
 #: Column labels of the backends the paper names; any other backend in the json shows under
 #: its own name.
 LABELS = {"mitsuba": "mitsuba", "abuffer": "A-Buffer", "apit": "A-PIT",
-          "apit_hybrid": "A-PIT hybrid"}
+          "apit_fast": "A-PIT fast"}
 #: The baseline every speed-up is taken against, and the reference of the "/ mitsuba" columns.
 BASELINE, REFERENCE = "abuffer", "mitsuba"
 #: The project's target: the A-PIT at least this many times faster than the A-Buffer.
@@ -362,9 +362,9 @@ def write_markdown(out: Path):
              "`dr.sync_thread()`; the first frame compiles and is not timed; compile and "
              "build times are in the structure table). The paper's numbers are on a GeForce "
              "GTX 690 (HLSL, DirectX 11) and are shown for their ratio, not their magnitude. "
-             "`A-PIT hybrid` (backend `apit_hybrid`) is this project's variant beyond the "
-             "paper: pixels of at most 16 fragments are scanned as depth-filtered lists, the "
-             "rest walk their trees.", ""]
+             "`A-PIT fast` (backend `apit_fast`, method `fast`) is this project's exact "
+             "structure beyond the paper: empty pixel tiles leapt over per-tile depth-slice "
+             "masks, node lists sorted for early exit (`reports/bench_fast.md`).", ""]
     for recs, name, path in ((llvm, "CPU, LLVM", "table1"), (cuda, "GPU, CUDA", "table1_cuda")):
         mp = out / f"{path}_machine.json"
         if recs:

@@ -13,9 +13,9 @@ Backends (:data:`BACKENDS`, :func:`make_backend`):
   ``scene.ray_test``): Embree on LLVM variants, OptiX on CUDA variants.
 - ``apit`` and ``abuffer``: the A-PIT structure of :mod:`apit_drjit` (methods ``"pit"`` and
   ``"abuffer"``), built from the scene's triangle meshes.
-- ``apit_hybrid``: the A-PIT whose shallow pixels (at most :data:`HYBRID_LINEAR_BELOW`
-  fragments) are scanned as depth-filtered lists instead of trees (a variant beyond the
-  paper).
+- ``apit_fast``: this project's exact A-PIT beyond the paper (method ``"fast"``: empty
+  tiles leapt over per-tile depth-slice masks, node lists sorted for early exit); the
+  fastest structure here (``reports/bench_fast.md``).
 - ``bruteforce``: every ray against every triangle (:mod:`.bruteforce`); a reference for tests
   on small scenes, and a proof that a backend is one class here and no shading code.
 
@@ -25,6 +25,7 @@ Conventions: a ray is ``o + t d`` with ``t`` in units of ``d`` (Mitsuba's ``spaw
 """
 from __future__ import annotations
 
+import hashlib
 import time
 from typing import Callable
 
@@ -131,10 +132,16 @@ def scene_triangles(scene: mi.Scene, parts: list | None = None) -> dict:
             parts = scene_parts(scene)
         except SceneElementError as e:
             raise BackendError(str(e)) from None
+    # A repeatable order, whatever order scene.shapes() had in this process (it varies
+    # between processes, and the triangle order is the trees' insertion order): by the
+    # part's world-space content, then its names.
+    tris_of = [part_triangles(p) for p in parts]
+    order = sorted(range(len(parts)), key=lambda k: _part_key(parts[k], *tris_of[k]))
+    parts = [parts[k] for k in order]
+    tris_of = [tris_of[k] for k in order]
     verts, faces, prim_part, prim_local = [], [], [], []
     offset = 0
-    for index, part in enumerate(parts):
-        v, f = part_triangles(part)
+    for index, (part, (v, f)) in enumerate(zip(parts, tris_of)):
         verts.append(v)
         faces.append(f + offset)
         prim_part.append(np.full(len(f), index, np.uint32))
@@ -149,6 +156,15 @@ def scene_triangles(scene: mi.Scene, parts: list | None = None) -> dict:
         "prim_local": np.concatenate(prim_local),
         "parts": parts,
     }
+
+
+def _part_key(part, v, f) -> tuple:
+    """Sort key of a part: a digest of its world-space vertices and faces, then the mesh's
+    and the instance's ids (equal geometry under two names keeps a fixed order too)."""
+    h = hashlib.sha1(np.ascontiguousarray(v).tobytes())
+    h.update(np.ascontiguousarray(f, np.int64).tobytes())
+    inst = "" if part.instance is None else str(part.instance.id())
+    return (h.hexdigest(), str(part.mesh.id()), inst, part.shape_index)
 
 
 def sensor_position(scene: mi.Scene, sensor: int = 0) -> np.ndarray:
@@ -177,13 +193,6 @@ def geometry_key(scene: mi.Scene) -> tuple:
             # Instances: their transform may change; the group's meshes are read again.
             key.append((shape.class_name(), id(shape), str(shape)))
     return tuple(key)
-
-
-#: ``apit_hybrid``: pixels holding at most this many fragments are scanned as lists, the
-#: rest walk their tree (``apit_drjit.build(..., linear_below=...)``); picked from 4 / 8 / 16 /
-#: 32 / 64 on the paper's scenes with the walk's old nested loop (experiments/table1.py
-#: reports it beside the paper's A-PIT; with the flat loop it is no faster than the A-PIT).
-HYBRID_LINEAR_BELOW = 16
 
 
 def _core_build(method: str, **options) -> Callable:
@@ -226,8 +235,11 @@ class StructureBackend(IntersectionBackend):
     def prepare(self, scene, parts: list | None = None):
         """Build the structure from ``parts`` (default: :func:`.shapes.scene_parts`), or keep
         the one built for the same geometry and centre."""
+        # The default centre is the sensor: a camera that moved gets a structure around its
+        # new position (the old one would still be exact, only slower).
         key = (id(scene), geometry_key(scene),
-               None if self.center is None else tuple(self.center))
+               tuple(self.center) if self.center is not None
+               else tuple(float(x) for x in sensor_position(scene)))
         if self._accel is not None and key == self._key:
             return
         tris = scene_triangles(scene, parts)
@@ -389,8 +401,8 @@ BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
         "apit", _core_build("pit"), resolution, center),
     "abuffer": lambda resolution=128, center=None: StructureBackend(
         "abuffer", _core_build("abuffer"), resolution, center),
-    "apit_hybrid": lambda resolution=128, center=None: StructureBackend(
-        "apit_hybrid", _core_build("pit", linear_below=HYBRID_LINEAR_BELOW), resolution, center),
+    "apit_fast": lambda resolution=128, center=None: StructureBackend(
+        "apit_fast", _core_build("fast"), resolution, center),
     "bruteforce": lambda resolution=128, center=None: StructureBackend(
         "bruteforce", _bruteforce_build, resolution, center),
 }

@@ -1,6 +1,6 @@
 """The ``apit`` command.
 
-``apit render SCENE [--backend {mitsuba,abuffer,apit,apit_hybrid}] [--resolution N] [--spp S]
+``apit render SCENE [--backend {mitsuba,abuffer,apit,apit_fast}] [--resolution N] [--spp S]
 [--max-depth K] [--seed S] [--tessellate EPS] [-D key=value ...] [-o OUT.exr]`` renders SCENE (a built-in scene name, see ``apit scenes``, or a Mitsuba
 XML file, whose own integrator is replaced by ``apit_whitted``) and writes ``OUT.exr``,
 ``OUT.png`` (sRGB preview) and ``OUT.json`` (settings, timings, kernel sizes, structure

@@ -97,7 +97,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
      * - backend
        - |string|
        - Ray intersection backend: ``mitsuba`` (Embree / OptiX), ``apit`` or ``abuffer``
-         (the A-PIT structure and its tree-less baseline), ``apit_hybrid``, or
+         (the A-PIT structure and its tree-less baseline), ``apit_fast`` (beyond the paper), or
          ``bruteforce`` (tests). (Default: ``apit``, as ``apit render``)
      * - resolution
        - |int|

@@ -17,12 +17,10 @@ from apit_ref import brute, meshes, raysets
 
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
-METHODS = ["pit", "abuffer", "pit_linear4", "fast", "fast_noskip", "fast_nolists"]
-#: build() arguments of each tested method ("pit_linear4": the A-PIT with pixels of at most
-#: 4 fragments scanned as lists instead of trees; "fast_noskip" / "fast_nolists": the fast
-#: method with one of its ideas off, each of which must be exact alone).
+METHODS = ["pit", "abuffer", "fast", "fast_noskip", "fast_nolists"]
+#: build() arguments of each tested method ("fast_noskip" / "fast_nolists": the fast method
+#: with one of its ideas off, each of which must be exact alone).
 BUILD_ARGS = {"pit": {"method": "pit"}, "abuffer": {"method": "abuffer"},
-              "pit_linear4": {"method": "pit", "linear_below": 4},
               "fast": {"method": "fast"},
               "fast_noskip": {"method": "fast", "fast": FastOptions(skip=False)},
               "fast_nolists": {"method": "fast", "fast": FastOptions(sorted_lists=False)}}

@@ -90,12 +90,11 @@ def test_known_bad_llvm_is_refused_before_drjit_loads():
     assert "LLVM ERROR" not in r.stderr
 
 
-def test_linear_below_is_checked():
-    import apit_drjit
-    from apit_ref import meshes
-
-    v, f = meshes.tetrahedron()
-    with pytest.raises(ValueError, match="linear_below"):
-        apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "pit", linear_below=-1)
-    with pytest.raises(ValueError, match="linear_below=4 applies to method 'pit' only"):
-        apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "abuffer", linear_below=4)
+def test_fast_options_are_checked():
+    """FastOptions belong to method 'fast' only, and 'fast' records which ideas were on."""
+    from apit_drjit.accel import FastOptions
+    v, f = meshes.single_triangle()
+    with pytest.raises(ValueError, match="applies to method 'fast' only"):
+        apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "pit", fast=FastOptions())
+    acc = apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "fast", fast=FastOptions(skip=False))
+    assert acc.stats["fast"]["skip"] is False and acc.stats["fast"]["sorted_lists"] is True

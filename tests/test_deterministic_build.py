@@ -99,3 +99,41 @@ def test_the_structure_is_typed_groups_of_arrays():
         loose = [k for k, a in vars(acc).items() if type(a).__module__.startswith("drjit")
                  and k != "center_o" and k != "pad_w_abs"]
         assert not loose, f"{method}: loose Dr.Jit arrays on Accel: {loose}"
+
+
+SCENE_SCRIPT = r"""
+import hashlib, json
+import apit_mitsuba
+import mitsuba as mi
+import numpy as np
+from apit_mitsuba import backends, scenes
+
+T = mi.ScalarTransform4f
+d = {"type": "scene", "sensor": scenes.camera(8, 8)}
+for k in range(12):   # many shapes: scene.shapes() order varies between processes
+    d[f"s{k}"] = {"type": "cube" if k % 2 else "rectangle",
+                  "to_world": T().translate([0.3 * k - 1.5, 0.1 * k, -1.0]).scale(0.2)}
+scene = mi.load_dict(d)
+tris = backends.scene_triangles(scene)
+be = backends.make_backend("apit", resolution=16)
+be.prepare(scene)
+acc = be._accel
+h = hashlib.sha256(tris["vertices"].tobytes() + tris["faces"].tobytes())
+for a in (acc.trees.disc, acc.trees.left, acc.frags.tri):
+    h.update(np.asarray(a).tobytes())
+print(json.dumps([h.hexdigest(), [p.mesh.id() for p in tris["parts"]],
+                  [s.id() for s in scene.shapes()]]))
+"""
+
+
+def test_a_mitsuba_scene_builds_the_same_structure_in_two_processes():
+    """The triangles of a Mitsuba scene are ordered by content, not by scene.shapes() (whose
+    order varies between processes), so two processes build the same trees."""
+    outs = []
+    for _ in range(3):
+        r = subprocess.run([sys.executable, "-c", SCENE_SCRIPT], cwd=ROOT, capture_output=True,
+                           text=True, timeout=600, env=dict(os.environ, PYTHONHASHSEED="random"))
+        assert r.returncode == 0, r.stderr[-3000:]
+        outs.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert len({o[0] for o in outs}) == 1, [o[1] for o in outs]
+    assert len({tuple(o[1]) for o in outs}) == 1

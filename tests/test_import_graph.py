@@ -125,13 +125,11 @@ def test_graph_is_read_from_the_sources():
 
 
 def test_no_import_circle_between_modules():
-    """No circle among the modules of apit_drjit, apit_ref and apit_mitsuba (the cli <->
-    main_job pair has its own test below)."""
-    found = [c for c in circles(import_graph()) if c != CLI_MAIN_JOB]
+    """No circle among the modules of apit_drjit, apit_ref and apit_mitsuba."""
+    found = circles(import_graph())
     assert not found, "import circles: " + "; ".join(" <-> ".join(sorted(c)) for c in found)
 
 
-@pytest.mark.xfail(strict=True, reason="removed in branch issue11")
 def test_cli_and_main_job_import_no_circle():
     """``apit_mitsuba.cli`` (the command line) and ``apit_mitsuba.main_job`` (a command it
     runs) are not on a circle: the main job imports library modules, not the CLI."""

@@ -92,7 +92,7 @@ class LosesThreeHits(backends.MitsubaBackend):
         return pi
 
 
-@pytest.mark.parametrize("name", ["bruteforce", "apit", "abuffer"])
+@pytest.mark.parametrize("name", ["bruteforce", "apit", "abuffer", "apit_fast"])
 def test_closest_hit_matches_embree(name):
     """Closed box: 0 leaks (every ray hits); where shape and triangle agree, t and
     barycentrics equal Embree's; every other ray a classified tie or graze, none
@@ -124,7 +124,7 @@ def test_strict_check_catches_three_lost_hits_of_4096():
         assert_all_explained(r, be.name)
 
 
-@pytest.mark.parametrize("name", ["bruteforce", "apit", "abuffer"])
+@pytest.mark.parametrize("name", ["bruteforce", "apit", "abuffer", "apit_fast"])
 def test_shadow_rays_match_embree(name):
     """Any-hit answers equal ``scene.ray_test`` for segments between random points except
     classified endpoint ties and edge grazes (none unexplained), and the shape pointer of a
@@ -198,6 +198,23 @@ def test_centre_defaults_to_the_sensor_position():
     assert np.allclose(be2.stats["center"], [0.1, 0.2, 0.3])
 
 
+def test_structure_is_rebuilt_around_a_camera_that_moved():
+    """The default centre follows the sensor: moving the camera rebuilds the structure
+    around the new position (a moving camera pays a build per frame, bench_dynamic.py)."""
+    scene = small_scene()
+    be = backends.make_backend("bruteforce")
+    be.prepare(scene)
+    sp = mi.traverse(scene.sensors()[0])
+    sp["to_world"] = mi.ScalarTransform4f().look_at(origin=[0.1, 0.0, 0.8], target=[0, 0, -1],
+                                                    up=[0, 1, 0])
+    sp.update()
+    be.prepare(scene)
+    assert be.builds == 2
+    assert np.allclose(be.stats["center"], [0.1, 0.0, 0.8], atol=1e-6)
+    be.prepare(scene)
+    assert be.builds == 2
+
+
 def test_structure_is_reused_and_rebuilt_when_geometry_changes():
     """Built once per scene across frames; moving a mesh through mi.traverse rebuilds it,
     and the rebuilt structure sees the new geometry."""
@@ -238,19 +255,19 @@ def test_integrator_parameters_from_xml():
     assert integ.backend.name == "abuffer" and np.allclose(integ.backend.center, [0.1, 0.2, 0.3])
 
 
-def test_hybrid_backend_is_the_pit_with_list_scans():
-    """``apit_hybrid`` builds the A-PIT with ``linear_below`` set and renders like Embree."""
+def test_fast_backend_is_the_fast_method_and_renders_like_embree():
+    """``apit_fast`` builds method ``fast`` and renders the default scene as Embree does."""
     from apit_mitsuba import image_metrics, scenes
-    from apit_mitsuba.backends import HYBRID_LINEAR_BELOW, make_backend
+    from apit_mitsuba.backends import make_backend
     from apit_mitsuba.render import make_integrator
     from apit_mitsuba.render import render_progressive
 
     scene = scenes.load_scene("default", 48)
-    b = make_backend("apit_hybrid", resolution=32)
+    b = make_backend("apit_fast", resolution=32)
     b.prepare(scene)
-    assert b.stats["method"] == "pit" and b.stats["linear_below"] == HYBRID_LINEAR_BELOW > 0
+    assert b.stats["method"] == "fast" and b.stats["fast"]["skip"]
     ref = render_progressive(scene, make_integrator("mitsuba", max_depth=4), 2, 1, seed=2)
-    got = render_progressive(scene, make_integrator("apit_hybrid", resolution=32, max_depth=4),
+    got = render_progressive(scene, make_integrator("apit_fast", resolution=32, max_depth=4),
                              2, 1, seed=2)
     differing = image_metrics.compare_images(got.image, ref.image, perceptual=False)
     assert differing["differing_fraction"] <= 2 / 48 ** 2
