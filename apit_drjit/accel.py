@@ -374,7 +374,8 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
             acc.frags = FragmentArrays(dr.gather(T.UInt32, frag_tri, o), dr.gather(T.Float, wmin, o),
                                        dr.gather(T.Float, wmax, o))
             if method == "fast":
-                acc.lists = NodeLists(acc.frags.tri, acc.frags.wmin, acc.frags.wmax, 0)
+                acc.lists = NodeLists(acc.frags.tri, acc.frags.wmin, acc.frags.wmax,
+                                      dr.opaque(T.UInt32, 0))
         acc.trees = tr
         # The node-sorted arrays are pixel-contiguous too (trees.py), so the A-Buffer's
         # per-pixel ranges also index them: the walk scans small pixels as lists.

@@ -100,9 +100,14 @@ def build_candidates(qx, qy, qz, pairs, n: int, pad_uv: float, pad_w_rel: float,
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
         return (z, z, dr.zeros(T.Float, 0), dr.zeros(T.Float, 0)), 0
+    # The pair of each lane: every pair has count > 0, so its offset is distinct; a 1 at
+    # each pair's offset, summed inclusively, numbers the lanes by pair. (A binary search
+    # would bake the pair count into the kernel and compile a new one for every scene.)
+    starts = dr.zeros(T.UInt32, total)
+    dr.scatter(starts, T.UInt32(1), offsets)
+    p = dr.cumsum(starts) - 1
+    dr.eval(p)
     lane = dr.arange(T.UInt32, total)
-    # Largest pair p with offsets[p] <= lane.
-    p = dr.binary_search(0, npairs, lambda k: dr.gather(T.UInt32, offsets, k) <= lane) - 1
     local = lane - dr.gather(T.UInt32, offsets, p)
     # max(., 1): masked tail lanes of a SIMD packet gather 0, and integer division by
     # zero traps (SIGFPE) even in lanes whose result is discarded.

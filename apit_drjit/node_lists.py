@@ -35,7 +35,7 @@ class NodeLists:
     frag_tri: object   # UInt32, 2F
     frag_wmin: object  # Float, 2F
     frag_wmax: object  # Float, 2F
-    half: int          # F (offset of list B)
+    half: object       # F, the offset of list B (an opaque UInt32: no kernel depends on it)
 
 
 def build_node_lists(frag_tri, wmin, wmax, order, node_of, node_begin) -> NodeLists:
@@ -45,7 +45,7 @@ def build_node_lists(frag_tri, wmin, wmax, order, node_of, node_begin) -> NodeLi
     nf = dr.width(order)
     if nf == 0:
         z = dr.zeros(T.UInt32, 0)
-        return NodeLists(z, dr.zeros(T.Float, 0), dr.zeros(T.Float, 0), 0)
+        return NodeLists(z, dr.zeros(T.Float, 0), dr.zeros(T.Float, 0), dr.opaque(T.UInt32, 0))
     # Key of each node-sorted position: the start of its node's range (monotone in the
     # position, equal inside a node), so a stable sort by it restores the node ranges.
     range_key = dr.gather(T.UInt32, node_begin, dr.gather(T.UInt32, node_of, order))
@@ -59,8 +59,9 @@ def build_node_lists(frag_tri, wmin, wmax, order, node_of, node_begin) -> NodeLi
         out.append(dr.gather(T.UInt32, order, p))
     src = dr.zeros(T.UInt32, 2 * nf)
     dr.scatter(src, out[0], dr.arange(T.UInt32, nf))
-    dr.scatter(src, out[1], nf + dr.arange(T.UInt32, nf))
+    # Opaque: a literal size would compile a new kernel for every scene.
+    dr.scatter(src, out[1], dr.opaque(T.UInt32, nf) + dr.arange(T.UInt32, nf))
     res = NodeLists(dr.gather(T.UInt32, frag_tri, src), dr.gather(T.Float, wmin, src),
-                    dr.gather(T.Float, wmax, src), nf)
+                    dr.gather(T.Float, wmax, src), dr.opaque(T.UInt32, nf))
     dr.eval(res.frag_tri, res.frag_wmin, res.frag_wmax)
     return res
