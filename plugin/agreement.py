@@ -21,7 +21,9 @@ from geometry alone (the closest hits of both backends, the triangles' vertices)
 - ``unexplained``: anything else: a bug to fix.
 
 ``tol`` is ``1e-4`` times the scene's bounding-box diagonal. Index conventions: shape
-indices are positions in ``scene.shapes()``; primitive indices are local to their shape.
+indices are positions in ``scene.shapes()`` (for a hit on an instance: the mesh's position in
+its shape group, and the instance is compared too); primitive indices are local to their
+shape.
 """
 from __future__ import annotations
 
@@ -85,8 +87,11 @@ def _closest(backend, scene, o, d, t):
     ray.maxt = mi.Float(t)
     pi = backend.intersect(scene, ray, mi.Bool(True))
     valid = np.array(pi.valid, bool)
+    instance = np.broadcast_to(np.array(dr.reinterpret_array(mi.UInt32, pi.instance),
+                                        np.int64), valid.shape)
     return {"valid": valid,
             "t": np.where(valid, np.array(pi.t, np.float64), np.inf),
+            "instance": np.where(valid, instance, 0),
             "shape": np.where(valid, np.array(pi.shape_index, np.int64), -1),
             "prim": np.where(valid, np.array(pi.prim_index, np.int64), -1),
             "u": np.array(pi.prim_uv.x, np.float64), "v": np.array(pi.prim_uv.y, np.float64)}
@@ -145,7 +150,7 @@ def hit_agreement(scene: mi.Scene, rays: list, a: backends.IntersectionBackend,
         if kind == "closest":
             ha, hb = _closest(a, scene, o, d, t), _closest(b, scene, o, d, t)
             same = (ha["valid"] == hb["valid"]) & (ha["shape"] == hb["shape"]) & \
-                (ha["prim"] == hb["prim"])
+                (ha["prim"] == hb["prim"]) & (ha["instance"] == hb["instance"])
             dt = np.abs(np.where(ha["valid"], ha["t"], 0.0) - np.where(hb["valid"], hb["t"], 0.0))
             same_t = same & (~ha["valid"] | (dt <= tol))
             for i in np.nonzero(~same_t)[0]:
@@ -176,14 +181,24 @@ def hit_agreement(scene: mi.Scene, rays: list, a: backends.IntersectionBackend,
             "tol": tol, "edge_eps": edge_eps, "a": a.name, "b": b.name}
 
 
+def _instance(h, i) -> int:
+    """The instance (registry id, 0 for a top-level shape) of hit ``i``; 0 where a record
+    has no instances."""
+    return int(h["instance"][i]) if "instance" in h else 0
+
+
 def _classify_closest(ha, hb, i, tol, faces, edge_eps) -> str:
     va, vb = ha["valid"][i], hb["valid"][i]
     if va and vb:
-        if ha["shape"][i] == hb["shape"][i] and ha["prim"][i] == hb["prim"][i]:
+        if ha["shape"][i] == hb["shape"][i] and ha["prim"][i] == hb["prim"][i] and \
+                _instance(ha, i) == _instance(hb, i):
             return "t_only"
         if abs(ha["t"][i] - hb["t"][i]) <= tol:
-            if _shares_vertex(faces, ha["shape"][i], ha["prim"][i], hb["shape"][i],
-                              hb["prim"][i]):
+            # Shape indices of instance hits count within the shape group: compare those
+            # triangles' vertices only inside one instance.
+            top = _instance(ha, i) == 0 and _instance(hb, i) == 0
+            if top and _shares_vertex(faces, ha["shape"][i], ha["prim"][i], hb["shape"][i],
+                                      hb["prim"][i]):
                 return "tie_shared_edge"
             return "tie_same_distance"
     # One is nearer (or the only hit): it must lie on an edge of its triangle.

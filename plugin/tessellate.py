@@ -11,7 +11,8 @@ as it is.
 Accuracy ``eps`` is relative to the shape's radius: every circle of the shape is cut into
 ``n = ceil(pi / acos(1 - eps))`` (at least 3) straight segments, so that each segment lies
 within ``eps * radius`` of the true circle (its chord sag ``r (1 - cos(pi / n))``); all
-vertices lie on the surface. A sphere has ``n`` segments around and ``ceil(n / 2)`` rings.
+vertices lie on the surface. A sphere has ``n`` segments around and ``ceil(n / 2)`` rings;
+the diagonals of its quads are longer than the segments and lie within ``2 eps * radius``.
 ``eps = 1e-3`` gives 71 segments per circle (a sphere of 5,112 triangles).
 
 ``apit render --tessellate EPS`` and ``apit_mitsuba.scenes.load_scene(..., tessellate=EPS)``

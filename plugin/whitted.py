@@ -324,7 +324,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         segments on, go on with probability ``min(max(beta), 0.95)``."""
         if self.max_depth >= 0:
             return beta, cont
-        rr_active = depth + 1 >= self.rr_depth
+        rr_active = mi.Bool(depth + 1 >= self.rr_depth)
         rr_prob = dr.minimum(dr.max(beta), 0.95)
         survive = sampler.next_1d(cont) < rr_prob
         beta = dr.select(rr_active & cont, beta * dr.rcp(rr_prob), beta)
