@@ -7,12 +7,15 @@ frames of 1 spp with the same seed, ``apit_whitted`` at ``--max-depth`` with Mit
 Fresnel and per-sample hit signatures. Against the ``mitsuba`` image it reports the pixels
 that differ beyond ``1e-4 + 1e-3 |ref|`` in a channel, the pixels where some hit differs
 (signatures), the differing pixels whose hits all agreed (rounding), the time per frame
-(mean of the frames after the first), the build and compile times, capped rays, and what
-the kernel left out; and, as a reference no one here wrote, Mitsuba's ``path`` integrator
+(mean of the frames after the first), the build and compile times, capped rays, what the
+kernel left out, and every ray of one frame replayed through both backends with each
+difference classified (:mod:`apit_mitsuba.agreement`); and, as a reference no one here
+wrote, Mitsuba's ``path`` integrator
 with the same ``max_depth`` (full global illumination: brighter than Whitted's where
 diffuse surfaces light each other) beside them.
 
-Writes ``reports/gallery/<scene>_<backend>.png``, ``reports/gallery.json`` (saved after each
+Writes ``reports/gallery/<scene>_<backend>.png`` (the raw images and signatures, for a
+resumed run, in the git-ignored ``reports/gallery/raw/``), ``reports/gallery.json`` (saved after each
 render; a rerun resumes, ``--fresh`` starts over) and ``reports/gallery.md``.
 
     .venv/bin/python experiments/gallery.py [--spp 16] [--film 128] [--resolution 128]
@@ -32,7 +35,7 @@ import mitsuba as mi  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba import gallery, images  # noqa: E402
+from apit_mitsuba import agreement, backends, gallery, images  # noqa: E402
 from apit_mitsuba.render import make_integrator, render_progressive  # noqa: E402
 from apit_mitsuba.scenes import load_scene  # noqa: E402
 
@@ -56,7 +59,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     out = Path(args.out) if args.out else REPORTS
     img_dir = out / "gallery"
-    img_dir.mkdir(parents=True, exist_ok=True)
+    raw = img_dir / "raw"
+    raw.mkdir(parents=True, exist_ok=True)
     recs = Records(out / "gallery.json", ("scene", "backend"), fresh=args.fresh)
     m = machine(apit_drjit.mitsuba_variant())
     print(machine_line(m), flush=True)
@@ -65,11 +69,11 @@ def main(argv=None):
         ref = sig_ref = None
         for backend in BACKENDS + ("path",):
             rec = recs.done(scene=name, backend=backend)
-            npy = img_dir / f"{name}_{backend}.npy"
+            npy = raw / f"{name}_{backend}.npy"
             if rec is not None and npy.is_file():
                 if backend == "mitsuba":
                     ref = np.load(npy)
-                    sig_ref = np.load(img_dir / f"{name}_{backend}_sig.npy")
+                    sig_ref = np.load(raw / f"{name}_{backend}_sig.npy")
                 print(f"{name}/{backend}: done before", flush=True)
                 continue
             t0 = time.perf_counter()
@@ -95,7 +99,7 @@ def main(argv=None):
                        "left_out": res.left_out, "kernel_ops": res.kernel.ops,
                        "triangles": res.stats.get("triangles"),
                        "instanced_meshes": res.stats.get("instanced_meshes")}
-                np.save(img_dir / f"{name}_{backend}_sig.npy", res.signature)
+                np.save(raw / f"{name}_{backend}_sig.npy", res.signature)
                 if backend == "mitsuba":
                     ref, sig_ref = img, res.signature
             np.save(npy, img)
@@ -107,7 +111,7 @@ def main(argv=None):
                         "nan": int(np.isnan(img).sum()),
                         "wall_s": time.perf_counter() - t0, "machine": m})
             if ref is not None and backend in ("abuffer", "apit"):
-                sig = np.load(img_dir / f"{name}_{backend}_sig.npy")
+                sig = np.load(raw / f"{name}_{backend}_sig.npy")
                 diff = differing(img, ref)
                 hits = sig != sig_ref
                 rec.update({"differing_pixels": int(diff.sum()),
@@ -118,6 +122,23 @@ def main(argv=None):
             print(f"{name}/{backend}: mean {rec['mean']:.4f}, "
                   f"{rec.get('differing_pixels', '-')} differing pixels, "
                   f"{rec['ms_per_frame'] or 0:.1f} ms/frame", flush=True)
+        # --- Every ray of one frame replayed through both backends, differences classified ---
+        rays = None
+        for backend in ("abuffer", "apit"):
+            rec = recs.done(scene=name, backend=backend)
+            if rec is None or "replay" in rec:
+                continue
+            if rays is None:
+                rays = agreement.record_rays(scene, "mitsuba", max_depth=args.max_depth,
+                                             seed=args.seed)
+            rep = agreement.hit_agreement(scene, rays, backends.MitsubaBackend(),
+                                          backends.make_backend(backend,
+                                                                resolution=args.resolution))
+            rec["replay"] = {"rays": rep["rays"], "differ": rep["differ"],
+                             "classes": {k: v for k, v in rep["classes"].items() if v}}
+            recs.add(rec)
+            print(f"{name}/{backend}: replayed {rep['rays']} rays, {rep['differ']} answered "
+                  f"differently {rec['replay']['classes']}", flush=True)
     write_markdown(recs.items, out, m, args)
 
 
@@ -139,9 +160,15 @@ def write_markdown(items, out: Path, m: dict, args) -> None:
         f"whose hits all agreed. ms/frame is the mean wall time of the frames after the first "
         f"(2-core CPU, LLVM); *capped* counts rays that reached the A-PIT walk's step cap.",
         "",
+        "*replayed*: the rays of one frame (camera, bounce, shadow and MIS rays of the "
+        "`mitsuba` render, 1 spp) replayed through the backend and Embree: how many answer "
+        "differently, by class (`apit_mitsuba/agreement.py`: a tie on a shared edge, a graze "
+        "of an edge, ...; *unexplained* would be a bug).",
+        "",
         "| scene | backend | ms/frame | build ms | compile ms | differing | hits differ | "
-        "rounding | capped | mean | NaN | left out of the kernel |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "rounding | replayed: differ / rays (classes) | capped | mean | NaN | left out of "
+        "the kernel |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|",
     ]
     for name in gallery.GALLERY:
         for b in BACKENDS + ("path",):
@@ -152,10 +179,15 @@ def write_markdown(items, out: Path, m: dict, args) -> None:
             comp = "-" if r.get("compile_ms") is None else f"{r['compile_ms']:.0f}"
             diff = (f"{r['differing_pixels']} / {r['pixels']}" if "differing_pixels" in r
                     else "ref." if b == "mitsuba" else "-")
+            rp = r.get("replay")
+            replay = "-" if rp is None else (
+                f"{rp['differ']} / {rp['rays']}"
+                + (f" ({', '.join(f'{k} {v}' for k, v in rp['classes'].items())})"
+                   if rp["classes"] else ""))
             lines.append(
                 f"| `{name}` | `{b}` | {ms} | {r['build_ms']:.0f} | {comp} | {diff} | "
                 f"{r.get('hits_differ_pixels', '-')} | {r.get('rounding_pixels', '-')} | "
-                f"{r['capped']} | {r['mean']:.4f} | {r['nan']} | "
+                f"{replay} | {r['capped']} | {r['mean']:.4f} | {r['nan']} | "
                 f"{'; '.join(r['left_out']) or ('nothing' if b != 'path' else '-')} |")
     lines += ["", "Images (left to right: `mitsuba`, `abuffer`, `apit` backends, Mitsuba's "
               "`path`):", ""]

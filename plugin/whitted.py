@@ -448,7 +448,8 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         for light in plan.lights.delta:
             ds, Li = light.sample_direction(si, mi.Point2f(0.5, 0.5), rough)
             f = bsdf.eval(ctx, si, si.to_local(ds.d), rough)
-            lit = rough & (ds.pdf > 0) & (dr.max(f) > 0)
+            # No shadow ray where nothing would arrive (the BSDF or the light gives 0).
+            lit = rough & (ds.pdf > 0) & (dr.max(f * Li) > 0)
             blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost)
             if self.hit_signature:
                 sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
@@ -459,7 +460,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         for light in plan.lights.sampled:
             ds, Li = light.sample_direction(si, sampler.next_2d(rough), rough)
             f, pdf_bsdf = bsdf.eval_pdf(ctx, si, si.to_local(ds.d), rough)
-            lit = rough & (ds.pdf > 0) & (dr.max(f) > 0)
+            lit = rough & (ds.pdf > 0) & (dr.max(f * Li) > 0)
             blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost)
             if self.hit_signature:
                 sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
