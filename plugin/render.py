@@ -206,7 +206,8 @@ def full_kernel_ops(scene: mi.Scene, integrator, sensor: int = 0) -> KernelInfo:
         "resolution": integrator.resolution, "max_depth": integrator.max_depth,
         "fresnel": integrator.fresnel, "split_depth": integrator.split_depth,
         "loop": integrator.loop, "specialize": False, "rr_depth": integrator.rr_depth,
-        "mis": integrator.mis})
+        "mis": integrator.mis, "tessellate": integrator.tessellate})
+    full._proxy = integrator._proxy
     full.backend = integrator.backend
     full.prepare(scene)
     with _History() as h:
@@ -219,13 +220,14 @@ def make_integrator(backend: str = "apit", resolution: int = 128, max_depth: int
                     fresnel: str = "schlick", split_depth: int = 0, center=None,
                     specialize: bool = True, loop: str = "symbolic",
                     hit_signature: bool = False, complexity: bool = False,
-                    cutoff: float = 0.0, rr_depth: int = 5, mis: bool = True):
+                    cutoff: float = 0.0, rr_depth: int = 5, mis: bool = True,
+                    tessellate: float = 0.0):
     """An ``apit_whitted`` integrator with these settings (see its parameter table)."""
     d = {"type": "apit_whitted", "backend": backend, "resolution": int(resolution),
          "max_depth": int(max_depth), "fresnel": fresnel, "split_depth": int(split_depth),
          "specialize": bool(specialize), "loop": loop, "hit_signature": bool(hit_signature),
          "complexity": bool(complexity), "cutoff": float(cutoff), "rr_depth": int(rr_depth),
-         "mis": bool(mis)}
+         "mis": bool(mis), "tessellate": float(tessellate)}
     if center is not None:
         d["center"] = mi.ScalarPoint3f(*[float(c) for c in center])
     return mi.load_dict(d)

@@ -110,8 +110,9 @@ def _check_shape(shape, label: str):
             f"shape {label} is an analytic {kind.lower()}, not a triangle mesh; the A-PIT "
             f"backends intersect "
             f"triangles, so apit_whitted renders triangle meshes only (with every backend, so "
-            f"that images compare like with like); tessellate it: `apit render ... "
-            f"--tessellate 1e-3` or apit_mitsuba.tessellate.tessellate_scene(scene, 1e-3)"
+            f"that images compare like with like); tessellate it: the integrator's "
+            f"tessellate=1e-3, `apit render ... --tessellate 1e-3`, or "
+            f"apit_mitsuba.tessellate.tessellate_scene(scene, 1e-3)"
             + (f" (its BSDF is {shape.bsdf().id()!r})" if shape.bsdf() is not None else ""))
     raise SceneElementError(
         f"shape {label} is a {kind} ({shape.class_name()}); apit_whitted renders triangle "

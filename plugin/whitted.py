@@ -150,6 +150,14 @@ class WhittedIntegrator(mi.SamplingIntegrator):
          farther than this distance from its origin (world units; ``ray.maxt`` is clamped),
          the ray then counts as a miss. Shadow rays are not cut. ``0`` (default) turns it
          off.
+     * - tessellate
+       - |float|
+       - Render analytic shapes (``sphere``, ``disk``, ``cylinder``) as triangle meshes whose
+         circles lie within this fraction of their radius of the true ones
+         (:mod:`apit_mitsuba.tessellate`), with every backend (``mitsuba`` included, so
+         images compare like with like); the integrator traces a copy of the scene with
+         the meshes in place of the shapes. ``0`` (default): analytic shapes are an error
+         naming them and this option.
      * - complexity
        - |bool|
        - Add an AOV channel ``complexity``: per sample the paper's cost measure (Figure 6),
@@ -159,8 +167,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
 
     Scenes: triangle meshes (``rectangle``, ``cube``, ``ply``, ``obj``, in-memory
     ``mi.Mesh``) and instances of shape groups of them; any BSDF (nested ones included);
-    any emitter. Analytic shapes need tessellating
-    (:mod:`apit_mitsuba.tessellate`); media are not rendered. Anything else is an
+    any emitter. Analytic shapes need ``tessellate``; media are not rendered. Anything else is an
     :class:`UnsupportedSceneError` from :meth:`prepare`, naming the element and its type.
 
     .. tabs::
@@ -209,6 +216,11 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         self.cutoff = float(props.get("cutoff", 0.0))
         if not self.cutoff >= 0.0:
             raise ValueError("apit_whitted: cutoff must be >= 0 (0 turns it off)")
+        self.tessellate = float(props.get("tessellate", 0.0))
+        if not (self.tessellate == 0.0 or 0.0 < self.tessellate < 1.0):
+            raise ValueError(f"apit_whitted: tessellate must be in (0, 1) (relative to the "
+                             f"radius), or 0 for off; got {self.tessellate}")
+        self._proxy = None      # (scene, tessellated copy) when tessellate > 0
         self.backend: IntersectionBackend = make_backend(
             self.backend_name, resolution=self.resolution, center=self.center)
         self.plan: ScenePlan | None = None
@@ -222,10 +234,22 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         :meth:`sample` calls this itself; call it first to time the structure build apart
         and to get errors before ``mi.render``.
         """
+        scene = self.traced_scene(scene)
         self.plan = plan_scene(scene, self.max_depth, self.split_depth, self.specialize,
                                self.fresnel)
         self.backend.prepare(scene, self.plan.parts)
         return self.plan
+
+    def traced_scene(self, scene: mi.Scene) -> mi.Scene:
+        """The scene the rays are traced in: ``scene`` itself, or with ``tessellate > 0`` its
+        copy with analytic shapes as meshes (made once per scene)."""
+        if self.tessellate <= 0.0:
+            return scene
+        if self._proxy is None or self._proxy[0] is not scene:
+            from .tessellate import tessellate_scene
+
+            self._proxy = (scene, tessellate_scene(scene, self.tessellate))
+        return self._proxy[1]
 
     @property
     def left_out(self) -> list:
@@ -251,6 +275,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
                medium: mi.Medium = None, active: mi.Bool = True):
         """Radiance along ``ray``: one accumulative Whitted path (see the module docstring)."""
         plan = self.prepare(scene)
+        scene = self.traced_scene(scene)
         L, valid, sig, cost = self._path(scene, plan, sampler, mi.Ray3f(ray), mi.Bool(active),
                                          0)
         aovs = [mi.Float(sig >> 8)] if self.hit_signature else []
@@ -493,7 +518,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         return (f"WhittedIntegrator[backend={self.backend_name}, resolution={self.resolution}, "
                 f"max_depth={self.max_depth}, fresnel={self.fresnel}, "
                 f"split_depth={self.split_depth}, specialize={self.specialize}, "
-                f"cutoff={self.cutoff}]")
+                f"cutoff={self.cutoff}, tessellate={self.tessellate}]")
 
 
 def register() -> None:

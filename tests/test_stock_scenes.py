@@ -249,6 +249,12 @@ def test_tessellated_sphere_has_the_stated_accuracy_and_renders_like_the_sphere(
     p_mesh = path_render(scene, 512, 1, max_depth=3)
     p_sphere = path_render(analytic, 512, 1, max_depth=3)
     assert abs(p_mesh.mean() / p_sphere.mean() - 1) < 0.01
+    # The integrator's own option traces the same meshes: the same image, from the
+    # analytic scene, with every backend.
+    for backend, img in (("apit", a), ("mitsuba", m)):
+        own = render_progressive(analytic, make_integrator(backend, resolution=32, max_depth=3,
+                                                           tessellate=eps), 16, 16).image
+        assert np.abs(own - img).max() <= 1e-5, backend
 
 
 # --------------------------------------------------------------------------------------
