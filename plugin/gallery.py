@@ -124,7 +124,7 @@ def env_diffuse(width: int = 256, height: int = 256) -> dict:
 
 
 def instances(width: int = 256, height: int = 256, grid: int = 5) -> dict:
-    """``grid`` x ``grid`` instances of one shape group; constant sky and a directional sun."""
+    """25 (grid x grid) instances of one shape group; a constant sky and a directional sun."""
     v, f = sc.icosphere(2)
     ball = sc.mesh("ball", v * 0.22 + np.array([0, 0.32, 0], np.float32), f,
                    {"type": "plastic", "diffuse_reflectance":
