@@ -4,10 +4,12 @@ no one here wrote: Mitsuba's own ``path`` integrator and the ``mitsuba`` (Embree
 
 Measured on this machine (2 cores, llvm_ad_rgb) when these tests were written (2026-12-16):
 - gallery, 64x64, 16 spp, max_depth 8: apit vs mitsuba 0 differing pixels on every scene;
-- relMSE against a 16384-spp ``path`` reference (24x24, max_depth 2, mean of 3 seeds), apit
-  backend: Cornell box 1.37e-2 / 3.29e-3 / 6.5e-4 at 16 / 64 / 256 spp (``path`` itself
-  1.56e-2 / 2.86e-3 / 1.13e-3); env_diffuse 1.69e-2 / 4.52e-3 / 1.07e-3 (``path`` 1.74e-2
-  / 4.24e-3 / 1.17e-3).
+- relMSE against an 8192-spp ``path`` reference (24x24, max_depth 2, mean of 2 seeds, pixels
+  that see an emitter left out), apit backend: Cornell box 2.29e-3 / 6.93e-4 / 1.78e-4 at
+  16 / 64 / 256 spp, slope -0.92 (``path`` itself 2.84e-3 / 6.57e-4 / 1.38e-4); env_diffuse
+  2.39e-2 / 6.44e-3 / 1.65e-3, slope -0.97 (``path`` 2.63e-2 / 6.03e-3 / 1.69e-3);
+- delta-only scene, 256 spp: relMSE 2.99e-4 (``path`` 5.84e-4), means 0.2763 / 0.2771;
+- instances, 32x32, max_depth 2: image mean 0.38500 with both backends, ``path`` 0.38459.
 """
 import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
 
