@@ -210,16 +210,22 @@ def hit_agreement(scene: mi.Scene, rays: list, a: backends.IntersectionBackend,
             "tol": tol, "edge_eps": edge_eps, "a": a.name, "b": b.name}
 
 
+def _instance(h, i) -> int:
+    """The instance (registry id, 0 for a top-level shape) of hit ``i``; 0 where a record
+    has no instances."""
+    return int(h["instance"][i]) if "instance" in h else 0
+
+
 def _classify_closest(ha, hb, i, tol, faces, edge_eps) -> str:
     va, vb = ha["valid"][i], hb["valid"][i]
     if va and vb:
         if ha["shape"][i] == hb["shape"][i] and ha["prim"][i] == hb["prim"][i] and \
-                ha["instance"][i] == hb["instance"][i]:
+                _instance(ha, i) == _instance(hb, i):
             return "t_only"
         if abs(ha["t"][i] - hb["t"][i]) <= tol:
             # Shape indices of instance hits count within the shape group: compare those
             # triangles' vertices only inside one instance.
-            top = ha["instance"][i] == 0 and hb["instance"][i] == 0
+            top = _instance(ha, i) == 0 and _instance(hb, i) == 0
             if top and _shares_vertex(faces, ha["shape"][i], ha["prim"][i], hb["shape"][i],
                                       hb["prim"][i]):
                 return "tie_shared_edge"
