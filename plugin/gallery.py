@@ -26,7 +26,7 @@ import numpy as np
 
 import mitsuba as mi
 
-from . import scenes as sc
+from . import scene_pieces as sc
 
 T = mi.ScalarTransform4f
 
