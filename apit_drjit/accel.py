@@ -166,23 +166,28 @@ class Accel:
             tm = T.Float(np.asarray(tmax, dtype=np.float32)) if isinstance(tmax, np.ndarray) else T.Float(tmax)
         return o, d, tm
 
-    def intersect(self, origins, directions, tmax=float("inf"), counters: bool = False) -> Hits:
+    def intersect(self, origins, directions, tmax=float("inf"), counters: bool = False,
+                  sort: bool = False) -> Hits:
         """Closest hit of each ray ``origins + t * directions`` with ``0 < t < tmax``.
 
         ``origins``/``directions``: NumPy (R, 3) or Dr.Jit Array3f. With ``counters``,
         ``Hits.counters`` holds per-ray ``frusta``, ``nodes``, ``fragments`` (examined)
         and ``tests`` (triangle tests); without, the kernel does not compute them.
+        ``sort``: trace the rays in the order of :meth:`ray_order` (results come back in
+        the caller's order; the same hits): fewer idle SIMD lanes on incoherent rays, at
+        the price of a sort; not inside a symbolic loop.
         """
         o, d, tm = self._rays(origins, directions, tmax)
-        r = self._query(o, d, tm, any_hit=False, counters=counters)
+        r = self._query(o, d, tm, any_hit=False, counters=counters, sort=sort)
         prim = dr.select(r["prim"] == NONE, T.Int32(-1), T.Int32(r["prim"]))
         cnt = {k: r[k] for k in COUNTERS if k in r}
         return Hits(r["t"], prim, r["u"], r["v"], r["capped"], cnt)
 
-    def occluded(self, origins, directions, tmax=float("inf")):
-        """True where the ray hits anything with ``0 < t < tmax`` (stops at the first hit)."""
+    def occluded(self, origins, directions, tmax=float("inf"), sort: bool = False):
+        """True where the ray hits anything with ``0 < t < tmax`` (stops at the first hit).
+        ``sort``: as in :meth:`intersect`."""
         o, d, tm = self._rays(origins, directions, tmax)
-        r = self._query(o, d, tm, any_hit=True, counters=False)
+        r = self._query(o, d, tm, any_hit=True, counters=False, sort=sort)
         return r["prim"] != NONE
 
     def occluded_counted(self, origins, directions, tmax=float("inf")):
@@ -193,9 +198,36 @@ class Accel:
         cnt = {k: r[k] for k in COUNTERS if k in r}
         return r["prim"] != NONE, cnt
 
-    def _query(self, o, d, tm, any_hit: bool, counters: bool) -> dict:
+    def _query(self, o, d, tm, any_hit: bool, counters: bool, sort: bool = False) -> dict:
         walk = query_fast if self.method == "fast" else query
-        return walk(self, o, d, tm, any_hit=any_hit, counters=counters)
+        if not sort or dr.width(o) < 2:
+            return walk(self, o, d, tm, any_hit=any_hit, counters=counters)
+        perm = self.ray_order(o, d)
+        r = walk(self, dr.gather(T.Array3f, o, perm), dr.gather(T.Array3f, d, perm),
+                 dr.gather(T.Float, tm, perm), any_hit=any_hit, counters=counters)
+        out = {}
+        for k, v in r.items():
+            back = dr.empty(type(v), dr.width(o))
+            dr.scatter(back, v, perm)
+            out[k] = back
+        return out
+
+    def ray_order(self, o, d):
+        """A permutation of the rays (evaluated UInt32) that sorts them by direction octant,
+        then by the cube pixel of the origin seen from the centre (at most 1024 per face
+        side): rays that walk the same frusta in the same direction share SIMD packets.
+        Used by ``sort=True``; it cannot run inside a symbolic loop (it evaluates)."""
+        from .cube import dominant_face, pixel_of_face
+        n = min(self.resolution, 1024)
+        q = o - self.center_o
+        f = dominant_face(q)
+        i, j = pixel_of_face(q, f, n)
+        octant = (dr.select(d[0] < 0, 4, 0) + dr.select(d[1] < 0, 2, 0)
+                  + dr.select(d[2] < 0, 1, 0))
+        key = T.UInt32(octant) * (6 * n * n) + (f * n + j) * n + i
+        perm = dr.argsort(key)
+        dr.eval(perm)
+        return perm
 
     def __repr__(self):
         s = self.stats

@@ -274,31 +274,46 @@ def plot_knobs(name, recs, args):
 # agreement
 # --------------------------------------------------------------------------------------
 
+#: Structures replayed against Embree in the agreement phase.
+AGREEMENT_BACKENDS = ("apit", "apit_fast")
+
+
 def hits(scene, name, args, recs):
-    if recs.done(phase="agreement", scene=name, backend="apit", setting="N=128"):
+    for backend in AGREEMENT_BACKENDS:
+        _hits(scene, name, backend, args, recs)
+
+
+def _hits(scene, name, backend, args, recs):
+    if recs.done(phase="agreement", scene=name, backend=backend, setting="N=128"):
         return
     t0 = time.perf_counter()
     rays = agreement.record_rays(scene, "mitsuba", max_depth=8, seed=5)
     r = agreement.hit_agreement(scene, rays, backends.make_backend("mitsuba"),
-                                backends.make_backend("apit", resolution=128))
+                                backends.make_backend(backend, resolution=128))
     # Where in the image: hit signatures of one frame, same seed.
     sig = {}
-    for b in ("mitsuba", "apit"):
+    for b in ("mitsuba", backend):
         res = render_progressive(scene, make_integrator(b, resolution=128, max_depth=8,
                                                         hit_signature=True), 1, 1, seed=5)
         sig[b] = res
-    mask = sig["apit"].signature != sig["mitsuba"].signature
+    mask = sig[backend].signature != sig["mitsuba"].signature
     base = np.clip(sig["mitsuba"].image, 0, 1) * 0.5
     base[mask] = (1.0, 0.0, 0.0)
     out = OUT["dir"] / "accuracy"
     out.mkdir(parents=True, exist_ok=True)
-    images.write_png(out / f"hits_{name}.png", base.astype(np.float32))
-    r.update({"phase": "agreement", "scene": name, "backend": "apit", "setting": "N=128",
+    images.write_png(out / _hits_png(name, backend), base.astype(np.float32))
+    r.update({"phase": "agreement", "scene": name, "backend": backend, "setting": "N=128",
               "film": args.film, "pixels_hits_differ": int(mask.sum()),
-              "pixels": int(mask.size), "machine": recs_machine(recs)})
+              "pixels": int(mask.size), "machine": recs_machine(recs),
+              "date": time.strftime("%Y-%m-%d")})
     recs.add(r)
-    print(f"  {name}: {r['differ']} of {r['rays']} rays differ ({r['agreement']:.6f} agree); "
-          f"{r['classes']}; {mask.sum()} pixels ({time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"  {name} {backend}: {r['differ']} of {r['rays']} rays differ ({r['agreement']:.6f} "
+          f"agree); {r['classes']}; {mask.sum()} pixels ({time.perf_counter() - t0:.0f} s)",
+          flush=True)
+
+
+def _hits_png(name, backend) -> str:
+    return f"hits_{name}.png" if backend == "apit" else f"hits_{name}_{backend}.png"
 
 
 # --------------------------------------------------------------------------------------
@@ -467,7 +482,7 @@ def write_markdown(items, args):
     if ag:
         L += ["## Hit agreement, ray by ray", "",
               "Every ray of one frame (camera, bounce and shadow rays, traced by `mitsuba` at "
-              "max_depth 8, 1 spp) replayed through `apit` (N = 128); closest-hit rays agree "
+              "max_depth 8, 1 spp) replayed through each structure (N = 128); closest-hit rays agree "
               "when they hit the same triangle at the same distance (within 1e-4 of the "
               "scene's diagonal), shadow rays when the answer is the same. Classes: "
               + ", ".join(f"`{c}`" for c in agreement.CLASSES) + " (see "
@@ -478,15 +493,16 @@ def write_markdown(items, args):
               "watertight test's arithmetic) can send the next glass or mirror ray elsewhere, "
               "so more pixels differ than replayed rays do; given the same rays, the "
               "answers agree to the counts in the table.", "",
-              "| scene | rays | closest | shadow | differ | agreement | classes | pixels "
-              "whose hits differ |", "|---|---:|---:|---:|---:|---:|---|---:|"]
+              "| scene | backend | rays | closest | shadow | differ | agreement | classes | pixels "
+              "whose hits differ |", "|---|---|---:|---:|---:|---:|---:|---|---:|"]
         for r in ag:
             cl = ", ".join(f"{k} {v}" for k, v in r["classes"].items() if v) or "none"
-            L.append(f"| {r['scene']} | {r['rays']:,} | {r['closest']:,} | {r['shadow']:,} | "
+            L.append(f"| {r['scene']} | `{r['backend']}` | {r['rays']:,} | {r['closest']:,} | {r['shadow']:,} | "
                      f"{r['differ']} | {100 * r['agreement']:.4f} % | {cl} | "
                      f"{r['pixels_hits_differ']} of {r['pixels']:,} |")
         L.append("")
-        L.append(" ".join(f"![hits {r['scene']}](accuracy/hits_{r['scene']}.png)" for r in ag))
+        L.append(" ".join(f"![hits {r['scene']} {r['backend']}](accuracy/{_hits_png(r['scene'], r['backend'])})"
+                          for r in ag))
         L.append("")
     # Path
     pa = [r for r in items if r["phase"] == "path"]

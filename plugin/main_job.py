@@ -2,8 +2,8 @@
 
 ``apit main`` (or ``python experiments/main_job.py``) renders the ``default`` scene (a closed
 box with checkerboard-textured walls, a mirror, a glass icosphere, a diffuse cube and a point
-light; generated in code, no data needed) with the ``mitsuba`` (Embree), ``apit`` and
-``abuffer`` backends, same seed and samples, then writes
+light; generated in code, no data needed) with the ``mitsuba`` (Embree), ``apit``,
+``apit_fast`` and ``abuffer`` backends, same seed and samples, then writes
 
 - ``reports/main_job/<backend>.{exr,png,json}`` (see :func:`.cli.render_to_files`),
 - ``reports/main_job/diff_<backend>.png`` (difference from ``mitsuba``; red = differing pixel),
@@ -38,7 +38,7 @@ from . import agreement, image_metrics, images, scenes
 from .render import make_integrator, render_to_files
 from .render import full_kernel_ops, render_progressive
 
-BACKEND_ORDER = ("mitsuba", "apit", "abuffer")
+BACKEND_ORDER = ("mitsuba", "apit", "apit_fast", "abuffer")
 
 #: The issue's bound on the fraction of pixels in which a custom backend may differ from
 #: ``mitsuba`` (ties at shared edges); the report says whether it is met. Whatever the
@@ -297,9 +297,9 @@ def _markdown(r: dict) -> str:
         lines.append(f"| `{k['scene']}` | {'; '.join(k['left_out']) or 'nothing'} | {k['ops']} "
                      f"| {k['ops_full']} | "
                      f"{_fmt(None if k['saved'] is None else 100 * k['saved'])} % |")
-    st = runs.get("apit", {}).get("structure", {})
-    sb = runs.get("abuffer", {}).get("structure", {})
-    if st:
+    structures = [(name, runs.get(name, {}).get("structure", {}))
+                  for name in BACKEND_ORDER if name != "mitsuba"]
+    if any(s for _, s in structures):
         lines += [
             "",
             "## Structures",
@@ -307,7 +307,7 @@ def _markdown(r: dict) -> str:
             "| backend | triangles | fragments | nodes | max tree height | bytes |",
             "|---|---|---|---|---|---|",
         ]
-        for name, s in (("apit", st), ("abuffer", sb)):
+        for name, s in structures:
             if s:
                 lines.append(f"| `{name}` | {s.get('triangles')} | {s.get('fragments')} | "
                              f"{s.get('nodes')} | {s.get('max_height')} | {s.get('bytes')} |")

@@ -167,7 +167,8 @@ def test_stats_are_reported(built):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_drjit_arrays_and_counters(method):
-    """Dr.Jit Array3f rays give the same hits as NumPy ones, and counters=True changes no hit."""
+    """Dr.Jit Array3f rays give the same hits as NumPy ones; counters=True and sort=True
+    change no hit."""
     scene = scene_of("sphere_outside")
     v, f, info = scene
     accel = apit_drjit.build(v, f, info["center"], resolution=7, **BUILD_ARGS[method])
@@ -176,7 +177,10 @@ def test_drjit_arrays_and_counters(method):
     h_np = accel.intersect(o, d)
     h_dr = accel.intersect(Array3f(*o.T), Array3f(*d.T))
     h_ct = accel.intersect(o, d, counters=True)
-    for h in (h_dr, h_ct):
+    h_so = accel.intersect(o, d, sort=True)   # traced in ray_order, returned in the caller's
+    np.testing.assert_array_equal(np.asarray(accel.occluded(o, d, 0.5, sort=True)),
+                                  np.asarray(accel.occluded(o, d, 0.5)))
+    for h in (h_dr, h_ct, h_so):
         np.testing.assert_array_equal(np.asarray(h.t), np.asarray(h_np.t))
         np.testing.assert_array_equal(np.asarray(h.prim), np.asarray(h_np.prim))
     ref = brute.intersect(v, f, o, d)

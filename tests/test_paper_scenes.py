@@ -89,7 +89,7 @@ def assert_explained(scene, mask, backend, reference):
 @pytest.mark.parametrize("name", PAPER)
 def test_backends_agree_wherever_hits_agree(name):
     """Same seed: where every hit of a pixel's samples agrees (equal hit signatures),
-    apit and abuffer equal each other exactly (they share the triangle test) and equal Embree
+    apit, apit_fast and abuffer equal each other exactly (they share the triangle test) and equal Embree
     to rounding, which long glass paths amplify: bound 1e-4 + 1e-2 |ref| (measured on the
     Buddha: 0.3 % in 2 of 2,304 pixels, from hit points that differ by float rounding between
     Embree's and the watertight test, refracted through many tiny triangles). Every pixel
@@ -98,22 +98,23 @@ def test_backends_agree_wherever_hits_agree(name):
     and printed; the 512 x 512 figures are in reports/scenes.md."""
     scene = scenes.load_scene(name, 48, 48)
     res = {}
-    for b in ("mitsuba", "apit", "abuffer"):
+    for b in ("mitsuba", "apit", "abuffer", "apit_fast"):
         integ = make_integrator(b, resolution=32, max_depth=8, hit_signature=True)
         res[b] = render_progressive(scene, integ, 2, 1, seed=11)
     ref = res["mitsuba"]
     assert np.isfinite(ref.image).all() and ref.image.max() > 0
-    for b in ("apit", "abuffer"):
+    for b in ("apit", "abuffer", "apit_fast"):
         hits = res[b].signature != ref.signature
         differ = image_metrics.differing_mask(res[b].image, ref.image, rtol=1e-2)
         print(f"{name}/{b}: {differ.sum()} pixels differ beyond 1e-2, hits differ in "
               f"{hits.sum()} of {hits.size}")
         assert not (differ & ~hits).any(), "a pixel differs although all its hits agree"
         assert_explained(scene, hits, b, "mitsuba")
-    same = res["apit"].signature == res["abuffer"].signature
-    assert_explained(scene, ~same, "abuffer", "apit")
-    np.testing.assert_allclose(res["apit"].image[same], res["abuffer"].image[same],
-                               rtol=0, atol=1e-6)
+    for other in ("abuffer", "apit_fast"):
+        same = res["apit"].signature == res[other].signature
+        assert_explained(scene, ~same, other, "apit")
+        np.testing.assert_allclose(res["apit"].image[same], res[other].image[same],
+                                   rtol=0, atol=1e-6)
 
 
 def test_complexity_aov_sums_the_rays_of_each_path():

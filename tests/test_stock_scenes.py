@@ -57,7 +57,7 @@ def test_gallery_scene_renders_alike_with_every_backend(name):
     answers differently is classified by geometry (a tie on an edge, a graze), none
     unexplained. No image is black, none has a NaN."""
     scene = scenes.load_scene(name, 20)
-    names = ("mitsuba", "apit") + (("abuffer",) if name in ABUFFER_RENDERED else ())
+    names = ("mitsuba", "apit", "apit_fast") + (("abuffer",) if name in ABUFFER_RENDERED else ())
     res = {b: render_progressive(scene, make_integrator(b, resolution=32, max_depth=6,
                                                         fresnel="exact", hit_signature=True),
                                  2, 2, seed=3)
@@ -76,7 +76,7 @@ def test_gallery_scene_renders_alike_with_every_backend(name):
         differ |= bool((~same).any())
     if differ or name in ABUFFER_RENDERED:
         rays = agreement.record_rays(scene, "mitsuba", max_depth=6)
-        for b in ("apit", "abuffer"):
+        for b in ("apit", "abuffer", "apit_fast"):
             rep = agreement.hit_agreement(scene, rays, backends.MitsubaBackend(),
                                           backends.make_backend(b, resolution=32))
             assert rep["rays"] > 400
