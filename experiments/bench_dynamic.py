@@ -128,7 +128,49 @@ def markdown(rec: Records, meta: dict) -> str:
                        f"{r['render_ms']:.0f} | {share:.0%} | {r['rebuilds']} | "
                        f"{r['frame_ms'] / emb:.2f} |" if emb else "|")
         out.append("")
+    out += verdict(rec.items)
     return "\n".join(out)
+
+
+def verdict(items) -> list:
+    """The paragraph the study asks for, computed from the records: per scenario, what a
+    frame of the fastest observer-centred structure costs against Embree's, and how much of
+    it the rebuild is."""
+    lines = []
+    for scenario, what in (("camera", "a moving camera in a static scene"),
+                           ("mesh", "a deforming mesh seen from a fixed camera")):
+        rows = {r["backend"]: r for r in items if r["scenario"] == scenario}
+        emb = rows.get("mitsuba")
+        ours = [r for b, r in rows.items() if b != "mitsuba"]
+        if not emb or not ours:
+            continue
+        best = min(ours, key=lambda r: r["frame_ms"])
+        trace_only = best["render_ms"] / emb["render_ms"]
+        lines.append(
+            f"- **{what}** ({best['scene']}): the fastest observer-centred structure is "
+            f"`{best['backend']}` at {best['frame_ms']:.0f} ms per frame against Embree's "
+            f"{emb['frame_ms']:.0f} ms ({best['frame_ms'] / emb['frame_ms']:.1f}x); its rebuild "
+            f"is {best['rebuild_ms']:.0f} ms, {best['rebuild_ms'] / best['frame_ms']:.0%} of its "
+            f"frame, and its tracing alone is {trace_only:.1f}x Embree's. "
+            + ("Embree's BVH is built once, so every frame of ours pays a build Embree does not."
+               if scenario == "camera" else
+               f"Here every backend pays a rebuild (Embree's inside the scene update, "
+               f"{emb['update_ms']:.0f} ms), so the gap is {best['frame_ms'] / emb['frame_ms']:.1f}x "
+               f"instead of the {trace_only:.1f}x of tracing alone."))
+    if not lines:
+        return []
+    faster = [r for r in items if r["backend"] != "mitsuba" and any(
+        e["scenario"] == r["scenario"] and e["backend"] == "mitsuba" and r["frame_ms"] < e["frame_ms"]
+        for e in items)]
+    head = ("In this run no A-PIT structure is faster than Embree in either scenario"
+            if not faster else "In this run " + ", ".join(
+                f"`{r['backend']}` ({r['scenario']})" for r in faster) + " beat Embree")
+    return ["## For which use the observer-centred structure pays", "",
+            f"Computed from the records above (same run). {head}; the structure can only pay where its "
+            "trace time per frame beats the BVH's and its build is amortised: a camera that "
+            "stays put (one build, many frames: `reports/table1.md`'s per-frame ratios are "
+            "then the whole cost) or geometry that changes while the observer does not "
+            "(both rebuild; ours is centred on an observer that did not move).", ""] + lines + [""]
 
 
 def main(argv=None):
