@@ -251,6 +251,29 @@ def if_(cond, fn, *args):
     return tuple(dr.select(cond, b, a) for a, b in zip(args, new))
 
 
+def examine_candidate(data, rs: RaySetup, s, any_hit: bool):
+    """The step both walks end each iteration with: the watertight test of each lane's
+    candidate triangle ``s.cand`` (NONE: none), keeping the nearer hit in ``s.best_*`` (any
+    hit: the lane stops), and ``cand`` cleared. ``s`` is a walk state (its fields
+    ``active``, ``cand``, ``best_t``, ``best_prim``, ``best_u``, ``best_v``)."""
+    test = s.active & (s.cand != NONE)
+    cand = s.cand
+
+    def tri_test(active, best_t, best_prim, best_u, best_v):
+        ok = cand != NONE
+        p0, p1, p2 = _tri_vertices(data, cand, ok)
+        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok)
+        if any_hit:
+            active = active & ~hit
+        return (active, dr.select(hit, t, best_t), dr.select(hit, cand, best_prim),
+                dr.select(hit, u, best_u), dr.select(hit, v, best_v))
+
+    s.active, s.best_t, s.best_prim, s.best_u, s.best_v = if_(
+        test, tri_test, s.active, s.best_t, s.best_prim, s.best_u, s.best_v)
+    s.cand = dr.select(test, T.UInt32(NONE), cand)
+    return s
+
+
 def query(data, o, d, tmax, any_hit: bool, counters: bool):
     """Closest hit (``any_hit=False``) or first hit of rays ``o + t d``, ``0 < t < tmax``.
 
@@ -426,22 +449,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
             (s,) = dr.while_loop((s,), lambda s: s.active & (s.cand == NONE),
                                  lambda s: (find_body(s),))
         # --- Watertight triangle test on it (expensive, once per outer step) ---
-        test = s.active & (s.cand != NONE)
-        cand = s.cand
-
-        def tri_test(active, best_t, best_prim, best_u, best_v):
-            ok = cand != NONE
-            p0, p1, p2 = _tri_vertices(data, cand, ok)
-            hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok)
-            if any_hit:
-                active = active & ~hit
-            return (active, dr.select(hit, t, best_t), dr.select(hit, cand, best_prim),
-                    dr.select(hit, u, best_u), dr.select(hit, v, best_v))
-
-        s.active, s.best_t, s.best_prim, s.best_u, s.best_v = if_(
-            test, tri_test, s.active, s.best_t, s.best_prim, s.best_u, s.best_v)
-        s.cand = dr.select(test, T.UInt32(NONE), cand)
-        return (s,)
+        return (examine_candidate(data, rs, s, any_hit),)
 
     (out,) = dr.while_loop((s0,), lambda s: s.active, body)
     miss = out.best_prim == NONE

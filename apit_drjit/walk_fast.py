@@ -47,10 +47,9 @@ import drjit as dr
 
 from .cube import dominant_face, face_axes, pixel_bounds, pixel_index_1d, pixel_of_face, to_face
 from .occupancy import wanted_bits
-from .triangle import intersect_triangle
 from .variant import types
-from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, _tri_vertices, depth_interval,
-                   frustum_exit, if_, start)
+from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, depth_interval, frustum_exit,
+                   if_, start, examine_candidate)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -308,22 +307,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
             s.counters.tests = s.counters.tests + dr.select(overlap, 1, 0)
 
         # --- 4. Watertight triangle test on the candidate ---
-        test = s.active & (s.cand != NONE)
-        cand = s.cand
-
-        def tri_test(active, best_t, best_prim, best_u, best_v):
-            ok = cand != NONE
-            p0, p1, p2 = _tri_vertices(data, cand, ok)
-            hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok)
-            if any_hit:
-                active = active & ~hit
-            return (active, dr.select(hit, t, best_t), dr.select(hit, cand, best_prim),
-                    dr.select(hit, u, best_u), dr.select(hit, v, best_v))
-
-        s.active, s.best_t, s.best_prim, s.best_u, s.best_v = if_(
-            test, tri_test, s.active, s.best_t, s.best_prim, s.best_u, s.best_v)
-        s.cand = dr.select(test, T.UInt32(NONE), cand)
-        return (s,)
+        return (examine_candidate(data, rs, s, any_hit),)
 
     (out,) = dr.while_loop((s0,), lambda s: s.active, body)
     miss = out.best_prim == NONE

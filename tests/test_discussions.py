@@ -49,8 +49,8 @@ def _cell(recs, scene, backend, n):
 
 def test_table1_discussion_follows_the_json_and_every_backend_in_it(tmp_path):
     """Change the json (the bunny's A-PIT twice as fast at N = 64, its mean tree height
-    1.234; a new backend ``apit_fast`` at 3/4 of the A-PIT's time): the table and the
-    discussion show the new speed-up, the new height, and ``apit_fast``'s columns and
+    1.234; a backend no label knows, ``apit_next`` at 3/4 of the A-PIT's time): the table and the
+    discussion show the new speed-up, the new height, and ``apit_next``'s columns and
     lines, computed from the changed records."""
     added = []
 
@@ -60,7 +60,7 @@ def test_table1_discussion_follows_the_json_and_every_backend_in_it(tmp_path):
         r["structure"]["mean_height"] = 1.234
         for x in [x for x in recs if x["backend"] == "apit"]:
             y = json.loads(json.dumps(x))
-            y["backend"] = "apit_fast"
+            y["backend"] = "apit_next"
             y["ms_per_frame_median"] = 0.75 * x["ms_per_frame_median"]
             added.append(y)
         recs.extend(added)
@@ -71,13 +71,13 @@ def test_table1_discussion_follows_the_json_and_every_backend_in_it(tmp_path):
     table = (out / "table1.md").read_text()
     ab = _cell(recs, "paper_bunny", "abuffer", 64)["ms_per_frame_median"]
     ap = _cell(recs, "paper_bunny", "apit", 64)["ms_per_frame_median"]
-    fast = _cell(recs, "paper_bunny", "apit_fast", 64)["ms_per_frame_median"]
+    fast = _cell(recs, "paper_bunny", "apit_next", 64)["ms_per_frame_median"]
     bunny = next(line for line in disc.splitlines() if line.startswith("- **Bunny"))
     assert f"A-PIT {ab / ap:.2f} / " in bunny
-    assert f"`apit_fast` {ab / fast:.2f} / " in bunny
+    assert f"`apit_next` {ab / fast:.2f} / " in bunny
     assert "mean tree height 1.23 / " in bunny
-    assert "`apit_fast` ms" in table and "`apit_fast` / A-Buffer speed-up" in table
-    assert "Target (`apit_fast` at least 2x" in disc
+    assert "`apit_next` ms" in table and "`apit_next` / A-Buffer speed-up" in table
+    assert "Target (`apit_next` at least 2x" in disc
 
 
 def test_committed_accuracy_discussion_is_what_its_json_gives(tmp_path):
