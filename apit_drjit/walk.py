@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import drjit as dr
 
-from .cube import (comp, dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
+from .cube import (dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
                    to_face)
 from .triangle import RaySetup, intersect_triangle, ray_setup
 from .variant import types
@@ -240,6 +240,23 @@ def depth_interval(data, t_in, t_out, best_t, z0, zd):
     return lo - pad, hi + pad
 
 
+def next_face(st: Start, n: int, f, m, jump, t_exit):
+    """Where a ray continues after leaving face ``f``'s frustum across its border plane
+    ``m`` at ``t_exit`` (or, where ``jump``, after crossing the centre ball): the adjacent
+    face, the pixel there and the ray in that face's local coordinates, as
+    ``(f, i, j, x0, y0, z0, xd, yd, zd)``."""
+    q0, d = st.q0, st.d
+    _, s_ax, t_ax, _ = face_axes(f)
+    axis = dr.select(m < 2, s_ax, t_ax)
+    nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
+    q_e = dr.select(jump, dr.fma(d, st.tb1 - st.t_c, st.perp), dr.fma(d, t_exit, q0))
+    nf = dr.select(jump, dominant_face(q_e), nf)
+    ci, cj = pixel_of_face(q_e, nf, n)
+    x0, y0, z0 = to_face(q0, nf)
+    xd, yd, zd = to_face(d, nf)
+    return nf, ci, cj, x0, y0, z0, xd, yd, zd
+
+
 # No in-place operators (``a |= b``) inside branch functions: Dr.Jit arrays are
 # mutated in place, which would leak into the masked-select form below.
 def if_(cond, fn, *args):
@@ -286,7 +303,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     st = start(data, o, d, tmax, any_hit)
     q0, rs, active = st.q0, st.rs, st.active
     best_t, best_prim, best_u, best_v = st.best_t, st.best_prim, st.best_u, st.best_v
-    t_c, perp, tb0, tb1 = st.t_c, st.perp, st.tb0, st.tb1
+    tb0, tb1 = st.tb0, st.tb1
     pending_jump, q_start, t_start = st.pending_jump, st.q_start, st.t_start
 
     def pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd):
@@ -343,16 +360,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         j = dr.select(step & inner & (m == 2), j - 1, dr.select(step & inner & (m == 3), j + 1, j))
 
         def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
-            # Adjacent face at a face border (or the far side of the centre ball).
-            _, s_ax, t_ax, _ = face_axes(f)
-            axis = dr.select(m < 2, s_ax, t_ax)
-            nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
-            q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_out, q0))
-            nf = dr.select(jump, dominant_face(q_e), nf)
-            ci, cj = pixel_of_face(q_e, nf, n)
-            x0, y0, z0 = to_face(q0, nf)
-            xd, yd, zd = to_face(d, nf)
-            return nf, ci, cj, x0, y0, z0, xd, yd, zd
+            return next_face(st, n, f, m, jump, t_out)
 
         f, i, j, x0, y0, z0, xd, yd, zd = if_(step & ~inner, cross_face, f, i, j,
                                               x0, y0, z0, xd, yd, zd)

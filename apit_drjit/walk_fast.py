@@ -45,11 +45,11 @@ from dataclasses import dataclass
 
 import drjit as dr
 
-from .cube import dominant_face, face_axes, pixel_bounds, pixel_index_1d, pixel_of_face, to_face
+from .cube import dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face, to_face
 from .occupancy import wanted_bits
 from .variant import types
 from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, depth_interval, frustum_exit,
-                   if_, start, examine_candidate)
+                   if_, next_face, start, examine_candidate)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -120,7 +120,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
     top = data.occupancy.top if skip else 0
     st = start(data, o, d, tmax, any_hit)
     q0, rs = st.q0, st.rs
-    t_c, perp, tb0, tb1 = st.t_c, st.perp, st.tb0, st.tb1
+    tb0, tb1 = st.tb0, st.tb1
     cap = 12 * n + 16
     half = data.lists.half
     width = dr.width(st.best_t)
@@ -171,16 +171,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
         j = dr.select(go & inner, nj, j)
 
         def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
-            # Adjacent face at a face border (or wherever the ray leaves the centre ball).
-            _, s_ax, t_ax, _ = face_axes(f)
-            axis = dr.select(m < 2, s_ax, t_ax)
-            nf = 2 * axis + dr.select((m == 0) | (m == 2), T.UInt32(1), T.UInt32(0))
-            q_e = dr.select(jump, dr.fma(d, tb1 - t_c, perp), dr.fma(d, t_exit, q0))
-            nf = dr.select(jump, dominant_face(q_e), nf)
-            ci, cj = pixel_of_face(q_e, nf, n)
-            x0, y0, z0 = to_face(q0, nf)
-            xd, yd, zd = to_face(d, nf)
-            return nf, ci, cj, x0, y0, z0, xd, yd, zd
+            return next_face(st, n, f, m, jump, t_exit)
 
         f, i, j, x0, y0, z0, xd, yd, zd = if_(go & ~inner, cross_face, f, i, j,
                                               x0, y0, z0, xd, yd, zd)
