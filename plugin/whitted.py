@@ -57,9 +57,10 @@ import mitsuba as mi
 from .backends import BACKENDS, IntersectionBackend, make_backend
 from .materials import DELTA, DELTA_TRANSMISSION, has_any
 from .fresnel import FRESNEL_MODES, fresnel_exact, fresnel_schlick  # noqa: F401
+from .wavefront import trace_paths
 from .plan import ScenePlan, UnsupportedSceneError, plan_scene  # noqa: F401
 
-LOOP_MODES = ("symbolic", "evaluated")
+LOOP_MODES = ("symbolic", "evaluated", "wavefront")
 #: The default backend of the integrator and of ``apit render``.
 DEFAULT_BACKEND = "apit"
 
@@ -135,7 +136,9 @@ class WhittedIntegrator(mi.SamplingIntegrator):
          (Default: ``true``)
      * - loop
        - |string|
-       - Dr.Jit mode of the bounce loop: ``symbolic`` (one kernel) or ``evaluated``.
+       - Form of the bounce loop: ``symbolic`` (one kernel, the megakernel) or
+         ``evaluated`` (Dr.Jit's evaluated loop), or ``wavefront`` (one bounce at a time,
+         finished paths compacted away: :mod:`apit_mitsuba.wavefront`; the same image).
          (Default: ``symbolic``)
      * - hit_signature
        - |bool|
@@ -211,6 +214,9 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         self.loop = str(props.get("loop", "symbolic"))
         if self.loop not in LOOP_MODES:
             raise ValueError(f"apit_whitted: loop must be one of {LOOP_MODES}")
+        if self.loop == "wavefront" and self.split_depth > 0:
+            raise ValueError(f"apit_whitted: loop='wavefront' follows one branch per vertex; "
+                             f"split_depth must be 0 with it, got {self.split_depth}")
         self.hit_signature = bool(props.get("hit_signature", False))
         self.complexity = bool(props.get("complexity", False))
         self.cutoff = float(props.get("cutoff", 0.0))
@@ -276,8 +282,12 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         """Radiance along ``ray``: one accumulative Whitted path (see the module docstring)."""
         plan = self.prepare(scene)
         scene = self.traced_scene(scene)
-        L, valid, sig, cost = self._path(scene, plan, sampler, mi.Ray3f(ray), mi.Bool(active),
-                                         0)
+        if self.loop == "wavefront":
+            L, valid, sig, cost = trace_paths(self, scene, plan, sampler, mi.Ray3f(ray),
+                                              mi.Bool(active))
+        else:
+            L, valid, sig, cost = self._path(scene, plan, sampler, mi.Ray3f(ray),
+                                             mi.Bool(active), 0)
         aovs = [mi.Float(sig >> 8)] if self.hit_signature else []
         if self.complexity:
             aovs.append(mi.Float(cost))
@@ -415,14 +425,23 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         """Closest hit through the backend (plus its cost for the complexity AOV)."""
         if self.complexity:
             pi, c = self.backend.intersect_cost(scene, ray, active, coherent=coherent)
-            return pi, cost + c
-        return self.backend.intersect(scene, ray, active, coherent=coherent), cost
+            return self._settled(pi, cost + c)
+        return self._settled(self.backend.intersect(scene, ray, active, coherent=coherent),
+                             cost)
 
     def _occluded(self, scene, ray, active, cost):
         if self.complexity:
             blocked, c = self.backend.occluded_cost(scene, ray, active)
-            return blocked, cost + c
-        return self.backend.occluded(scene, ray, active), cost
+            return self._settled(blocked, cost + c)
+        return self._settled(self.backend.occluded(scene, ray, active), cost)
+
+    def _settled(self, answer, cost):
+        """The wavefront form evaluates each query's answer at once: the bounce's later
+        kernels (the sampler's masked draws run at the film's width) then read it instead
+        of tracing the rays again. The loop forms keep everything in their kernel."""
+        if self.loop == "wavefront":
+            dr.eval(answer, cost)
+        return answer, cost
 
     @staticmethod
     def _emitted(scene, si, ray, active):

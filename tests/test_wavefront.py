@@ -1,0 +1,77 @@
+"""The wavefront form of ``apit_whitted`` (``loop='wavefront'``, :mod:`apit_mitsuba.wavefront`)
+against the megakernel (``loop='symbolic'``), the independent reference here: both forms
+follow the same paths with the same random numbers, so with the same seed the frames and
+their hit signatures (every hit, shadow answer and branch choice of every path) must be
+equal bit for bit, for every backend. Measured equal bit for bit on every scene and backend
+of ``experiments/bench_wavefront.py`` (2026-12-16); a difference here means a path that took
+another branch, drew another random number, or lost a contribution.
+
+The scenes cover what the wavefront must keep: delta chains of different lengths (the
+built-in scene: glass and mirrors, point lights), rough / plastic / thin-dielectric
+materials with an environment map and MIS (``env_materials``), an area light
+(``cornell``), instances, unbounded paths with Russian roulette, and the complexity AOV.
+"""
+import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
+
+import numpy as np
+import pytest
+
+import mitsuba as mi
+
+from apit_mitsuba import scenes
+from apit_mitsuba.render import make_integrator
+
+
+def _frames(scene, backend, spp=2, seed=5, **kw):
+    out = {}
+    for loop in ("symbolic", "wavefront"):
+        integ = make_integrator(backend, resolution=16, loop=loop, hit_signature=True, **kw)
+        out[loop] = (np.array(mi.render(scene, integrator=integ, spp=spp, seed=seed)), integ)
+    return out
+
+
+def _assert_same(frames, what):
+    (a, _), (b, integ) = frames["symbolic"], frames["wavefront"]
+    assert a.shape == b.shape
+    assert np.isfinite(b).all(), f"{what}: NaN or inf in the wavefront frame"
+    assert float(a[..., :3].max()) > 0, f"{what}: black frame"
+    sig_a, sig_b = a[..., 3], b[..., 3]
+    differ = int(np.count_nonzero(sig_a != sig_b))
+    assert differ == 0, f"{what}: {differ} pixels whose paths found other hits"
+    assert np.array_equal(a, b), (f"{what}: frames differ, max |diff| "
+                                  f"{float(np.abs(a - b).max())}")
+    sizes = integ.wavefront_sizes
+    pixels = a.shape[0] * a.shape[1]
+    assert sizes[0] == pixels * 2, f"{what}: the first bounce traced {sizes[0]} paths"
+    assert all(x >= y for x, y in zip(sizes, sizes[1:])), sizes
+
+
+@pytest.mark.parametrize("backend", ["mitsuba", "apit", "abuffer", "apit_fast"])
+def test_wavefront_equals_megakernel_on_the_builtin_scene(backend):
+    scene = scenes.load_scene("default", 24)
+    frames = _frames(scene, backend)
+    _assert_same(frames, f"default / {backend}")
+    # Glass and mirrors: paths end at different depths, so the wavefront shrinks.
+    assert len(frames["wavefront"][1].wavefront_sizes) >= 3
+
+
+@pytest.mark.parametrize("name", ["env_materials", "cornell", "instances"])
+@pytest.mark.parametrize("backend", ["mitsuba", "apit_fast"])
+def test_wavefront_equals_megakernel_on_stock_scenes(name, backend):
+    scene = scenes.load_scene(name, 20)
+    _assert_same(_frames(scene, backend), f"{name} / {backend}")
+
+
+def test_wavefront_with_russian_roulette_and_complexity():
+    """Unbounded paths (``max_depth = -1``): the roulette draws must come in the same order;
+    the complexity AOV (frusta + fragments of every ray) sums the same costs."""
+    scene = scenes.load_scene("default", 20)
+    frames = _frames(scene, "apit", spp=2, max_depth=-1, rr_depth=2, complexity=True)
+    _assert_same(frames, "default / apit / max_depth -1")
+    assert float(frames["wavefront"][0][..., 4].max()) > 0     # the complexity channel
+
+
+def test_wavefront_rejects_the_split():
+    # mi.load_dict reports the plugin's ValueError as a RuntimeError with its message.
+    with pytest.raises((ValueError, RuntimeError), match="split_depth must be 0"):
+        make_integrator("mitsuba", loop="wavefront", split_depth=1)
