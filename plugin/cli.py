@@ -31,7 +31,7 @@ from . import scenes  # noqa: E402
 from .backends import BACKENDS  # noqa: E402
 from .render import render_to_files  # noqa: E402
 from .shapes import SceneElementError  # noqa: E402
-from .whitted import DEFAULT_BACKEND  # noqa: E402
+from .whitted import DEFAULT_BACKEND, LOOP_MODES  # noqa: E402
 
 #: Backends offered on the command line: every registered one except ``bruteforce``
 #: (every ray against every triangle: a reference for tests on tiny scenes).
@@ -148,6 +148,10 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--film", type=_film, default=None,
                    help="film size WxH for built-in scenes and XML files with resx/resy "
                         "parameters (default: the scene's)")
+    r.add_argument("--loop", choices=LOOP_MODES, default="symbolic",
+                   help="form of the bounce loop: symbolic (one kernel, default), evaluated, "
+                        "or wavefront (one bounce at a time, finished paths compacted; the "
+                        "same image)")
     r.add_argument("--no-specialize", action="store_true",
                    help="trace the full kernel (nothing left out)")
     r.add_argument("--no-full-kernel", action="store_true",
@@ -279,6 +283,10 @@ def _render_command(args) -> int:
         print(f"apit: -D sets parameters of XML scenes; the built-in scene {args.scene!r} has "
               f"none", file=sys.stderr)
         return 2
+    if args.loop == "wavefront" and args.split_depth > 0:
+        print(f"apit: --loop wavefront follows one branch per vertex; --split-depth must be 0 "
+              f"with it, got {args.split_depth}", file=sys.stderr)
+        return 2
     out = args.output or default_output(args.scene)
     try:
         info = render_to_files(
@@ -288,7 +296,7 @@ def _render_command(args) -> int:
             center=args.center, film=args.film, specialize=not args.no_specialize,
             compare_full_kernel=not args.no_full_kernel, progress=not args.quiet,
             rr_depth=args.rr_depth, mis=not args.no_mis, tessellate=args.tessellate,
-            defines=dict(args.defines))
+            defines=dict(args.defines), loop=args.loop)
     except (SceneElementError, ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"apit: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
               file=sys.stderr)

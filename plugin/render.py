@@ -240,7 +240,7 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
                     compare_full_kernel: bool = True, progress: bool = True,
                     loaded_scene: mi.Scene | None = None, rr_depth: int = 5,
                     mis: bool = True, tessellate: float | None = None,
-                    defines: dict | None = None) -> dict:
+                    defines: dict | None = None, loop: str = "symbolic") -> dict:
     """Render and write ``OUT.exr``, ``OUT.png`` and ``OUT.json``; returns the JSON dict
     (plus the image under the key ``"_image"``, not written to the JSON).
 
@@ -262,8 +262,12 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
         sc = tessellate_scene(sc, tessellate)
     load_ms = (time.perf_counter() - t_load) * 1e3
     integ = make_integrator(backend, resolution, max_depth, fresnel, split_depth, center,
-                            specialize, rr_depth=rr_depth, mis=mis)
+                            specialize, loop=loop, rr_depth=rr_depth, mis=mis)
+    builds = getattr(integ.backend, "builds", 0)
     integ.prepare(sc)      # errors about the scene here, before any render
+    # The structure is built here, not inside render_progressive: its time is this one.
+    build_ms = float(integ.backend.build_ms) if getattr(integ.backend, "builds", 0) != builds \
+        else 0.0
 
     bar = None
     if progress:
@@ -294,6 +298,7 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
         "scene": str(scene),
         "film": [w, h],
         "backend": backend,
+        "loop": loop,
         "resolution": int(resolution) if backend != "mitsuba" else None,
         "spp": res.spp,
         "spp_per_frame": res.spp_per_frame,
@@ -310,7 +315,7 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
         "specialize": bool(specialize),
         "variant": mi.variant(),
         "load_ms": load_ms,
-        "build_ms": res.build_ms,
+        "build_ms": build_ms + res.build_ms,
         "compile_ms": res.compile_ms,
         "render_ms": res.render_ms,
         "ms_per_frame": res.ms_per_frame,

@@ -331,6 +331,12 @@ def test_cli_renders_xml_replacing_its_integrator(tmp_path, backend):
                 "render_ms", "ms_per_frame", "variant", "left_out"):
         assert key in info, key
     assert info["backend"] == backend and info["spp"] == 2 and info["max_depth"] == 4
+    # The structure is built before the first frame (render_to_files prepares the scene to
+    # name its errors first); its build time is still the one reported, not 0.
+    if backend != "mitsuba":
+        assert info["build_ms"] > 0, info["build_ms"]
+    else:
+        assert info["build_ms"] == 0
     assert info["variant"] == mi.variant()
     assert any("refraction" in s for s in info["left_out"])
     assert info["kernel"]["ops"] < info["kernel"]["ops_full"]

@@ -30,7 +30,7 @@ def _frames(scene, backend, spp=2, seed=5, **kw):
     return out
 
 
-def _assert_same(frames, what):
+def _assert_same(frames, what, spp=2):
     (a, _), (b, integ) = frames["symbolic"], frames["wavefront"]
     assert a.shape == b.shape
     assert np.isfinite(b).all(), f"{what}: NaN or inf in the wavefront frame"
@@ -42,7 +42,7 @@ def _assert_same(frames, what):
                                   f"{float(np.abs(a - b).max())}")
     sizes = integ.wavefront_sizes
     pixels = a.shape[0] * a.shape[1]
-    assert sizes[0] == pixels * 2, f"{what}: the first bounce traced {sizes[0]} paths"
+    assert sizes[0] == pixels * spp, f"{what}: the first bounce traced {sizes[0]} paths"
     assert all(x >= y for x, y in zip(sizes, sizes[1:])), sizes
 
 
@@ -75,3 +75,32 @@ def test_wavefront_rejects_the_split():
     # mi.load_dict reports the plugin's ValueError as a RuntimeError with its message.
     with pytest.raises((ValueError, RuntimeError), match="split_depth must be 0"):
         make_integrator("mitsuba", loop="wavefront", split_depth=1)
+
+
+@pytest.mark.parametrize("sampler", ["stratified", "ldsampler"])
+def test_wavefront_equals_megakernel_with_other_samplers(sampler):
+    """Samplers that count dimensions (not only the independent one) give each film sample
+    the same numbers in both forms: the wavefront draws at the film's width, in the
+    megakernel's order."""
+    d = scenes.scene_dict("env_materials", 16)
+    d["sensor"] = dict(d["sensor"], sampler={"type": sampler, "sample_count": 4})
+    scene = mi.load_dict(d)
+    _assert_same(_frames(scene, "mitsuba", spp=4, max_depth=-1, rr_depth=2),
+                 f"env_materials / {sampler}", spp=4)
+
+
+def test_cli_renders_with_the_wavefront_loop(tmp_path):
+    """``apit render --loop wavefront`` writes the megakernel's image; with the split it
+    is one line naming both options and exit 2."""
+    from apit_mitsuba.cli import main as cli_main
+    from apit_mitsuba.images import read_image
+
+    out = {}
+    for loop in ("symbolic", "wavefront"):
+        path = tmp_path / f"{loop}.exr"
+        assert cli_main(["render", "default", "--film", "16x16", "--spp", "2", "--backend",
+                         "apit", "--resolution", "16", "--loop", loop, "-o", str(path),
+                         "--quiet", "--no-full-kernel"]) == 0
+        out[loop] = read_image(path)
+    assert np.array_equal(out["symbolic"], out["wavefront"])
+    assert cli_main(["render", "default", "--loop", "wavefront", "--split-depth", "1"]) == 2
