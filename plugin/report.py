@@ -158,8 +158,22 @@ def local_targets(html_text: str) -> tuple[list[str], list[str]]:
             [strip(u) for u in p.links if _local(u) and strip(u)])
 
 
-def _stamp(path: Path) -> str:
-    return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(path.stat().st_mtime))
+#: How a section states when it was measured ("measured 2026-12-16 13:27 UTC", "Measured on
+#: 2026-12-16", "on 2026-12-16 15:41 UTC").
+_STATED = re.compile(r"\b(?:[Mm]easured(?: on)?|on) (\d{4}-\d{2}-\d{2}(?: \d{2}:\d{2}(?::\d{2})?)?"
+                     r"(?: UTC)?)")
+
+
+def _stamp(path: Path, text: str | None = None) -> str:
+    """When a section was measured, as its own text states it (the first date it gives);
+    the file's modification time only where the text states none (a fresh checkout gives
+    every file the checkout's time, which says nothing about the run)."""
+    text = path.read_text(encoding="utf-8", errors="replace") if text is None else text
+    m = _STATED.search(text)
+    if m:
+        return f"measured {m.group(1)}"
+    return "file written " + time.strftime("%Y-%m-%d %H:%M UTC",
+                                           time.gmtime(path.stat().st_mtime))
 
 
 # --------------------------------------------------------------------------------------
@@ -194,10 +208,10 @@ def build_report(reports_dir="reports") -> dict:
         sid = re.sub(r"[^a-z0-9_-]", "-", p.stem.lower())
         heading = _first_heading(text) or titles.get(p.name, p.stem)
         source = (f'<p class="source">Source: <a href="{html.escape(p.name)}">reports/'
-                  f'{html.escape(p.name)}</a>, written {_stamp(p)}.</p>')
+                  f'{html.escape(p.name)}</a>, {_stamp(p, text)}.</p>')
         bodies.append((sid, heading, f'<section id="{sid}">\n{source}\n{body}</section>'))
         md_parts.append(f"<a id=\"{sid}\"></a>\n\n*Source: [reports/{p.name}]({p.name}), "
-                        f"written {_stamp(p)}.*\n\n{demoted}")
+                        f"{_stamp(p, text)}.*\n\n{demoted}")
 
     missing_images = sorted({u for u in images if not (d / u).exists()})
     missing_links = sorted({u for u in links if not (d / u).exists()} - set(missing_images))

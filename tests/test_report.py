@@ -197,3 +197,21 @@ def test_report_on_the_real_reports_folder(tmp_path):
     built = build_report(dst)
     assert built["sections"], "no section taken"
     assert_every_image_displays(dst, built, tmp_path / "profile", links_too=False)
+
+
+def test_sections_carry_the_date_they_state_not_the_file_time(tmp_path):
+    """A fresh checkout gives every report file the checkout's time: the report names the
+    date a section states it was measured, and the file time only for a section that
+    states none (said as such)."""
+    import os
+
+    reports = tmp_path / "reports"
+    reports.mkdir()
+    (reports / "table1.md").write_text("# Table 1\n\nOne run, measured 2020-01-02 03:04 UTC.\n")
+    (reports / "figure6.md").write_text("# Figure 6\n\nNo date here.\n")
+    for p in reports.iterdir():
+        os.utime(p, (1.7e9, 1.7e9))          # 2023-11-14: neither file's run
+    text = Path(build_report(reports)["markdown"]).read_text()
+    assert "`table1.md` (measured 2020-01-02 03:04 UTC)" in text
+    assert "`figure6.md` (file written 2023-11-14" in text
+    assert "*Source: [reports/table1.md](table1.md), measured 2020-01-02 03:04 UTC.*" in text
