@@ -103,7 +103,9 @@ def write_reports(records, base: Path, fast: bool):
         f"- Date: {_dates(records)}",
         f"- Meshes: `$APIT_DATA_DIR` = {meshes.data_dir()}",
         f"- Rows: {len(records)}, passed {n_pass}, failed {len(fails)} "
-        f"({len({r['case'] for r in records})} cases x methods pit / abuffer); run time "
+        f"({len({r['case'] for r in records})} cases x methods "
+        f"{' / '.join(m for m in stability_cases.METHODS if any(r.get('method') == m for r in records))}"
+        f"); run time "
         f"{sum(r.get('seconds', 0) for r in records if r.get('first')):.0f} s", "",
         HOW, "",
     ]
