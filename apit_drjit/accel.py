@@ -27,7 +27,7 @@ from .occupancy import Occupancy, build_occupancy
 from .trees import PitTrees, build_pit
 from .variant import backend, types
 from .walk import BALL_FRACTION, NONE, query
-from .walk_fast import query_fast
+from .walk_fast import query_fast, refill_lanes
 
 T = types()
 #: ``abuffer`` and ``pit``: the paper's two structures; ``fast``: this project's A-PIT
@@ -167,7 +167,7 @@ class Accel:
         return o, d, tm
 
     def intersect(self, origins, directions, tmax=float("inf"), counters: bool = False,
-                  sort: bool = False) -> Hits:
+                  sort: bool = False, refill: bool = False) -> Hits:
         """Closest hit of each ray ``origins + t * directions`` with ``0 < t < tmax``.
 
         ``origins``/``directions``: NumPy (R, 3) or Dr.Jit Array3f. With ``counters``,
@@ -176,30 +176,44 @@ class Accel:
         ``sort``: trace the rays in the order of :meth:`ray_order` (results come back in
         the caller's order; the same hits): fewer idle SIMD lanes on incoherent rays, at
         the price of a sort; not inside a symbolic loop.
+        ``refill`` (method ``fast``): lanes take rays from a shared queue and start the next
+        ray as soon as theirs is done (:func:`.walk_fast._refill`): the same hits, SIMD
+        packets kept full; not inside a symbolic loop.
         """
         o, d, tm = self._rays(origins, directions, tmax)
-        r = self._query(o, d, tm, any_hit=False, counters=counters, sort=sort)
+        r = self._query(o, d, tm, any_hit=False, counters=counters, sort=sort, refill=refill)
         prim = dr.select(r["prim"] == NONE, T.Int32(-1), T.Int32(r["prim"]))
         cnt = {k: r[k] for k in COUNTERS if k in r}
         return Hits(r["t"], prim, r["u"], r["v"], r["capped"], cnt)
 
-    def occluded(self, origins, directions, tmax=float("inf"), sort: bool = False):
+    def occluded(self, origins, directions, tmax=float("inf"), sort: bool = False,
+                 refill: bool = False):
         """True where the ray hits anything with ``0 < t < tmax`` (stops at the first hit).
-        ``sort``: as in :meth:`intersect`."""
+        ``sort``, ``refill``: as in :meth:`intersect`."""
         o, d, tm = self._rays(origins, directions, tmax)
-        r = self._query(o, d, tm, any_hit=True, counters=False, sort=sort)
+        r = self._query(o, d, tm, any_hit=True, counters=False, sort=sort, refill=refill)
         return r["prim"] != NONE
 
-    def occluded_counted(self, origins, directions, tmax=float("inf")):
+    def occluded_counted(self, origins, directions, tmax=float("inf"), refill: bool = False):
         """:meth:`occluded` plus its per-ray counters: ``(Bool, {frusta, nodes, fragments,
-        tests})``, the counters as in :meth:`intersect` (counted up to the first hit)."""
+        tests})``, the counters as in :meth:`intersect` (counted up to the first hit).
+        ``refill``: as in :meth:`intersect`."""
         o, d, tm = self._rays(origins, directions, tmax)
-        r = self._query(o, d, tm, any_hit=True, counters=True)
+        r = self._query(o, d, tm, any_hit=True, counters=True, refill=refill)
         cnt = {k: r[k] for k in COUNTERS if k in r}
         return r["prim"] != NONE, cnt
 
-    def _query(self, o, d, tm, any_hit: bool, counters: bool, sort: bool = False) -> dict:
-        walk = query_fast if self.method == "fast" else query
+    def _query(self, o, d, tm, any_hit: bool, counters: bool, sort: bool = False,
+               refill: bool = False) -> dict:
+        if refill and self.method != "fast":
+            raise ValueError(f"refill: only method 'fast' refills its lanes; this structure "
+                             f"is {self.method!r}")
+
+        def walk(data, o, d, tm, any_hit, counters):
+            if self.method != "fast":
+                return query(data, o, d, tm, any_hit=any_hit, counters=counters)
+            return query_fast(data, o, d, tm, any_hit, counters,
+                              lanes=refill_lanes(dr.width(o)) if refill else None)
         if not sort or dr.width(o) < 2:
             return walk(self, o, d, tm, any_hit=any_hit, counters=counters)
         perm = self.ray_order(o, d)

@@ -41,15 +41,16 @@ was active in: what the time follows).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, is_dataclass
 
 import drjit as dr
 
 from .cube import dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face, to_face
 from .occupancy import wanted_bits
 from .variant import types
-from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, depth_interval, frustum_exit,
-                   if_, next_face, start, examine_candidate)
+from .triangle import ray_setup
+from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, Start, depth_interval,
+                   examine_candidate, frustum_exit, if_, next_face, start)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -110,197 +111,216 @@ class FastState:
     counters: FastCounters | None = None
 
 
-def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
+def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | None = None):
     """As :func:`.walk.query`, for an :class:`~apit_drjit.accel.Accel` of method ``fast``;
-    with ``counters`` also ``iterations``."""
+    with ``counters`` also ``iterations``.
+
+    ``lanes``: None traces one ray per lane (the form that can sit inside a symbolic loop).
+    An int runs ``lanes`` lanes that take rays from a shared queue (:func:`_refill`): a lane
+    whose ray is done writes its answer and starts the next ray at once, so SIMD packets stay
+    full instead of idling behind their slowest ray. The same answers; the rays must be
+    evaluated arrays (not inside a symbolic loop).
+    """
     n = data.resolution
     opts = data.fast
     skip = opts.skip
     sorted_lists = opts.sorted_lists
     top = data.occupancy.top if skip else 0
-    st = start(data, o, d, tmax, any_hit)
-    q0, rs = st.q0, st.rs
-    tb0, tb1 = st.tb0, st.tb1
     cap = 12 * n + 16
     half = data.lists.half
-    width = dr.width(st.best_t)
 
-    f = dominant_face(st.q_start)
-    i, j = pixel_of_face(st.q_start, f, n)
-    x0, y0, z0 = to_face(q0, f)
-    xd, yd, zd = to_face(d, f)
-    s0 = FastState(
-        active=st.active, f=f, i=i, j=j, lvl=dr.zeros(T.UInt32, width), t_in=T.Float(st.t_start),
-        x0=x0, y0=y0, z0=z0, xd=xd, yd=yd, zd=zd, loaded=dr.zeros(T.Bool, width),
-        t_out=dr.zeros(T.Float, width), m_out=dr.zeros(T.UInt32, width),
-        node=dr.full(T.Int32, -1, width), from_=dr.zeros(T.UInt32, width),
-        fcur=dr.zeros(T.UInt32, width), fend=dr.zeros(T.UInt32, width),
-        mode=dr.zeros(T.UInt32, width), cand=dr.full(T.UInt32, NONE, width),
-        best_t=st.best_t, best_prim=st.best_prim, best_u=st.best_u, best_v=st.best_v,
-        pending_jump=st.pending_jump, steps=dr.zeros(T.UInt32, width),
-        capped=dr.zeros(T.Bool, width),
-        counters=FastCounters.zero(width) if counters else None)
+    def initial(st):
+        """The walk's state at the start of each ray of ``st``."""
+        width = dr.width(st.best_t)
+        f = dominant_face(st.q_start)
+        i, j = pixel_of_face(st.q_start, f, n)
+        x0, y0, z0 = to_face(st.q0, f)
+        xd, yd, zd = to_face(st.d, f)
+        return FastState(
+            active=st.active, f=f, i=i, j=j, lvl=dr.zeros(T.UInt32, width), t_in=T.Float(st.t_start),
+            x0=x0, y0=y0, z0=z0, xd=xd, yd=yd, zd=zd, loaded=dr.zeros(T.Bool, width),
+            t_out=dr.zeros(T.Float, width), m_out=dr.zeros(T.UInt32, width),
+            node=dr.full(T.Int32, -1, width), from_=dr.zeros(T.UInt32, width),
+            fcur=dr.zeros(T.UInt32, width), fend=dr.zeros(T.UInt32, width),
+            mode=dr.zeros(T.UInt32, width), cand=dr.full(T.UInt32, NONE, width),
+            best_t=st.best_t, best_prim=st.best_prim, best_u=st.best_u, best_v=st.best_v,
+            pending_jump=st.pending_jump, steps=dr.zeros(T.UInt32, width),
+            capped=dr.zeros(T.Bool, width),
+            counters=FastCounters.zero(width) if counters else None)
 
-    def tile_bounds(idx, lvl):
-        """Pixel range ``[a, b)`` of the tile of level ``lvl`` holding pixel ``idx``."""
-        a = (idx >> lvl) << lvl
-        b = dr.minimum(a + (T.UInt32(1) << lvl), n)
-        return a, b
+    def make_body(st):
+        """One iteration of the walk's loop for the rays ``st``."""
+        rs, tb0, tb1 = st.rs, st.tb0, st.tb1
 
-    def move(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
-             c0, best_t, a_i, b_i, a_j, b_j, t_exit, m):
-        """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``: stop,
-        or enter the neighbouring pixel (or jump the centre ball) and climb one level."""
-        jump = pending_jump & (t_exit >= tb0)
-        t_next = dr.select(jump, tb1, t_exit)
-        finished = (best_t <= t_next) | (~jump & ((m == 4) | (steps >= cap)))
-        capped = capped | (~jump & (m != 4) & (steps >= cap) & (best_t > t_next))
-        active = active & ~finished
-        go = ~finished
-        # The exit point in face coordinates gives the pixel along the exit border.
-        z_e = dr.fma(t_exit, zd, z0)
-        inv = dr.rcp(z_e)
-        pu = dr.clip(pixel_index_1d(dr.fma(t_exit, xd, x0) * inv, n), a_i, b_i - 1)
-        pv = dr.clip(pixel_index_1d(dr.fma(t_exit, yd, y0) * inv, n), a_j, b_j - 1)
-        # a_i - 1 wraps to 2^32 - 1 at the face border: ``inner`` tests it before use.
-        inner = ~jump & dr.select(m == 0, a_i > 0, dr.select(m == 1, b_i < n,
-                                                          dr.select(m == 2, a_j > 0, b_j < n)))
-        ni = dr.select(m == 0, a_i - 1, dr.select(m == 1, b_i, pu))
-        nj = dr.select(m == 2, a_j - 1, dr.select(m == 3, b_j, pv))
-        i = dr.select(go & inner, ni, i)
-        j = dr.select(go & inner, nj, j)
+        def tile_bounds(idx, lvl):
+            """Pixel range ``[a, b)`` of the tile of level ``lvl`` holding pixel ``idx``."""
+            a = (idx >> lvl) << lvl
+            b = dr.minimum(a + (T.UInt32(1) << lvl), n)
+            return a, b
 
-        def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
-            return next_face(st, n, f, m, jump, t_exit)
+        def move(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
+                 c0, best_t, a_i, b_i, a_j, b_j, t_exit, m):
+            """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``: stop,
+            or enter the neighbouring pixel (or jump the centre ball) and climb one level."""
+            jump = pending_jump & (t_exit >= tb0)
+            t_next = dr.select(jump, tb1, t_exit)
+            finished = (best_t <= t_next) | (~jump & ((m == 4) | (steps >= cap)))
+            capped = capped | (~jump & (m != 4) & (steps >= cap) & (best_t > t_next))
+            active = active & ~finished
+            go = ~finished
+            # The exit point in face coordinates gives the pixel along the exit border.
+            z_e = dr.fma(t_exit, zd, z0)
+            inv = dr.rcp(z_e)
+            pu = dr.clip(pixel_index_1d(dr.fma(t_exit, xd, x0) * inv, n), a_i, b_i - 1)
+            pv = dr.clip(pixel_index_1d(dr.fma(t_exit, yd, y0) * inv, n), a_j, b_j - 1)
+            # a_i - 1 wraps to 2^32 - 1 at the face border: ``inner`` tests it before use.
+            inner = ~jump & dr.select(m == 0, a_i > 0, dr.select(m == 1, b_i < n,
+                                                              dr.select(m == 2, a_j > 0, b_j < n)))
+            ni = dr.select(m == 0, a_i - 1, dr.select(m == 1, b_i, pu))
+            nj = dr.select(m == 2, a_j - 1, dr.select(m == 3, b_j, pv))
+            i = dr.select(go & inner, ni, i)
+            j = dr.select(go & inner, nj, j)
 
-        f, i, j, x0, y0, z0, xd, yd, zd = if_(go & ~inner, cross_face, f, i, j,
-                                              x0, y0, z0, xd, yd, zd)
-        pending_jump = pending_jump & ~(go & jump)
-        t_in = dr.select(go, t_next, t_in)
-        lvl = dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl)
-        steps = steps + dr.select(go, 1, 0)
-        c0 = c0 + dr.select(go, 1, 0)
-        return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
-                c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
+            def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
+                return next_face(st, n, f, m, jump, t_exit)
 
-    def advance(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                from_, pending_jump, steps, capped, c0, best_t):
-        """Section 1, for the lanes with nothing left to examine (a real branch: packets
-        whose lanes are all busy skip it)."""
-        leave = T.Bool(loaded)
-        look = ~loaded
-        lvl = dr.select(leave, 0, lvl)
-        a_i, b_i = tile_bounds(i, lvl)
-        a_j, b_j = tile_bounds(j, lvl)
-        u0, _ = pixel_bounds(a_i, n)
-        _, u1 = pixel_bounds(b_i - 1, n)
-        v0, _ = pixel_bounds(a_j, n)
-        _, v1 = pixel_bounds(b_j - 1, n)
-        t_exit, m = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
-        t_exit = dr.select(leave, t_out, t_exit)
-        m = dr.select(leave, m_out, m)
-        pixel = (f * n + j) * n + i
-        lo, hi = depth_interval(data, t_in, t_exit, best_t, z0, zd)
-        if skip:
-            occ = data.occupancy
-            m_l = (T.UInt32(n - 1) >> lvl) + 1
-            tile = (dr.gather(T.UInt32, occ.level_offset, lvl, look)
-                    + (f * m_l + (j >> lvl)) * m_l + (i >> lvl))
-            tlo = dr.gather(T.Float, occ.lo, tile, look)
-            thi = dr.gather(T.Float, occ.hi, tile, look)
-            bits = dr.gather(T.UInt32, occ.masks, tile, look)
-            empty = look & ((tlo > hi) | (thi < lo) | ((bits & wanted_bits(lo, hi, tlo, thi)) == 0))
-        else:
-            plo = dr.gather(T.Float, data.pixels.wlo, pixel, look)
-            phi = dr.gather(T.Float, data.pixels.whi, pixel, look)
-            empty = look & ((plo > hi) | (phi < lo))
-        descend = look & ~empty & (lvl > 0)
-        enter = look & ~empty & (lvl == 0)
-        moving = leave | empty
-        (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped, c0,
-         *_) = if_(moving, move, active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd,
-                   pending_jump, steps, capped, c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
-        lvl = dr.select(descend, lvl - 1, lvl)
-        loaded = dr.select(leave, False, dr.select(enter, True, loaded))
-        t_out = dr.select(enter, t_exit, t_out)
-        m_out = dr.select(enter, m, m_out)
-        node = dr.select(enter, dr.gather(T.Int32, data.trees.entry, pixel, enter), node)
-        from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
-        return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                from_, pending_jump, steps, capped, c0, best_t)
+            f, i, j, x0, y0, z0, xd, yd, zd = if_(go & ~inner, cross_face, f, i, j,
+                                                  x0, y0, z0, xd, yd, zd)
+            pending_jump = pending_jump & ~(go & jump)
+            t_in = dr.select(go, t_next, t_in)
+            lvl = dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl)
+            steps = steps + dr.select(go, 1, 0)
+            c0 = c0 + dr.select(go, 1, 0)
+            return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
+                    c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
 
-    def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
-        """One move of the stackless pre-order walk (parent links) of a pixel's PIT; on
-        arrival at a node, its list and stop rule."""
-        ok = node >= 0
-        nd = dr.gather(T.Float, data.trees.disc, node, ok)
-        L = dr.gather(T.Int32, data.trees.left, node, ok)
-        R = dr.gather(T.Int32, data.trees.right, node, ok)
-        P = dr.gather(T.Int32, data.trees.parent, node, ok)
-        go_l = (lo < nd) & (L >= 0)
-        go_r = (hi > nd) & (R >= 0)
-        arrive = ok & (from_ == FROM_PARENT)
-        b0 = dr.gather(T.UInt32, data.trees.frag_begin, node, arrive)
-        cnt = dr.gather(T.UInt32, data.trees.frag_count, node, arrive)
-        if sorted_lists:
-            above = lo > nd
-            below = hi < nd
-            b0 = dr.select(above, b0 + half, b0)
-            mode = dr.select(arrive, dr.select(below, T.UInt32(SCAN_BELOW),
-                                               dr.select(above, T.UInt32(SCAN_ABOVE),
-                                                         T.UInt32(SCAN_ALL))), mode)
-        fcur = dr.select(arrive, b0, fcur)
-        fend = dr.select(arrive, b0 + cnt, fend)
-        c1 = c1 + dr.select(arrive, 1, 0)
-        down_l = arrive & go_l
-        down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
-        up = ~down_l & ~down_r
-        pl = dr.gather(T.Int32, data.trees.left, P, up & (P >= 0))
-        new_node = dr.select(down_l, L, dr.select(down_r, R, P))
-        new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
-                             T.UInt32(FROM_PARENT))
-        return new_node, new_from, fcur, fend, mode, lo, hi, c1
+        def advance(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
+                    from_, pending_jump, steps, capped, c0, best_t):
+            """Section 1, for the lanes with nothing left to examine (a real branch: packets
+            whose lanes are all busy skip it)."""
+            leave = T.Bool(loaded)
+            look = ~loaded
+            lvl = dr.select(leave, 0, lvl)
+            a_i, b_i = tile_bounds(i, lvl)
+            a_j, b_j = tile_bounds(j, lvl)
+            u0, _ = pixel_bounds(a_i, n)
+            _, u1 = pixel_bounds(b_i - 1, n)
+            v0, _ = pixel_bounds(a_j, n)
+            _, v1 = pixel_bounds(b_j - 1, n)
+            t_exit, m = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
+            t_exit = dr.select(leave, t_out, t_exit)
+            m = dr.select(leave, m_out, m)
+            pixel = (f * n + j) * n + i
+            lo, hi = depth_interval(data, t_in, t_exit, best_t, z0, zd)
+            if skip:
+                occ = data.occupancy
+                m_l = (T.UInt32(n - 1) >> lvl) + 1
+                tile = (dr.gather(T.UInt32, occ.level_offset, lvl, look)
+                        + (f * m_l + (j >> lvl)) * m_l + (i >> lvl))
+                tlo = dr.gather(T.Float, occ.lo, tile, look)
+                thi = dr.gather(T.Float, occ.hi, tile, look)
+                bits = dr.gather(T.UInt32, occ.masks, tile, look)
+                empty = look & ((tlo > hi) | (thi < lo) | ((bits & wanted_bits(lo, hi, tlo, thi)) == 0))
+            else:
+                plo = dr.gather(T.Float, data.pixels.wlo, pixel, look)
+                phi = dr.gather(T.Float, data.pixels.whi, pixel, look)
+                empty = look & ((plo > hi) | (phi < lo))
+            descend = look & ~empty & (lvl > 0)
+            enter = look & ~empty & (lvl == 0)
+            moving = leave | empty
+            (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped, c0,
+             *_) = if_(moving, move, active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd,
+                       pending_jump, steps, capped, c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
+            lvl = dr.select(descend, lvl - 1, lvl)
+            loaded = dr.select(leave, False, dr.select(enter, True, loaded))
+            t_out = dr.select(enter, t_exit, t_out)
+            m_out = dr.select(enter, m, m_out)
+            node = dr.select(enter, dr.gather(T.Int32, data.trees.entry, pixel, enter), node)
+            from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
+            return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
+                    from_, pending_jump, steps, capped, c0, best_t)
 
-    def body(s: FastState):
-        if counters:
-            s.counters.iterations = s.counters.iterations + dr.select(s.active, 1, 0)
-        c0 = s.counters.frusta if counters else T.UInt32(0)
-        c1 = s.counters.nodes if counters else T.UInt32(0)
+        def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
+            """One move of the stackless pre-order walk (parent links) of a pixel's PIT; on
+            arrival at a node, its list and stop rule."""
+            ok = node >= 0
+            nd = dr.gather(T.Float, data.trees.disc, node, ok)
+            L = dr.gather(T.Int32, data.trees.left, node, ok)
+            R = dr.gather(T.Int32, data.trees.right, node, ok)
+            P = dr.gather(T.Int32, data.trees.parent, node, ok)
+            go_l = (lo < nd) & (L >= 0)
+            go_r = (hi > nd) & (R >= 0)
+            arrive = ok & (from_ == FROM_PARENT)
+            b0 = dr.gather(T.UInt32, data.trees.frag_begin, node, arrive)
+            cnt = dr.gather(T.UInt32, data.trees.frag_count, node, arrive)
+            if sorted_lists:
+                above = lo > nd
+                below = hi < nd
+                b0 = dr.select(above, b0 + half, b0)
+                mode = dr.select(arrive, dr.select(below, T.UInt32(SCAN_BELOW),
+                                                   dr.select(above, T.UInt32(SCAN_ABOVE),
+                                                             T.UInt32(SCAN_ALL))), mode)
+            fcur = dr.select(arrive, b0, fcur)
+            fend = dr.select(arrive, b0 + cnt, fend)
+            c1 = c1 + dr.select(arrive, 1, 0)
+            down_l = arrive & go_l
+            down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
+            up = ~down_l & ~down_r
+            pl = dr.gather(T.Int32, data.trees.left, P, up & (P >= 0))
+            new_node = dr.select(down_l, L, dr.select(down_r, R, P))
+            new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
+                                 T.UInt32(FROM_PARENT))
+            return new_node, new_from, fcur, fend, mode, lo, hi, c1
 
-        # --- 1. Move, descend or enter a pixel ---
-        idle = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node < 0)
-        (s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd, s.zd, s.loaded,
-         s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped, c0, _) = if_(
-            idle, advance, s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd,
-            s.zd, s.loaded, s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped,
-            c0, s.best_t)
-        lo, hi = depth_interval(data, s.t_in, s.t_out, s.best_t, s.z0, s.zd)
+        def body(s: FastState):
+            if counters:
+                s.counters.iterations = s.counters.iterations + dr.select(s.active, 1, 0)
+            c0 = s.counters.frusta if counters else T.UInt32(0)
+            c1 = s.counters.nodes if counters else T.UInt32(0)
 
-        # --- 2. One move of the pixel's tree walk ---
-        tstep = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node >= 0)
-        s.node, s.from_, s.fcur, s.fend, s.mode, _, _, c1 = if_(
-            tstep, tree_step, s.node, s.from_, s.fcur, s.fend, s.mode, lo, hi, c1)
+            # --- 1. Move, descend or enter a pixel ---
+            idle = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node < 0)
+            (s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd, s.zd, s.loaded,
+             s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped, c0, _) = if_(
+                idle, advance, s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd,
+                s.zd, s.loaded, s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped,
+                c0, s.best_t)
+            lo, hi = depth_interval(data, s.t_in, s.t_out, s.best_t, s.z0, s.zd)
 
-        # --- 3. Examine one fragment ---
-        has = s.active & (s.cand == NONE) & (s.fcur < s.fend)
-        wlo = dr.gather(T.Float, data.frags.wmin, s.fcur, has)
-        whi = dr.gather(T.Float, data.frags.wmax, s.fcur, has)
-        overlap = has & (wlo <= hi) & (whi >= lo)
-        if sorted_lists:
-            stop = has & (((s.mode == SCAN_BELOW) & (wlo > hi)) | ((s.mode == SCAN_ABOVE) & (whi < lo)))
-        else:
-            stop = T.Bool(False)
-        s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frags.tri, s.fcur, overlap), s.cand)
-        s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
-        if counters:
-            s.counters.frusta, s.counters.nodes = c0, c1
-            s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)
-            s.counters.tests = s.counters.tests + dr.select(overlap, 1, 0)
+            # --- 2. One move of the pixel's tree walk ---
+            tstep = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node >= 0)
+            s.node, s.from_, s.fcur, s.fend, s.mode, _, _, c1 = if_(
+                tstep, tree_step, s.node, s.from_, s.fcur, s.fend, s.mode, lo, hi, c1)
 
-        # --- 4. Watertight triangle test on the candidate ---
-        return (examine_candidate(data, rs, s, any_hit),)
+            # --- 3. Examine one fragment ---
+            has = s.active & (s.cand == NONE) & (s.fcur < s.fend)
+            wlo = dr.gather(T.Float, data.frags.wmin, s.fcur, has)
+            whi = dr.gather(T.Float, data.frags.wmax, s.fcur, has)
+            overlap = has & (wlo <= hi) & (whi >= lo)
+            if sorted_lists:
+                stop = has & (((s.mode == SCAN_BELOW) & (wlo > hi)) | ((s.mode == SCAN_ABOVE) & (whi < lo)))
+            else:
+                stop = T.Bool(False)
+            s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frags.tri, s.fcur, overlap), s.cand)
+            s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
+            if counters:
+                s.counters.frusta, s.counters.nodes = c0, c1
+                s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)
+                s.counters.tests = s.counters.tests + dr.select(overlap, 1, 0)
 
-    (out,) = dr.while_loop((s0,), lambda s: s.active, body)
+            # --- 4. Watertight triangle test on the candidate ---
+            return (examine_candidate(data, rs, s, any_hit),)
+
+        return body
+
+    if lanes is None:
+        st = start(data, o, d, tmax, any_hit)
+        (out,) = dr.while_loop((initial(st),), lambda s: s.active, make_body(st))
+        return _results(out, counters)
+    return _refill(data, o, d, tmax, any_hit, counters, int(lanes), initial, make_body)
+
+
+def _results(out: FastState, counters: bool) -> dict:
     miss = out.best_prim == NONE
     res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
                v=out.best_v, capped=out.capped)
@@ -309,3 +329,128 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool):
         res.update(frusta=c.frusta, nodes=c.nodes, fragments=c.fragments, tests=c.tests,
                    iterations=c.iterations)
     return res
+
+
+@dataclass
+class RayCarry:
+    """What the refill loop carries per lane of its ray (:func:`_refill`)."""
+    o: object
+    d: object
+    t_c: object
+    perp: object
+    tb0: object
+    tb1: object
+
+
+def _select(mask, new, old):
+    """Lane-wise ``new`` where ``mask``, else ``old``, through nested dataclasses (None and
+    Python values are taken from ``old``)."""
+    if old is None or isinstance(old, (bool, int, float)):
+        return old
+    if is_dataclass(old):
+        return type(old)(**{f.name: _select(mask, getattr(new, f.name), getattr(old, f.name))
+                            for f in fields(old)})
+    return dr.select(mask, new, old)
+
+
+def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial, make_body):
+    """The walk with ray refill: ``lanes`` lanes, each taking the next ray of a shared queue
+    (``dr.scatter_inc`` on a counter) whenever its ray is done, in one symbolic loop.
+
+    Per iteration: lanes whose ray is done write its answer (``dr.scatter`` at the ray's
+    index) and take the next one (its :func:`.walk.start` and initial state, in a branch
+    that packets without such a lane skip); then one iteration of the walk. A lane leaves
+    the loop when the queue is empty. Dr.Jit's LLVM backend runs each packet's loop to the
+    end before the next packet of its block, so the first packet of each work block drains
+    the queue with full lanes and the others find it empty (:func:`refill_lanes`). Every
+    ray is traced by
+    the same state machine from the same initial state, so the answers are those of the
+    one-ray-per-lane walk.
+    """
+    dr.eval(o, d, tmax)
+    rays = dr.width(o)
+    counter = dr.opaque(T.UInt32, 0, 1)
+    out = dict(t=dr.full(T.Float, INF, rays), prim=dr.full(T.UInt32, NONE, rays),
+               u=dr.zeros(T.Float, rays), v=dr.zeros(T.Float, rays),
+               capped=dr.zeros(T.Bool, rays))
+    names = ("frusta", "nodes", "fragments", "tests", "iterations")
+    if counters:
+        out.update({k: dr.zeros(T.UInt32, rays) for k in names})
+    dr.eval(out, counter)
+
+    # Every lane starts without a ray (an invalid dummy: NaN tmax) and takes one at once.
+    zero = dr.zeros(T.Array3f, lanes)
+    st0 = start(data, zero, zero + T.Array3f(1.0, 0.0, 0.0), dr.full(T.Float, float("nan"), lanes),
+                any_hit)
+    s0 = initial(st0)
+    ray0 = dr.full(T.UInt32, NONE, lanes)
+    alive0 = dr.full(T.Bool, True, lanes)
+
+    # The loop carries of each ray only what the walk reads and cannot recompute exactly:
+    # the ray and its centre-ball crossing. The triangle-test setup and q0 are recomputed
+    # by the same operations, so they are bit for bit the ones the one-ray-per-lane walk uses.
+    def carried(st):
+        return RayCarry(st.rs.o, st.d, st.t_c, st.perp, st.tb0, st.tb1)
+
+    def rays_of(c):
+        return Start(q0=c.o - data.center_o, d=c.d, valid=None, rs=ray_setup(c.o, c.d),
+                     active=None, best_t=None, best_prim=None, best_u=None, best_v=None,
+                     t_c=c.t_c, perp=c.perp, tb0=c.tb0, tb1=c.tb1, pending_jump=None,
+                     q_start=None, t_start=None)
+
+    def body(s, c, ray, alive):
+        done = alive & ~s.active
+
+        def finish_and_take(s, c, ray, alive):
+            """Lanes whose ray is done: write its answer, take the next ray of the queue
+            (its start and initial state), or leave when the queue is empty."""
+            wrote = done & (ray != NONE)
+            miss = s.best_prim == NONE
+            dr.scatter(out["t"], dr.select(miss, INF, s.best_t), ray, wrote)
+            dr.scatter(out["prim"], s.best_prim, ray, wrote)
+            dr.scatter(out["u"], s.best_u, ray, wrote)
+            dr.scatter(out["v"], s.best_v, ray, wrote)
+            dr.scatter(out["capped"], s.capped, ray, wrote)
+            if counters:
+                for k in names:
+                    dr.scatter(out[k], getattr(s.counters, k), ray, wrote)
+            nxt = dr.scatter_inc(counter, T.UInt32(0), done)
+            got = done & (nxt < rays)
+            ray = dr.select(done, dr.select(got, nxt, T.UInt32(NONE)), ray)
+            alive = alive & ~(done & ~got)
+            o_n = dr.gather(T.Array3f, o, ray, got)
+            d_n = dr.gather(T.Array3f, d, ray, got)
+            tm_n = dr.gather(T.Float, tmax, ray, got)
+            st_n = start(data, o_n, d_n, tm_n, any_hit)
+            return _select(got, initial(st_n), s), _select(got, carried(st_n), c), ray, alive
+
+        s, c, ray, alive = dr.if_stmt(args=(s, c, ray, alive), cond=done,
+                                      true_fn=finish_and_take, false_fn=lambda *a: a)
+        (s,) = make_body(rays_of(c))(s)
+        return s, c, ray, alive
+
+    dr.while_loop((s0, carried(st0), ray0, alive0), lambda s, c, ray, alive: alive, body,
+                  label="apit fast walk (refill)")
+    dr.eval(out)
+    return out
+
+
+#: Fewer rays than this are traced one per lane even when refill is asked for: below it the
+#: refill loop's own cost (a branch and about 30 more loop variables per lane) exceeded what
+#: full packets saved (measured 2026-12-16, Buddha box, surface rays: 64 rays 0.88 ms plain
+#: against 1.38 ms refilled; 1,000 rays 3.0 against 2.9 ms; 4,000 rays 10.4 against 6.6 ms).
+REFILL_MIN_RAYS = 1024
+
+
+def refill_lanes(rays: int) -> int | None:
+    """Lanes for :func:`_refill`, or None (trace one ray per lane) below
+    :data:`REFILL_MIN_RAYS`. On the LLVM backend one lane per ray: each work block's first
+    packet then drains the shared queue with full lanes (measured: as fast as the thread
+    count times the block size at up to 16,000 rays, faster at 50,000); on CUDA enough
+    threads to fill the GPU, at most one per ray."""
+    rays = int(rays)
+    if rays < REFILL_MIN_RAYS:
+        return None
+    if dr.backend_v(T.Float) == dr.JitBackend.LLVM:
+        return rays
+    return min(rays, 1 << 18)

@@ -9,11 +9,13 @@ within a run; the date of each record is kept):
   ``fast`` with all its ideas on, with each one off (``fast -skip``: no tile skipping;
   ``fast -lists``: node lists scanned whole), with both off, and ``fast`` on rays sorted
   by (direction octant, origin pixel) before the query (``fast +sorted``, the sort's own
-  time excluded: it is what a wavefront integrator would pay once per bounce).
+  time excluded: it is what a wavefront integrator would pay once per bounce), and ``fast``
+  with lane refill (``fast +refill``: lanes take the next ray of a shared queue as soon as
+  theirs is done, :func:`apit_drjit.walk_fast._refill`; for evaluated batches of rays).
 * ``scaling``: an icosphere of growing level (20 * 4^level triangles, radius 0.35) inside a
   closed box [-1, 1]^3, the centre at (0.6, 0.5, 0.55) outside the sphere, 100,000
-  incoherent rays (uniform origins inside the box, uniform directions); ``pit``, ``fast``
-  and Embree: Mrays/s, build time (second build, after a compiling one), bytes, counters.
+  incoherent rays (uniform origins inside the box, uniform directions); ``pit``, ``fast``,
+  ``fast +refill`` and Embree: Mrays/s, build time (second build, after a compiling one), bytes, counters.
 
 Timing: :func:`bench_queries.timed` (warm-up call, then the median of ``--repeats`` calls,
 ``dr.eval`` + ``dr.sync_thread``). Results: ``reports/bench_fast.json`` (records written as
@@ -48,6 +50,7 @@ VARIANTS = {  # name -> build arguments (None: Mitsuba's Embree)
     "fast -lists": dict(method="fast", fast=FastOptions(sorted_lists=False)),
     "fast -skip -lists": dict(method="fast", fast=FastOptions(skip=False, sorted_lists=False)),
     "fast +sorted": dict(method="fast"),
+    "fast +refill": dict(method="fast"),
 }
 LEVELS = (5, 6, 7, 8)
 
@@ -101,7 +104,8 @@ def measure(V, F, center, n: int, sets: dict, variants, repeats: int, label: dic
                 cnt = {}
             else:
                 O, D, TM = T.Array3f(o.T), T.Array3f(d.T), T.Float(tm)
-                _, comp, runs = timed(query_call(acc, query, O, D, TM), repeats)
+                _, comp, runs = timed(query_call(acc, query, O, D, TM,
+                                                 refill=name.endswith("+refill")), repeats)
                 counted = (acc.occluded_counted(O, D, TM)[1] if query == "occluded"
                            else acc.intersect(O, D, TM, counters=True).counters)
                 cnt = {k: float(np.mean(np.asarray(v))) for k, v in counted.items()}
@@ -145,7 +149,7 @@ def scaling(args, rec):
                     closed=True)
         o, d, tmax = raysets.random_inside((V, F, info), args.rays, 0, args.resolution)
         measure(V, F, center, args.resolution, {"incoherent": (o, d, tmax, "intersect")},
-                ["mitsuba", "pit", "fast"], args.repeats,
+                ["mitsuba", "pit", "fast", "fast +refill"], args.repeats,
                 dict(study="scaling", scene=f"icosphere level {level}"), rec)
 
 
@@ -191,7 +195,7 @@ def markdown(rec: Records, meta: dict) -> str:
     sc = [r for r in items if r["study"] == "scaling"]
     if sc:
         out += ["## Scaling with depth complexity", ""]
-        order = ["mitsuba", "pit", "fast"]
+        order = ["mitsuba", "pit", "fast", "fast +refill"]
         table(sorted(sc, key=lambda r: (r["triangles"], order.index(r["method"]))), "scaling")
         out += ["Throughput at the largest scene as a fraction of the same method's at the "
                 "smallest; fragments examined per triangle test at the largest:", "",
@@ -219,22 +223,26 @@ def targets(items) -> list:
         r = idx.get((study, scene, rs, m))
         return None if r is None else (r[key] if key in r else r["mean_counters"].get(key))
 
-    for rs in ("incoherent", "surface"):
-        f, e = get("ablation", "bunny", rs, "fast"), get("ablation", "bunny", rs, "mitsuba")
-        if f and e:
-            rows.append((f"`fast` / Embree, bunny box, {rs} rays", ">= 0.2", f / e))
-    for rs in ("incoherent", "surface", "shadow"):
-        f, p = get("ablation", "bunny", rs, "fast"), get("ablation", "bunny", rs, "pit")
-        if f and p:
-            rows.append((f"`fast` / `pit`, bunny box, {rs} rays", ">= 3", f / p))
-    sc = sorted((r for r in items if r["study"] == "scaling" and r["method"] == "fast"),
-                key=lambda r: r["triangles"])
-    if len(sc) >= 2:
-        rows.append((f"`fast` throughput at {sc[-1]['triangles']:,} / at {sc[0]['triangles']:,} "
-                     "triangles", ">= 0.5", sc[-1]["mrays_per_s"] / sc[0]["mrays_per_s"]))
-        c = sc[-1]["mean_counters"]
-        rows.append((f"`fast` fragments examined / triangle tests at {sc[-1]['triangles']:,}",
-                     "<= 4", c["fragments"] / c["tests"] if c.get("tests") else float("inf")))
+    # Each target for `fast` as one ray per lane (the form inside the megakernel) and with
+    # lane refill (evaluated batches: the wavefront form, these ray sets).
+    for m in ("fast", "fast +refill"):
+        for rs in ("incoherent", "surface"):
+            f, e = get("ablation", "bunny", rs, m), get("ablation", "bunny", rs, "mitsuba")
+            if f and e:
+                rows.append((f"`{m}` / Embree, bunny box, {rs} rays", ">= 0.2", f / e))
+        for rs in ("incoherent", "surface", "shadow"):
+            f, p = get("ablation", "bunny", rs, m), get("ablation", "bunny", rs, "pit")
+            if f and p:
+                rows.append((f"`{m}` / `pit`, bunny box, {rs} rays", ">= 3", f / p))
+        sc = sorted((r for r in items if r["study"] == "scaling" and r["method"] == m),
+                    key=lambda r: r["triangles"])
+        if len(sc) >= 2:
+            rows.append((f"`{m}` throughput at {sc[-1]['triangles']:,} / at "
+                         f"{sc[0]['triangles']:,} triangles", ">= 0.5",
+                         sc[-1]["mrays_per_s"] / sc[0]["mrays_per_s"]))
+            c = sc[-1]["mean_counters"]
+            rows.append((f"`{m}` fragments examined / triangle tests at {sc[-1]['triangles']:,}",
+                         "<= 4", c["fragments"] / c["tests"] if c.get("tests") else float("inf")))
     if not rows:
         return []
     out = ["## Targets", "", "| target | wanted | measured | |", "|---|---:|---:|---|"]

@@ -38,8 +38,15 @@ from apit_ref import meshes, raysets
 from apit_ref.embree import EmbreeReference
 
 REPORTS = Path(__file__).resolve().parents[1] / "reports"
-#: Structure methods timed (``apit_drjit.build(method=...)``): the paper's two and ``fast``.
-METHODS = ("abuffer", "pit", "fast")
+#: Structure methods timed (``apit_drjit.build(method=...)``): the paper's two and ``fast``;
+#: ``fast+refill`` is ``fast`` queried with lane refill (``Accel.intersect(..., refill=True)``,
+#: for evaluated ray batches: the wavefront integrator, these sets).
+METHODS = ("abuffer", "pit", "fast", "fast+refill")
+
+
+def build_method(method: str) -> str:
+    """The ``apit_drjit.build`` method of a timed method name."""
+    return method.split("+")[0]
 RAY_SETS = {  # name in the report -> (family, query)
     "incoherent": ("random_inside", "intersect"),
     "primary": ("from_center", "intersect"),
@@ -57,14 +64,17 @@ def machine() -> str:
     return f"{cpu_model()}, {os.cpu_count()} threads, {platform.system()} {platform.release()}"
 
 
-def query_call(acc, query: str, O, D, TM):
+def query_call(acc, query: str, O, D, TM, refill: bool = False):
     """A function that runs one evaluated, synchronised query (``"intersect"``: closest hit,
-    ``"occluded"``: any hit) of all rays through ``acc``: what the benchmarks time."""
+    ``"occluded"``: any hit) of all rays through ``acc``: what the benchmarks time.
+    ``refill``: with lane refill (method ``fast``)."""
+    kw = {"refill": True} if refill else {}
+
     def fn():
         if query == "occluded":
-            dr.eval(acc.occluded(O, D, TM))
+            dr.eval(acc.occluded(O, D, TM, **kw))
         else:
-            h = acc.intersect(O, D, TM)
+            h = acc.intersect(O, D, TM, **kw)
             dr.eval(h.t, h.prim, h.u, h.v)
         dr.sync_thread()
     return fn
@@ -174,9 +184,9 @@ def main(argv=None):
                 todo = [s for s in sets if (mesh, s, method, n) not in done]
                 if not todo:
                     continue
-                ad.build(V, F, info["center"], resolution=n, method=method)  # compile
+                ad.build(V, F, info["center"], resolution=n, method=build_method(method))  # compiles
                 t0 = time.perf_counter()
-                acc = ad.build(V, F, info["center"], resolution=n, method=method)
+                acc = ad.build(V, F, info["center"], resolution=n, method=build_method(method))
                 build_ms = (time.perf_counter() - t0) * 1e3
                 for rs_name in todo:
                     o, d, tmax = sets[rs_name]
@@ -185,7 +195,9 @@ def main(argv=None):
                     O, D = ad.types().Array3f(o.T), ad.types().Array3f(d.T)
                     TM = tm if tmax is None else ad.types().Float(tm)
 
-                    first, comp, runs = timed(query_call(acc, query, O, D, TM), args.repeats)
+                    first, comp, runs = timed(query_call(acc, query, O, D, TM,
+                                                         refill=method.endswith("+refill")),
+                                              args.repeats)
                     if query == "occluded":
                         _, counted = acc.occluded_counted(O, D, TM)
                     else:
@@ -242,16 +254,19 @@ def write_markdown(path: Path, meta: dict, records: list):
               ">= 3 on incoherent, surface and shadow rays in the bunny box at N = 128); "
               "`x / mitsuba`: fraction of Mitsuba's Embree throughput (target for `fast` >= 0.2 "
               "on incoherent and surface rays in the bunny box at N = 128).", "",
-              "| mesh | rays | N | pit / abuffer | fast / pit | pit / mitsuba | fast / mitsuba | abuffer / mitsuba |",
-              "|---|---|---:|---:|---:|---:|---:|---:|"]
+              "`fast+refill`: `fast` with lane refill, for evaluated batches of rays.", "",
+              "| mesh | rays | N | pit / abuffer | fast / pit | fast+refill / pit | pit / mitsuba | "
+              "fast / mitsuba | fast+refill / mitsuba | abuffer / mitsuba |",
+              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (mesh, rs, method, n), v in sorted(idx.items()):
         if method != "pit":
             continue
         ab, ms = idx.get((mesh, rs, "abuffer", n)), idx.get((mesh, rs, "mitsuba", 0))
         fa = idx.get((mesh, rs, "fast", n))
+        fr = idx.get((mesh, rs, "fast+refill", n))
         f = lambda a, b: f"{a / b:.3g}" if a and b else ""  # noqa: E731
-        lines.append(f"| {mesh} | {rs} | {n} | {f(v, ab)} | {f(fa, v)} | {f(v, ms)} | {f(fa, ms)} | "
-                     f"{f(ab, ms)} |")
+        lines.append(f"| {mesh} | {rs} | {n} | {f(v, ab)} | {f(fa, v)} | {f(fr, v)} | "
+                     f"{f(v, ms)} | {f(fa, ms)} | {f(fr, ms)} | {f(ab, ms)} |")
     path.write_text("\n".join(lines) + "\n")
 
 

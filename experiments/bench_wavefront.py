@@ -125,9 +125,11 @@ def main(argv=None):
     ap.add_argument("--scenes", nargs="+", default=list(SCENES))
     ap.add_argument("--backends", nargs="+", default=list(BACKENDS))
     ap.add_argument("--fresh", action="store_true")
+    ap.add_argument("--out", default=str(REPORTS / "bench_wavefront.json"),
+                    help="records (the .md is written beside it)")
     args = ap.parse_args(argv)
-    rec = Records(REPORTS / "bench_wavefront.json", ("scene", "backend", "form"),
-                  fresh=args.fresh)
+    out = Path(args.out)
+    rec = Records(out, ("scene", "backend", "form"), fresh=args.fresh)
     meta = machine(mi.variant())
     try:
         for scene in args.scenes:
@@ -136,7 +138,7 @@ def main(argv=None):
                     for r in run(scene, b, args):
                         rec.add(r)
     finally:
-        (REPORTS / "bench_wavefront.md").write_text(markdown(rec, meta) + "\n")
+        out.with_suffix(".md").write_text(markdown(rec, meta) + "\n")
 
 
 if __name__ == "__main__":

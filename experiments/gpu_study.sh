@@ -37,7 +37,12 @@ echo "== pixel agreement of the paper scenes on $VARIANT =="
 APIT_VARIANT="$VARIANT" $PY experiments/paper_scenes.py --spp 4 --tag "$VARIANT" \
   ${GPU_STUDY_SCENE_ARGS:-} --out "${GPU_STUDY_REPORTS:-reports}" || echo "paper_scenes failed: rc $?"
 R="${GPU_STUDY_REPORTS:-reports}"
+echo "== megakernel against wavefront on $VARIANT =="
+APIT_VARIANT="$VARIANT" $PY experiments/bench_wavefront.py --scenes default paper_bunny \
+  --backends mitsuba apit_fast --out "$R/bench_wavefront_$VARIANT.json" \
+  || echo "bench_wavefront failed: rc $?"
 cat "$R/table1.md"
+[ -f "$R/bench_wavefront_$VARIANT.md" ] && cat "$R/bench_wavefront_$VARIANT.md"
 [ -f "$R/scenes_$VARIANT.json" ] && $PY - "$R/scenes_$VARIANT.json" <<'PY'
 import json, sys
 for r in json.load(open(sys.argv[1])):
@@ -50,5 +55,6 @@ if [ -n "${OUT:-}" ]; then
   suffix=$([ "$VARIANT" = llvm ] && echo "" || echo "_$VARIANT")
   cp "$R"/table1${suffix}.json "$R"/table1${suffix}_machine.json "$R"/table1.md "$OUT"/ 2>/dev/null
   cp "$R"/scenes_"$VARIANT".json "$OUT"/ 2>/dev/null
+  cp "$R"/bench_wavefront_"$VARIANT".json "$R"/bench_wavefront_"$VARIANT".md "$OUT"/ 2>/dev/null
   true
 fi

@@ -38,7 +38,7 @@ from apit_mitsuba.render import make_integrator  # noqa: E402
 from apit_mitsuba.render import render_progressive  # noqa: E402
 from apit_mitsuba.scenes import PAPER_SCENES, load_scene  # noqa: E402
 
-BACKENDS = ("mitsuba", "abuffer", "apit")
+BACKENDS = ("mitsuba", "abuffer", "apit", "apit_fast")
 UNEXPLAINED_RTOL = 1e-2
 DESCRIPTION = {
     "paper_bunny": "Stanford Bunny (4,968 triangles) in Fresnel glass between two perfect "

@@ -61,6 +61,11 @@ class IntersectionBackend:
     #: Closest-hit rays since the last reset that stopped at a step cap (0 without a cap).
     capped = 0
 
+    #: Set by the integrator's wavefront form: queries run outside any symbolic loop, on
+    #: evaluated rays, so a structure may use query forms that evaluate (the ``fast``
+    #: walk's lane refill). The loop forms leave it False.
+    evaluated_queries = False
+
     def reset_capped(self) -> None:
         """Start counting capped rays afresh (no-op without a cap)."""
 
@@ -297,12 +302,19 @@ class StructureBackend(IntersectionBackend):
 
     # --- Queries ------------------------------------------------------------------
 
+    def _query_kw(self) -> dict:
+        """Extra query arguments: lane refill for the ``fast`` walk where queries are
+        evaluated (:attr:`evaluated_queries`)."""
+        if self.evaluated_queries and getattr(self._accel, "method", None) == "fast":
+            return {"refill": True}
+        return {}
+
     def intersect(self, scene, ray, active, coherent=False):
         self._require()
         active = mi.Bool(active)
         # Inactive lanes get an empty interval: the walk stops before its first frustum.
         tmax = dr.select(active, ray.maxt, 0.0)
-        hits = self._accel.intersect(ray.o, ray.d, tmax)
+        hits = self._accel.intersect(ray.o, ray.d, tmax, **self._query_kw())
         return self._preliminary(scene, hits, active)
 
     def intersect_cost(self, scene, ray, active, coherent=False):
@@ -311,7 +323,7 @@ class StructureBackend(IntersectionBackend):
             return super().intersect_cost(scene, ray, active, coherent)
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        hits = self._accel.intersect(ray.o, ray.d, tmax, counters=True)
+        hits = self._accel.intersect(ray.o, ray.d, tmax, counters=True, **self._query_kw())
         cost = mi.UInt32(hits.counters["frusta"]) + mi.UInt32(hits.counters["fragments"])
         return self._preliminary(scene, hits, active), dr.select(active, cost, 0)
 
@@ -338,7 +350,7 @@ class StructureBackend(IntersectionBackend):
         self._require()
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax))
+        return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))
 
     def occluded_cost(self, scene, ray, active):
         self._require()
@@ -346,7 +358,7 @@ class StructureBackend(IntersectionBackend):
             return super().occluded_cost(scene, ray, active)
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        occ, cnt = self._accel.occluded_counted(ray.o, ray.d, tmax)
+        occ, cnt = self._accel.occluded_counted(ray.o, ray.d, tmax, **self._query_kw())
         cost = mi.UInt32(cnt["frusta"]) + mi.UInt32(cnt["fragments"])
         return active & mi.Bool(occ), dr.select(active, cost, 0)
 

@@ -160,7 +160,7 @@ def local_targets(html_text: str) -> tuple[list[str], list[str]]:
 
 #: How a section states when it was measured ("measured 2026-12-16 13:27 UTC", "Measured on
 #: 2026-12-16", "on 2026-12-16 15:41 UTC").
-_STATED = re.compile(r"\b(?:[Mm]easured(?: on)?|on) (\d{4}-\d{2}-\d{2}(?: \d{2}:\d{2}(?::\d{2})?)?"
+_STATED = re.compile(r"\b(?:[Mm]easured(?: on| between)?|on) (\d{4}-\d{2}-\d{2}(?: \d{2}:\d{2}(?::\d{2})?)?"
                      r"(?: UTC)?)")
 
 

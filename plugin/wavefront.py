@@ -20,14 +20,18 @@ rays. Only floating-point rounding may differ between the two kernels.
 
 Each query's answer is evaluated as soon as it is traced (``WhittedIntegrator._settled``),
 so the bounce's later kernels (the sampler's masked draws run at the film's full width)
-read it instead of tracing again. Measured on the 2-core CPU (2026-12-16,
-``experiments/bench_wavefront.py``, ``reports/bench_wavefront.md``), the form is slower
-than the megakernel there: Dr.Jit's LLVM backend already skips finished SIMD packets, and
-the wavefront pays kernel launches, full-width sampler draws and the round trips through
-memory. Sorting each bounce's live rays (direction octant, origin Morton code) before
-tracing, tried the same day on three scenes at 256^2 pixels, made a frame take 0.87-1.40x
-the time of the unsorted wavefront with ``apit_fast`` (longer on two scenes of three) and
-0.99-1.07x with ``mitsuba``; it bought nothing and was removed.
+read it instead of tracing again; and the backends are told their queries are evaluated
+(``IntersectionBackend.evaluated_queries``), so ``apit_fast`` refills its lanes
+(``Accel.intersect(..., refill=True)``), which the megakernel cannot.
+
+Measured on the 2-core CPU (2026-12-16, ``experiments/bench_wavefront.py``,
+``reports/bench_wavefront.md``): the form is slower than the megakernel there for
+``mitsuba`` (Dr.Jit's LLVM backend already skips finished SIMD packets, and each bounce
+pays launches, Python tracing, full-width sampler draws and memory round trips) and pays
+for the A-PIT backends only where bounces are expensive (the glass Buddha). Sorting each
+bounce's live rays (direction octant, origin Morton code) before tracing, tried the same
+day on three scenes, made a frame take 0.87-1.40x the time of the unsorted wavefront with
+``apit_fast`` and 0.99-1.07x with ``mitsuba``; it bought nothing and was removed.
 """
 from __future__ import annotations
 

@@ -229,6 +229,8 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         self._proxy = None      # (scene, tessellated copy) when tessellate > 0
         self.backend: IntersectionBackend = make_backend(
             self.backend_name, resolution=self.resolution, center=self.center)
+        # The wavefront form queries evaluated rays outside any symbolic loop.
+        self.backend.evaluated_queries = self.loop == "wavefront"
         self.plan: ScenePlan | None = None
 
     # --- Preparation (Python, before tracing) --------------------------------------------

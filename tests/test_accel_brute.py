@@ -17,13 +17,36 @@ from apit_ref import brute, meshes, raysets
 
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
-METHODS = ["pit", "abuffer", "fast", "fast_noskip", "fast_nolists"]
+METHODS = ["pit", "abuffer", "fast", "fast_noskip", "fast_nolists", "fast_refill"]
 #: build() arguments of each tested method ("fast_noskip" / "fast_nolists": the fast method
-#: with one of its ideas off, each of which must be exact alone).
+#: with one of its ideas off, each of which must be exact alone; "fast_refill": the fast
+#: method queried with lane refill, ``Accel.intersect(..., refill=True)``).
 BUILD_ARGS = {"pit": {"method": "pit"}, "abuffer": {"method": "abuffer"},
               "fast": {"method": "fast"},
               "fast_noskip": {"method": "fast", "fast": FastOptions(skip=False)},
-              "fast_nolists": {"method": "fast", "fast": FastOptions(sorted_lists=False)}}
+              "fast_nolists": {"method": "fast", "fast": FastOptions(sorted_lists=False)},
+              "fast_refill": {"method": "fast"}}
+
+
+class Refilled:
+    """An accelerator whose queries run with lane refill (everything else forwarded)."""
+
+    def __init__(self, accel):
+        self._accel = accel
+
+    def __getattr__(self, name):
+        return getattr(self._accel, name)
+
+    def intersect(self, o, d, tmax=float("inf"), **kw):
+        return self._accel.intersect(o, d, tmax, refill=True, **kw)
+
+    def occluded(self, o, d, tmax=float("inf"), **kw):
+        return self._accel.occluded(o, d, tmax, refill=True, **kw)
+
+
+def build_for(method, v, f, center, resolution):
+    accel = apit_drjit.build(v, f, center, resolution=resolution, **BUILD_ARGS[method])
+    return Refilled(accel) if method == "fast_refill" else accel
 RESOLUTIONS = [1, 7, 64]
 
 
@@ -121,8 +144,8 @@ def built(request):
     name, method, resolution = request.param
     scene = scene_of(name)
     v, f, info = scene
-    accel = _BUILDS.get(request.param, lambda: apit_drjit.build(
-        v, f, info["center"], resolution=resolution, **BUILD_ARGS[method]))
+    accel = _BUILDS.get(request.param, lambda: build_for(method, v, f, info["center"],
+                                                         resolution))
     return name, method, resolution, scene, accel
 
 
@@ -171,7 +194,7 @@ def test_drjit_arrays_and_counters(method):
     change no hit."""
     scene = scene_of("sphere_outside")
     v, f, info = scene
-    accel = apit_drjit.build(v, f, info["center"], resolution=7, **BUILD_ARGS[method])
+    accel = build_for(method, v, f, info["center"], 7)
     o, d, _ = raysets.random_inside(scene, 500, SEED, 7)
     Array3f = apit_drjit.types().Array3f
     h_np = accel.intersect(o, d)
@@ -199,3 +222,25 @@ def test_empty_and_single_ray_batches():
     np.testing.assert_allclose(np.asarray(h.v), [0.25], atol=1e-6)
     h = accel.intersect(np.array([[5, 5, 5]] * 3, np.float32), np.array([[1, 0, 0]] * 3, np.float32))
     assert np.asarray(h.prim).tolist() == [-1] * 3 and np.isinf(np.asarray(h.t)).all()
+
+
+def test_refill_traces_the_same_walk():
+    """Lane refill (lanes take the next ray of a shared queue) runs each ray through the same
+    state machine: hits, u, v and every per-ray counter equal the one-ray-per-lane walk's, on
+    more rays than a packet holds (so lanes do refill), closest and any hit."""
+    scene = scene_of("sphere_outside")
+    v, f, info = scene
+    accel = apit_drjit.build(v, f, info["center"], resolution=7, method="fast")
+    o, d, _ = raysets.random_inside(scene, 3000, SEED, 7)
+    a = accel.intersect(o, d, counters=True)
+    b = accel.intersect(o, d, counters=True, refill=True)
+    for x, y in ((a.t, b.t), (a.prim, b.prim), (a.u, b.u), (a.v, b.v)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert set(a.counters) == set(b.counters) and "iterations" in b.counters
+    for k in a.counters:
+        np.testing.assert_array_equal(np.asarray(a.counters[k]), np.asarray(b.counters[k]), k)
+    tm = np.full(len(o), 0.5, np.float32)
+    np.testing.assert_array_equal(np.asarray(accel.occluded(o, d, tm, refill=True)),
+                                  np.asarray(accel.occluded(o, d, tm)))
+    ref = brute.intersect(v, f, o, d)
+    np.testing.assert_array_equal(np.asarray(b.prim) >= 0, ref.hit)

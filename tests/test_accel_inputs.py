@@ -98,3 +98,13 @@ def test_fast_options_are_checked():
         apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "pit", fast=FastOptions())
     acc = apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "fast", fast=FastOptions(skip=False))
     assert acc.stats["fast"]["skip"] is False and acc.stats["fast"]["sorted_lists"] is True
+
+
+def test_refill_belongs_to_fast():
+    """Lane refill is the fast walk's; asked of another method it is an error naming both."""
+    v, f = meshes.single_triangle()
+    acc = apit_drjit.build(v, f, (0.1, 0.0, 0.0), 8, "pit")
+    o = np.array([[0.25, 0.25, 1.0]], np.float32)
+    d = np.array([[0.0, 0.0, -1.0]], np.float32)
+    with pytest.raises(ValueError, match="only method 'fast' refills.*'pit'"):
+        acc.intersect(o, d, refill=True)

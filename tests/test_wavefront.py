@@ -53,6 +53,11 @@ def test_wavefront_equals_megakernel_on_the_builtin_scene(backend):
     _assert_same(frames, f"default / {backend}")
     # Glass and mirrors: paths end at different depths, so the wavefront shrinks.
     assert len(frames["wavefront"][1].wavefront_sizes) >= 3
+    # The wavefront's evaluated queries let the fast walk refill its lanes; the megakernel's
+    # symbolic ones cannot.
+    if backend == "apit_fast":
+        assert frames["wavefront"][1].backend._query_kw() == {"refill": True}
+        assert frames["symbolic"][1].backend._query_kw() == {}
 
 
 @pytest.mark.parametrize("name", ["env_materials", "cornell", "instances"])
