@@ -109,3 +109,25 @@ def test_cli_renders_with_the_wavefront_loop(tmp_path):
         out[loop] = read_image(path)
     assert np.array_equal(out["symbolic"], out["wavefront"])
     assert cli_main(["render", "default", "--loop", "wavefront", "--split-depth", "1"]) == 2
+
+
+def test_wavefront_with_analytic_shapes_cutoff_and_options():
+    """The integrator's other options go through the wavefront unchanged: an analytic glass
+    sphere traced as a tessellated mesh, the paper's cut-off, exact Fresnel, no MIS."""
+    T = mi.ScalarTransform4f
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 45,
+                   "to_world": T().look_at(origin=[0, 1, 4], target=[0, 0.5, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 20, "height": 16,
+                            "rfilter": {"type": "box"}}},
+        "ball": {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.5,
+                 "bsdf": {"type": "dielectric"}},
+        "floor": {"type": "rectangle", "to_world": T().rotate([1, 0, 0], -90).scale(3),
+                  "bsdf": {"type": "diffuse", "reflectance": {"type": "checkerboard"}}},
+        "sky": {"type": "constant", "radiance": {"type": "rgb", "value": [0.6, 0.7, 0.9]}},
+        "sun": {"type": "point", "position": [1, 3, 2], "intensity": {"type": "rgb", "value": 8}},
+    })
+    frames = _frames(scene, "apit_fast", tessellate=1e-2, cutoff=6.0, fresnel="exact",
+                     mis=False)
+    _assert_same(frames, "tessellated sphere / apit_fast / cutoff")
