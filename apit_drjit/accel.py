@@ -209,16 +209,16 @@ class Accel:
             raise ValueError(f"refill: only method 'fast' refills its lanes; this structure "
                              f"is {self.method!r}")
 
-        def walk(data, o, d, tm, any_hit, counters):
+        def walk(o, d, tm):
             if self.method != "fast":
-                return query(data, o, d, tm, any_hit=any_hit, counters=counters)
-            return query_fast(data, o, d, tm, any_hit, counters,
+                return query(self, o, d, tm, any_hit=any_hit, counters=counters)
+            return query_fast(self, o, d, tm, any_hit, counters,
                               lanes=refill_lanes(dr.width(o)) if refill else None)
         if not sort or dr.width(o) < 2:
-            return walk(self, o, d, tm, any_hit=any_hit, counters=counters)
+            return walk(o, d, tm)
         perm = self.ray_order(o, d)
-        r = walk(self, dr.gather(T.Array3f, o, perm), dr.gather(T.Array3f, d, perm),
-                 dr.gather(T.Float, tm, perm), any_hit=any_hit, counters=counters)
+        r = walk(dr.gather(T.Array3f, o, perm), dr.gather(T.Array3f, d, perm),
+                 dr.gather(T.Float, tm, perm))
         out = {}
         for k, v in r.items():
             back = dr.empty(type(v), dr.width(o))

@@ -35,6 +35,10 @@ switch each idea off for measurement: without ``skip`` the walk moves pixel by p
 uses the pixel's exact depth bounds, as ``pit`` does; without ``sorted_lists`` each node's
 fragments are scanned whole, as ``pit`` does.
 
+Lane refill (``query_fast(..., lanes=...)``, :func:`_refill`; ``Accel.intersect(...,
+refill=True)``) runs the same loop with lanes that take the next ray of a shared queue when
+theirs is done, for evaluated ray batches.
+
 Counters: ``frusta`` (moves: tiles leapt and pixels left, the first frustum included),
 ``nodes``, ``fragments`` (examined), ``tests``, and ``iterations`` (loop iterations the ray
 was active in: what the time follows).
@@ -68,7 +72,7 @@ class FastCounters:
 
     @staticmethod
     def zero(width: int) -> "FastCounters":
-        return FastCounters(*(dr.zeros(T.UInt32, width) for _ in range(5)))
+        return FastCounters(*(dr.zeros(T.UInt32, width) for _ in fields(FastCounters)))
 
 
 @dataclass
@@ -321,13 +325,13 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
 
 
 def _results(out: FastState, counters: bool) -> dict:
+    """The walk's answers from its state: ``t`` (inf on a miss), ``prim``, ``u``, ``v``,
+    ``capped``, and with ``counters`` the per-ray counters."""
     miss = out.best_prim == NONE
     res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
                v=out.best_v, capped=out.capped)
     if counters:
-        c = out.counters
-        res.update(frusta=c.frusta, nodes=c.nodes, fragments=c.fragments, tests=c.tests,
-                   iterations=c.iterations)
+        res.update({f.name: getattr(out.counters, f.name) for f in fields(FastCounters)})
     return res
 
 
@@ -363,19 +367,19 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
     the loop when the queue is empty. Dr.Jit's LLVM backend runs each packet's loop to the
     end before the next packet of its block, so the first packet of each work block drains
     the queue with full lanes and the others find it empty (:func:`refill_lanes`). Every
-    ray is traced by
-    the same state machine from the same initial state, so the answers are those of the
-    one-ray-per-lane walk.
+    ray is traced by the same state machine from the same initial state, so the answers are
+    those of the one-ray-per-lane walk.
     """
     dr.eval(o, d, tmax)
     rays = dr.width(o)
     counter = dr.opaque(T.UInt32, 0, 1)
+    # The answers, per ray, as the one-ray-per-lane walk returns them (:func:`_results`); a
+    # lane writes its ray's entries when the ray is done.
     out = dict(t=dr.full(T.Float, INF, rays), prim=dr.full(T.UInt32, NONE, rays),
                u=dr.zeros(T.Float, rays), v=dr.zeros(T.Float, rays),
                capped=dr.zeros(T.Bool, rays))
-    names = ("frusta", "nodes", "fragments", "tests", "iterations")
     if counters:
-        out.update({k: dr.zeros(T.UInt32, rays) for k in names})
+        out.update({f.name: dr.zeros(T.UInt32, rays) for f in fields(FastCounters)})
     dr.eval(out, counter)
 
     # Every lane starts without a ray (an invalid dummy: NaN tmax) and takes one at once.
@@ -405,15 +409,8 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
             """Lanes whose ray is done: write its answer, take the next ray of the queue
             (its start and initial state), or leave when the queue is empty."""
             wrote = done & (ray != NONE)
-            miss = s.best_prim == NONE
-            dr.scatter(out["t"], dr.select(miss, INF, s.best_t), ray, wrote)
-            dr.scatter(out["prim"], s.best_prim, ray, wrote)
-            dr.scatter(out["u"], s.best_u, ray, wrote)
-            dr.scatter(out["v"], s.best_v, ray, wrote)
-            dr.scatter(out["capped"], s.capped, ray, wrote)
-            if counters:
-                for k in names:
-                    dr.scatter(out[k], getattr(s.counters, k), ray, wrote)
+            for k, value in _results(s, counters).items():
+                dr.scatter(out[k], value, ray, wrote)
             nxt = dr.scatter_inc(counter, T.UInt32(0), done)
             got = done & (nxt < rays)
             ray = dr.select(done, dr.select(got, nxt, T.UInt32(NONE)), ray)

@@ -32,14 +32,14 @@ import time
 from pathlib import Path
 
 import apit_drjit as ad  # first: chooses libLLVM
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
 from apit_drjit.accel import FastOptions
 from apit_ref import meshes, raysets
 from _study import Records, machine, machine_line
-from bench_queries import RAY_SETS, mitsuba_scene, query_call, timed
+from bench_queries import (RAY_SETS, meshes_in_boxes, mitsuba_query_call, mitsuba_scene,
+                           query_call, timed)
 
 REPORTS = Path(__file__).resolve().parents[1] / "reports"
 VARIANTS = {  # name -> build arguments (None: Mitsuba's Embree)
@@ -94,13 +94,7 @@ def measure(V, F, center, n: int, sets: dict, variants, repeats: int, label: dic
                 tmax = None if tmax is None else tmax[p]
             tm = np.full(len(o), np.inf, np.float32) if tmax is None else tmax
             if acc is None:
-                ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T), mi.Float(np.minimum(tm, 3e38)))
-
-                def fn():
-                    r = ms.ray_test(ray) if query == "occluded" else ms.ray_intersect_preliminary(ray)
-                    dr.eval(r) if query == "occluded" else dr.eval(r.t, r.prim_index)
-                    dr.sync_thread()
-                _, comp, runs = timed(fn, repeats)
+                _, comp, runs = timed(mitsuba_query_call(ms, query, o, d, tm), repeats)
                 cnt = {}
             else:
                 O, D, TM = T.Array3f(o.T), T.Array3f(d.T), T.Float(tm)
@@ -122,12 +116,7 @@ def measure(V, F, center, n: int, sets: dict, variants, repeats: int, label: dic
 
 
 def ablation(args, rec):
-    for mesh in args.meshes:
-        try:
-            V, F, info = meshes.mesh_in_box(mesh)
-        except meshes.MeshNotFoundError as e:
-            print(f"skipping {mesh}: {e}")
-            continue
+    for mesh, V, F, info in meshes_in_boxes(args.meshes):
         scene = (V, F, info)
         sets = {}
         for rs in args.ray_sets:

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -78,6 +77,34 @@ def query_call(acc, query: str, O, D, TM, refill: bool = False):
             dr.eval(h.t, h.prim, h.u, h.v)
         dr.sync_thread()
     return fn
+
+
+def mitsuba_query_call(mscene, query: str, o, d, tm):
+    """As :func:`query_call`, through Mitsuba's own ray tracing (Embree on LLVM) of the
+    scene ``mscene`` (:func:`mitsuba_scene`), NumPy rays ``o``, ``d`` and ``tm`` (tmax)."""
+    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T), mi.Float(np.minimum(tm, 3e38)))
+
+    def fn():
+        if query == "occluded":
+            dr.eval(mscene.ray_test(ray))
+        else:
+            r = mscene.ray_intersect_preliminary(ray)
+            dr.eval(r.t, r.prim_index)
+        dr.sync_thread()
+    return fn
+
+
+def meshes_in_boxes(names):
+    """``(name, V, F, info)`` of each mesh of ``names`` normalised in its closed box
+    (:func:`apit_ref.meshes.mesh_in_box`); a missing mesh is skipped with the message that
+    says where to get it."""
+    for name in names:
+        try:
+            V, F, info = meshes.mesh_in_box(name)
+        except meshes.MeshNotFoundError as e:
+            print(f"skipping {name}: {e}")
+            continue
+        yield name, V, F, info
 
 
 def timed(fn, repeats):
@@ -137,12 +164,7 @@ def main(argv=None):
         out.write_text(json.dumps(dict(meta=meta, records=records), indent=1))
         write_markdown(out.with_suffix(".md"), meta, records)
 
-    for mesh in args.meshes:
-        try:
-            V, F, info = meshes.mesh_in_box(mesh)
-        except meshes.MeshNotFoundError as e:
-            print(f"skipping {mesh}: {e}")
-            continue
+    for mesh, V, F, info in meshes_in_boxes(args.meshes):
         scene = (V, F, info)
         sets = {name: raysets.FAMILIES[fam](scene, args.rays, 0, 128) for name, (fam, _) in RAY_SETS.items()
                 if name in args.ray_sets}
@@ -156,13 +178,8 @@ def main(argv=None):
                 if key in done:
                     continue
                 if method == "mitsuba":
-                    ray = mi.Ray3f(mi.Point3f(o.T), mi.Vector3f(d.T), mi.Float(np.minimum(tm, 3e38)))
-
-                    def fn():
-                        r = mscene.ray_test(ray) if query == "occluded" else mscene.ray_intersect_preliminary(ray)
-                        dr.eval(r) if query == "occluded" else dr.eval(r.t, r.prim_index)
-                        dr.sync_thread()
-                    first, comp, runs = timed(fn, args.repeats)
+                    first, comp, runs = timed(mitsuba_query_call(mscene, query, o, d, tm),
+                                              args.repeats)
                 else:
                     n_sub = min(len(o), 20_000)  # embreex is single-threaded: a subset
 

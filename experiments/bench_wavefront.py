@@ -49,14 +49,12 @@ def _frame(scene, integ, seed):
 
 
 def run(scene_name: str, backend: str, args) -> list:
-    """Records of the three forms for one scene and backend (one scene object)."""
+    """Records of every form for one scene and backend (one scene object)."""
     scene = load_scene(scene_name, args.film, args.film)
     out, ref = [], None
     for form in FORMS:
-        loop = form
-        integ = mi.load_dict({"type": "apit_whitted", "backend": backend, "loop": loop,
-                              "resolution": args.resolution,
-                              "max_depth": 8})
+        integ = mi.load_dict({"type": "apit_whitted", "backend": backend, "loop": form,
+                              "resolution": args.resolution, "max_depth": 8})
         integ.prepare(scene)
         _frame(scene, integ, 0)                      # compiles
         times, img = [], None
@@ -68,7 +66,7 @@ def run(scene_name: str, backend: str, args) -> list:
         rec = dict(scene=scene_name, backend=backend, form=form, film=args.film,
                    resolution=None if backend == "mitsuba" else args.resolution,
                    frame_ms=statistics.median(times), frame_ms_min=min(times),
-                   live_paths=list(getattr(integ, "wavefront_sizes", []) or []) if loop == "wavefront" else [],
+                   live_paths=list(integ.wavefront_sizes) if form == "wavefront" else [],
                    max_abs_diff=float(np.abs(img - ref).max()),
                    mean=float(img.mean()), date=time.strftime("%Y-%m-%d"))
         print(f"{scene_name:14s} {backend:9s} {form:15s} {rec['frame_ms']:8.1f} ms/frame  "

@@ -113,6 +113,15 @@ class RenderResult:
     capped: int = 0
 
 
+def prepare_timed(integrator, scene: mi.Scene) -> float:
+    """``integrator.prepare(scene)``; the structure's build time in ms when this call built
+    it, 0 when it kept the one it had (or the backend has none)."""
+    builds_before = getattr(integrator.backend, "builds", 0)
+    integrator.prepare(scene)
+    built_now = getattr(integrator.backend, "builds", 0) != builds_before
+    return float(integrator.backend.build_ms) if built_now else 0.0
+
+
 def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int = 1,
                        seed: int = 0, progress: Callable[[int], None] | None = None,
                        sensor: int = 0) -> RenderResult:
@@ -131,10 +140,7 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
         raise ValueError(f"spp={spp} is not a multiple of spp_per_frame={spp_per_frame}")
     frames = spp // spp_per_frame
 
-    builds_before = getattr(integrator.backend, "builds", 0)
-    integrator.prepare(scene)
-    built_now = getattr(integrator.backend, "builds", 0) != builds_before
-    build_ms = float(integrator.backend.build_ms) if built_now else 0.0
+    build_ms = prepare_timed(integrator, scene)
     integrator.backend.reset_capped()
 
     names = list(integrator.aov_names())
@@ -263,11 +269,9 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
     load_ms = (time.perf_counter() - t_load) * 1e3
     integ = make_integrator(backend, resolution, max_depth, fresnel, split_depth, center,
                             specialize, loop=loop, rr_depth=rr_depth, mis=mis)
-    builds = getattr(integ.backend, "builds", 0)
-    integ.prepare(sc)      # errors about the scene here, before any render
-    # The structure is built here, not inside render_progressive: its time is this one.
-    build_ms = float(integ.backend.build_ms) if getattr(integ.backend, "builds", 0) != builds \
-        else 0.0
+    # Errors about the scene here, before any render; the structure is built here too, so
+    # its time is this call's (render_progressive then reuses it).
+    build_ms = prepare_timed(integ, sc)
 
     bar = None
     if progress:

@@ -70,11 +70,6 @@ class CompactSampler:
         return dr.gather(mi.Point2f, self.sampler.next_2d(self._full_mask(active)), self.lane)
 
 
-def compact(keep: mi.Bool) -> mi.UInt32:
-    """Indices of the ``keep`` entries, in order (``dr.compress``)."""
-    return dr.compress(keep)
-
-
 def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.Ray3f,
                 active: mi.Bool):
     """The integrator's paths for the film samples ``ray`` (one per lane), one bounce at a
@@ -93,7 +88,7 @@ def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.
     dr.eval(act)
 
     ray = _widen(ray, width)
-    lane = compact(act)
+    lane = dr.compress(act)
     ray_c = dr.gather(mi.Ray3f, ray, lane)
     beta = dr.full(mi.Color3f, 1.0, dr.width(lane))
     sig = dr.full(mi.UInt32, SIGNATURE_START, dr.width(lane))
@@ -102,8 +97,8 @@ def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.
     integrator.wavefront_sizes = []
     while dr.width(lane) > 0:
         integrator.wavefront_sizes.append(dr.width(lane))
-        dr.eval(lane, ray_c, beta, sig, cost)
         dr.schedule(sampler)
+        dr.eval(lane, ray_c, beta, sig, cost)
         view = CompactSampler(sampler, lane, width)
         live = dr.full(mi.Bool, True, dr.width(lane))
         v = integrator._vertex(scene, plan, view, ray_c, live, depth, coherent=depth == 0)
@@ -114,25 +109,26 @@ def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.
         if integrator.complexity:
             cost = cost + v.cost
         goes_on = integrator._continues(plan, depth)
-        if not plan.bounce or (depth == 0 and not goes_on):
-            _store(integrator, sig_full, cost_full, sig, cost, lane)
-            break
-        ray_n, beta, cont, reflect = integrator._choose(plan, view, v, beta)
-        code = dr.select(reflect, mi.UInt32(1), mi.UInt32(2))
-        # As the megakernel: the choice at the first vertex is mixed in unconditionally, a
-        # later one where the path could go on (0 elsewhere), before the depth limit ends it.
-        sig = integrator._mix(sig, code if depth == 0 else dr.select(cont, code, 0))
-        if not goes_on:
-            _store(integrator, sig_full, cost_full, sig, cost, lane)
-            break
-        beta, cont = integrator._roulette(view, beta, cont, depth)
-        # Paths that end here leave their signature and cost; the others go on compacted.
+        # As the megakernel: the first vertex chooses a branch only if a path can go on from
+        # it; a later one always chooses, and the depth limit ends the path after that.
+        chooses = plan.bounce and (depth > 0 or goes_on)
+        if chooses:
+            ray_n, beta, cont, reflect = integrator._choose(plan, view, v, beta)
+            code = dr.select(reflect, mi.UInt32(1), mi.UInt32(2))
+            # The choice at the first vertex is mixed in unconditionally, a later one where
+            # the path could go on (0 elsewhere).
+            sig = integrator._mix(sig, code if depth == 0 else dr.select(cont, code, 0))
+        if chooses and goes_on:
+            beta, cont = integrator._roulette(view, beta, cont, depth)
+        # Every live path leaves its signature and cost; the ones that go on are compacted.
         _store(integrator, sig_full, cost_full, sig, cost, lane)
+        if not (chooses and goes_on):
+            break
         # One kernel for the whole bounce (trace, shade, scatters, next rays): what is not
         # evaluated together here would be traced again by each later kernel that reads it.
         dr.schedule(sampler)
         dr.eval(ray_n, beta, cont, sig, cost)
-        keep = compact(cont)
+        keep = dr.compress(cont)
         lane = dr.gather(mi.UInt32, lane, keep)
         ray_c = dr.gather(mi.Ray3f, ray_n, keep)
         beta = dr.gather(mi.Color3f, beta, keep)
