@@ -9,7 +9,7 @@ Phases (``--phases``, all by default), on the paper's scenes at ``--film`` x ``-
 - ``curves``: each backend (``mitsuba``, ``abuffer``, ``apit`` at N = 128) renders frames of one
   sample per pixel with the same seeds; at 1, 2, 4, ... spp it records wall time (structure
   build + frames, compile excluded and reported apart), relMSE and FLIP against the reference
-  (:mod:`apit_mitsuba.image_metrics`), until ``--max-spp`` or ``--budget`` seconds. Plots:
+  (:mod:`apit_mitsuba.comparison.image_metrics`), until ``--max-spp`` or ``--budget`` seconds. Plots:
   ``reports/accuracy/error_vs_time_<scene>.png`` (log-log, one curve per backend) and the
   equal-time crops ``reports/accuracy/equal_time_<scene>.png`` (each backend's image after the
   same wall time, the longest time that every backend reached).
@@ -18,7 +18,7 @@ Phases (``--phases``, all by default), on the paper's scenes at ``--film`` x ``-
   depth and the paper's cut-off distance (relative to the scene's bounding-box diagonal);
   time per frame against error: ``reports/accuracy/knobs_<scene>.png``.
 - ``agreement``: one frame's rays (camera, bounce, shadow; traced by ``mitsuba``) replayed
-  through ``apit`` (:mod:`apit_mitsuba.agreement`): the fraction answered differently, each
+  through ``apit`` (:mod:`apit_mitsuba.comparison.agreement`): the fraction answered differently, each
   difference classified; ``reports/accuracy/hits_<scene>.png`` marks the pixels where some hit
   differs (from hit signatures, same seed).
 - ``path``: Mitsuba's ``path`` integrator (max_depth 8) against ``apit_whitted`` (``mitsuba``
@@ -47,9 +47,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba import agreement, backends, image_metrics, images  # noqa: E402
-from apit_mitsuba.render import make_integrator  # noqa: E402
-from apit_mitsuba.render import _History, _kernel_info, frame_seed, render_progressive  # noqa
+from apit_mitsuba.comparison import agreement, image_metrics, images
+from apit_mitsuba.intersection import backends  # noqa: E402
+from apit_mitsuba.integrator.render import make_integrator  # noqa: E402
+from apit_mitsuba.integrator.render import _History, _kernel_info, frame_seed, render_progressive  # noqa
 from apit_mitsuba.scenes import PAPER_SCENES, load_scene  # noqa: E402
 
 BACKENDS = ("mitsuba", "abuffer", "apit")
@@ -427,7 +428,7 @@ def write_markdown(items, args):
          f"How: `experiments/accuracy.py`. Machine: {machine_line(m)}. Film {args.film} x "
          f"{args.film}. Reference: the `mitsuba` backend (Embree) under `apit_whitted`, "
          f"max_depth 8, {args.ref_spp} spp, seed 999. Metrics: "
-         "`apit_mitsuba.image_metrics` (formulas in `apit compare --help`; relMSE epsilon "
+         "`apit_mitsuba.comparison.image_metrics` (formulas in `apit compare --help`; relMSE epsilon "
          f"{image_metrics.RELMSE_EPSILON}, FLIP on the clamped sRGB images).", ""]
     # Curves
     L += ["## Error against time", "",

@@ -2,7 +2,7 @@
 
 Forms: ``symbolic`` (the megakernel: every bounce in one kernel, finished lanes idle in
 their packet) and ``wavefront`` (one bounce at a time, finished paths compacted away with
-``dr.compress``: :mod:`apit_mitsuba.wavefront`).
+``dr.compress``: :mod:`apit_mitsuba.integrator.wavefront`).
 Every form with every backend in one process and one run, so that the ratios compare.
 
 Per scene, backend and form: the wall time of one frame (``mi.render``, one sample per

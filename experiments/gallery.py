@@ -1,4 +1,4 @@
-"""The stock-style gallery (:mod:`apit_mitsuba.gallery`) rendered by every backend.
+"""The stock-style gallery (:mod:`apit_mitsuba.scenes.stock`) rendered by every backend.
 
 For each gallery scene (Mitsuba's Cornell box, an environment map lighting rough / plastic /
 glass / thin-dielectric materials, the same map on diffuse surfaces, 25 instances of a shape
@@ -9,7 +9,7 @@ that differ beyond ``1e-4 + 1e-3 |ref|`` in a channel, the pixels where some hit
 (signatures), the differing pixels whose hits all agreed (rounding), the time per frame
 (mean of the frames after the first), the build and compile times, capped rays, what the
 kernel left out, and every ray of one frame replayed through both backends with each
-difference classified (:mod:`apit_mitsuba.agreement`); and, as a reference no one here
+difference classified (:mod:`apit_mitsuba.comparison.agreement`); and, as a reference no one here
 wrote, Mitsuba's ``path`` integrator
 with the same ``max_depth`` (full global illumination: brighter than Whitted's where
 diffuse surfaces light each other) beside them.
@@ -35,8 +35,10 @@ import mitsuba as mi  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba import agreement, backends, gallery, images  # noqa: E402
-from apit_mitsuba.render import make_integrator, render_progressive  # noqa: E402
+from apit_mitsuba.comparison import agreement, images
+from apit_mitsuba.intersection import backends
+from apit_mitsuba.scenes import stock as gallery  # noqa: E402
+from apit_mitsuba.integrator.render import make_integrator, render_progressive  # noqa: E402
 from apit_mitsuba.scenes import load_scene  # noqa: E402
 
 BACKENDS = ("mitsuba", "abuffer", "apit")

@@ -1,4 +1,4 @@
-"""The main job (the README's first command runs it as ``apit main``): see apit_mitsuba.main_job.
+"""The main job (the README's first command runs it as ``apit main``): see apit_mitsuba.comparison.main_job.
 
 Writes into the repository's reports/ folder wherever it is started from.
 """

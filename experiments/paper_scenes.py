@@ -33,9 +33,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba import image_metrics, images  # noqa: E402
-from apit_mitsuba.render import make_integrator  # noqa: E402
-from apit_mitsuba.render import render_progressive  # noqa: E402
+from apit_mitsuba.comparison import image_metrics, images  # noqa: E402
+from apit_mitsuba.integrator.render import make_integrator  # noqa: E402
+from apit_mitsuba.integrator.render import render_progressive  # noqa: E402
 from apit_mitsuba.scenes import PAPER_SCENES, load_scene  # noqa: E402
 
 BACKENDS = ("mitsuba", "abuffer", "apit", "apit_fast")

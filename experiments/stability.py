@@ -1,5 +1,5 @@
 """The stability sweep (issue 6): every case of :mod:`apit_ref.cases` and
-:mod:`apit_mitsuba.shading_cases` at full size, on both build methods.
+:mod:`apit_ref.cases.shading` at full size, on both build methods.
 
 Writes ``reports/stability.json`` (a list of records: ``case, method, criterion, measured,
 passed, note``, plus ``group``, the case function, and ``seconds``, the group's run time)
@@ -33,7 +33,7 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 
 from apit_ref import meshes  # noqa: E402
-from apit_mitsuba import shading_cases  # noqa: E402
+from apit_ref.cases import shading as shading_cases  # noqa: E402
 from apit_ref import cases as stability_cases  # noqa: E402
 
 REPORTS = ROOT / "reports"
@@ -43,7 +43,7 @@ HOW = """\
 How the figures were obtained: each row is one criterion of one case, measured by the case
 function named in `reports/stability.json` (`group`), in `apit_ref/cases/`
 (the core: `apit_drjit.build(...).intersect / occluded` on NumPy rays) or
-`plugin/shading_cases.py` (renders through `apit_whitted`, backend `apit` (method
+`apit_ref/cases/shading.py` (renders through `apit_whitted`, backend `apit` (method
 `pit`) or `abuffer`, against the `mitsuba` backend and formulas). References: Embree 4 via
 `embreex` (float32, robust mode), the float64 brute force of `apit_ref.brute`, or an analytic
 answer (rays from strictly inside a closed mesh must hit: winding number 1; t of rays from the

@@ -63,7 +63,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba.render import render_progressive  # noqa: E402
+from apit_mitsuba.integrator.render import render_progressive  # noqa: E402
 from apit_mitsuba.scenes import load_scene  # noqa: E402
 
 #: The paper's Table 1 (ms per frame, GeForce GTX 690, HLSL / DirectX 11): A-Buffer, A-PIT.

@@ -35,7 +35,7 @@ def use_variant() -> str:
         raise RuntimeError(
             f"apit_mitsuba needs one of the Mitsuba variants {SUPPORTED_VARIANTS}, "
             f"but {current!r} is set")
-    from . import whitted
+    from .integrator import whitted
 
     whitted.register()
     return mi.variant()
@@ -43,4 +43,5 @@ def use_variant() -> str:
 
 use_variant()
 
-from . import backends, scenes  # noqa: E402,F401
+from . import scenes  # noqa: E402,F401
+from .intersection import backends  # noqa: E402,F401

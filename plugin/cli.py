@@ -7,15 +7,15 @@ XML file, whose own integrator is replaced by ``apit_whitted``) and writes ``OUT
 statistics). ``N`` is the A-Buffer's pixels per cube-face side (ignored by ``mitsuba``); the
 image size comes from the scene's film.
 
-``apit main`` runs the main job (:mod:`.main_job`): the built-in default scene with every
+``apit main`` runs the main job (:mod:`apit_mitsuba.comparison.main_job`): the built-in default scene with every
 backend, and a comparison report in ``reports/``.
 
 ``apit compare A B [-o DIR] [--json]`` compares render A with the reference B (EXR or PNG;
-:mod:`.image_metrics`): relMSE, RMSE, PSNR, CIEDE2000 mean / 95th percentile, FLIP, the fraction of
+:mod:`apit_mitsuba.comparison.image_metrics`): relMSE, RMSE, PSNR, CIEDE2000 mean / 95th percentile, FLIP, the fraction of
 differing pixels; with ``-o`` also an error map and an A/B/difference strip.
 
 ``apit report [--reports DIR]`` gathers the experiments' Markdown in ``reports/`` into
-``reports/index.html`` and ``reports/README.md`` (:mod:`.report`).
+``reports/index.html`` and ``reports/README.md`` (:mod:`apit_mitsuba.comparison.report`).
 """
 from __future__ import annotations
 
@@ -27,11 +27,11 @@ from pathlib import Path
 
 import apit_mitsuba  # noqa: F401  (libLLVM, variant, plugin registration)
 
-from . import scenes  # noqa: E402
-from .backends import BACKENDS  # noqa: E402
-from .render import render_to_files  # noqa: E402
-from .shapes import SceneElementError  # noqa: E402
-from .whitted import DEFAULT_BACKEND, LOOP_MODES  # noqa: E402
+from apit_mitsuba import scenes  # noqa: E402
+from apit_mitsuba.intersection.backends import BACKENDS  # noqa: E402
+from apit_mitsuba.integrator.render import render_to_files  # noqa: E402
+from apit_mitsuba.intersection.shapes import SceneElementError  # noqa: E402
+from apit_mitsuba.integrator.whitted import DEFAULT_BACKEND, LOOP_MODES  # noqa: E402
 
 #: Backends offered on the command line: every registered one except ``bruteforce``
 #: (every ray against every triangle: a reference for tests on tiny scenes).
@@ -171,7 +171,7 @@ def parser() -> argparse.ArgumentParser:
 
     sub.add_parser("scenes", help="list the built-in scenes")
 
-    from .image_metrics import FORMULAS, RTOL, TOLERANCE
+    from apit_mitsuba.comparison.image_metrics import FORMULAS, RTOL, TOLERANCE
 
     c = sub.add_parser("compare", help="difference of two renders: numbers and pictures",
                        description="Compare render A (under test) with B (the reference).",
@@ -199,7 +199,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _compare_command(args) -> int:
-    from . import image_metrics
+    from apit_mitsuba.comparison import image_metrics
 
     if args.markdown and not args.out:
         print("apit: --markdown needs --out (the folder its pictures go to)", file=sys.stderr)
@@ -236,7 +236,7 @@ def main(argv=None) -> int:
     if args.command == "compare":
         return _compare_command(args)
     if args.command == "report":
-        from .report import build_report
+        from apit_mitsuba.comparison.report import build_report
 
         rep = build_report(args.reports)
         print(f"{rep['html']}, {rep['markdown']}: {len(rep['sections'])} sections "
@@ -251,7 +251,7 @@ def main(argv=None) -> int:
             return 1
         return 0
     if args.command == "main":
-        from .main_job import run
+        from apit_mitsuba.comparison.main_job import run
 
         report = run(out_dir=args.out, spp=args.spp, resolution=args.resolution,
                      film=args.film, split_depth=args.split_depth, progress=not args.quiet)

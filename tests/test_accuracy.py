@@ -12,9 +12,11 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from apit_mitsuba import agreement, backends, image_metrics, images, scenes
-from apit_mitsuba.render import make_integrator
-from apit_mitsuba.render import render_progressive
+from apit_mitsuba.comparison import agreement, image_metrics, images
+from apit_mitsuba.intersection import backends
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator.render import make_integrator
+from apit_mitsuba.integrator.render import render_progressive
 
 
 def _hits(valid, t, shape, prim, u=0.3, v=0.3):

@@ -15,8 +15,10 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from apit_mitsuba import agreement, backends, image_metrics, main_job, scenes
-from apit_mitsuba.render import render_progressive
+from apit_mitsuba.comparison import agreement, image_metrics, main_job
+from apit_mitsuba.intersection import backends
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator.render import render_progressive
 
 
 class LosesLanes(backends.MitsubaBackend):

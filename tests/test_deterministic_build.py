@@ -106,7 +106,8 @@ import hashlib, json
 import apit_mitsuba
 import mitsuba as mi
 import numpy as np
-from apit_mitsuba import backends, scenes
+from apit_mitsuba.intersection import backends
+from apit_mitsuba import scenes
 
 T = mi.ScalarTransform4f
 d = {"type": "scene", "sensor": scenes.camera(8, 8)}

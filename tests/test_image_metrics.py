@@ -13,8 +13,8 @@ import json
 import numpy as np
 import pytest
 
-from apit_mitsuba import image_metrics as metrics
-from apit_mitsuba import images
+from apit_mitsuba.comparison import image_metrics as metrics
+from apit_mitsuba.comparison import images
 from apit_mitsuba.cli import main as cli_main
 
 #: Sharma, Wu, Dalal, "The CIEDE2000 color-difference formula: implementation notes,

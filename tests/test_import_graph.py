@@ -18,8 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"apit_drjit": ROOT / "apit_drjit", "apit_ref": ROOT / "apit_ref",
             "apit_mitsuba": ROOT / "plugin"}
 #: The one circle this branch still has; the move of ``make_integrator`` /
-#: ``render_to_files`` to ``plugin/render.py`` (branch issue11) removes it.
-CLI_MAIN_JOB = frozenset({"apit_mitsuba.cli", "apit_mitsuba.main_job"})
+#: ``render_to_files`` to ``plugin/integrator/render.py`` (branch issue11) removes it.
+CLI_MAIN_JOB = frozenset({"apit_mitsuba.cli", "apit_mitsuba.comparison.main_job"})
 
 
 def _module_name(package: str, folder: Path, path: Path) -> str:
@@ -120,7 +120,7 @@ def test_graph_is_read_from_the_sources():
     """Known edges are in the graph (so an empty graph cannot pass the circle test)."""
     g = import_graph()
     assert "apit_drjit.walk" in g["apit_drjit.accel"]
-    assert "apit_mitsuba.backends" in g["apit_mitsuba.agreement"]
+    assert "apit_mitsuba.intersection.backends" in g["apit_mitsuba.comparison.agreement"]
     assert "apit_ref.brute" in g["apit_ref.hit_compare"]
 
 
@@ -131,19 +131,41 @@ def test_no_import_circle_between_modules():
 
 
 def test_cli_and_main_job_import_no_circle():
-    """``apit_mitsuba.cli`` (the command line) and ``apit_mitsuba.main_job`` (a command it
+    """``apit_mitsuba.cli`` (the command line) and ``apit_mitsuba.comparison.main_job`` (a command it
     runs) are not on a circle: the main job imports library modules, not the CLI."""
     assert CLI_MAIN_JOB not in circles(import_graph())
 
 
+def _layer(module: str) -> str:
+    """The layer of a module: its package, with ``apit_ref.cases`` (the stability cases of
+    both sides, judged against the references) a layer of its own above the Mitsuba side."""
+    if module == "apit_ref.cases" or module.startswith("apit_ref.cases."):
+        return "apit_ref.cases"
+    return module.split(".")[0]
+
+
 def test_no_import_circle_between_packages():
-    """Package level: the core imports neither other package, the references do not import
-    the Mitsuba side, and so on (any edge between two packages one way only)."""
+    """Layer level: the core imports no other layer; the references (``apit_ref`` but its
+    cases) do not import the Mitsuba side; the stability cases (``apit_ref.cases``, the
+    Mitsuba side's shading cases among them) sit above both; any edge between two layers runs
+    one way only."""
     g = import_graph()
-    edges = {(a.split(".")[0], b.split(".")[0]) for a, bs in g.items() for b in bs}
-    pkg = {p: {b for a, b in edges if a == p and b != p} for p in PACKAGES}
-    assert not circles(pkg), f"package-level circle: {sorted(edges)}"
+    edges = {(_layer(a), _layer(b)) for a, bs in g.items() for b in bs}
+    layers = {a for a, _ in edges} | {b for _, b in edges}
+    pkg = {p: {b for a, b in edges if a == p and b != p} for p in layers}
+    assert not circles(pkg), f"layer-level circle: {sorted(edges)}"
     assert pkg["apit_drjit"] == set(), f"the core imports {pkg['apit_drjit']}"
+    assert "apit_mitsuba" not in pkg["apit_ref"], "the references import the Mitsuba side"
+    assert "apit_ref.cases" not in pkg["apit_mitsuba"], "the Mitsuba side imports the cases"
+
+
+def test_plugin_is_grouped_by_kind():
+    """``plugin/`` holds sub-packages by kind (issue 17), not a flat folder of modules: at its
+    top level only the package itself and the command line."""
+    top = sorted(p.name for p in PACKAGES["apit_mitsuba"].glob("*.py"))
+    assert top == ["__init__.py", "cli.py"], top
+    subs = sorted(p.parent.name for p in PACKAGES["apit_mitsuba"].glob("*/__init__.py"))
+    assert subs == ["comparison", "integrator", "intersection", "scenes"], subs
 
 
 def test_tests_import_nothing_from_experiments():

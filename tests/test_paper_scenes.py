@@ -15,9 +15,10 @@ import drjit as dr
 import mitsuba as mi
 
 import apit_drjit
-from apit_mitsuba import agreement, image_metrics, images, scenes
-from apit_mitsuba.render import make_integrator
-from apit_mitsuba.render import frame_seed, render_progressive
+from apit_mitsuba.comparison import agreement, image_metrics, images
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator.render import make_integrator
+from apit_mitsuba.integrator.render import frame_seed, render_progressive
 
 TRIANGLES = {"paper_bunny": ("bunny.ply", 4968), "paper_armadillo": ("armadillo.ply", 69188),
              "paper_buddha": ("happy_buddha.ply", 100000)}
@@ -130,7 +131,7 @@ def test_complexity_aov_sums_the_rays_of_each_path():
     assert res.complexity is not None and res.complexity.shape == (16, 16)
 
     # Replay: every ray batch of the same frame, recorded by a backend wrapper.
-    from apit_mitsuba.agreement import RecordingBackend as Recorder
+    from apit_mitsuba.comparison.agreement import RecordingBackend as Recorder
 
     rec_integ = make_integrator("apit", resolution=16, max_depth=2, loop="evaluated")
     rec_integ.prepare(scene)

@@ -3,7 +3,7 @@
 Every custom backend must hand the integrator the same PreliminaryIntersection3f that
 ``scene.ray_intersect_preliminary`` gives (shape, triangle, t, barycentrics), and the same
 shadow-ray answers. No slack: in the closed box no ray may leak (every ray hits), and every
-ray answered differently must be a classified tie or graze (:mod:`apit_mitsuba.agreement`:
+ray answered differently must be a classified tie or graze (:mod:`apit_mitsuba.comparison.agreement`:
 a ray through an edge shared by two triangles, a hit on an edge that one test counts and
 the other not), counted and printed; none unexplained.
 """
@@ -15,7 +15,9 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from apit_mitsuba import agreement, backends, scenes
+from apit_mitsuba.comparison import agreement
+from apit_mitsuba.intersection import backends
+from apit_mitsuba import scenes
 
 
 def small_scene():
@@ -75,7 +77,7 @@ def assert_all_explained(r, name):
                      f"examples {[r['examples'].get(c) for c in bad]}")
 
 
-#: Ray classes that are bugs, not ties (see :mod:`apit_mitsuba.agreement`).
+#: Ray classes that are bugs, not ties (see :mod:`apit_mitsuba.comparison.agreement`).
 CLASSES_NOT_EXPLAINED = ("t_only", "unexplained")
 
 
@@ -257,10 +259,11 @@ def test_integrator_parameters_from_xml():
 
 def test_fast_backend_is_the_fast_method_and_renders_like_embree():
     """``apit_fast`` builds method ``fast`` and renders the default scene as Embree does."""
-    from apit_mitsuba import image_metrics, scenes
-    from apit_mitsuba.backends import make_backend
-    from apit_mitsuba.render import make_integrator
-    from apit_mitsuba.render import render_progressive
+    from apit_mitsuba.comparison import image_metrics
+    from apit_mitsuba import scenes
+    from apit_mitsuba.intersection.backends import make_backend
+    from apit_mitsuba.integrator.render import make_integrator
+    from apit_mitsuba.integrator.render import render_progressive
 
     scene = scenes.load_scene("default", 48)
     b = make_backend("apit_fast", resolution=32)

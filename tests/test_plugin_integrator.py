@@ -22,10 +22,13 @@ import drjit as dr
 import mitsuba as mi
 
 import apit_drjit
-from apit_mitsuba import backends, image_metrics, images, scenes, whitted
+from apit_mitsuba.intersection import backends
+from apit_mitsuba.comparison import image_metrics, images
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator import whitted
 from apit_mitsuba.cli import main as cli_main
-from apit_mitsuba.render import make_integrator
-from apit_mitsuba.render import full_kernel_ops, render_progressive
+from apit_mitsuba.integrator.render import make_integrator
+from apit_mitsuba.integrator.render import full_kernel_ops, render_progressive
 
 
 #: The issue's bound on the fraction of pixels whose value differs between backends.
@@ -81,7 +84,7 @@ def test_custom_backends_render_what_embree_renders(scene_name, max_depth):
         assert res.stats["builds"] == 1       # built once, reused by every frame
 
 
-from apit_mitsuba.agreement import RecordingBackend  # noqa: E402  (keeps every ray batch)
+from apit_mitsuba.comparison.agreement import RecordingBackend  # noqa: E402  (keeps every ray batch)
 
 
 @pytest.mark.parametrize("scene_name", ["default", pytest.param("bunny", marks=BUNNY)])

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from apit_mitsuba import image_metrics as metrics
-from apit_mitsuba import images
+from apit_mitsuba.comparison import image_metrics as metrics
+from apit_mitsuba.comparison import images
 from apit_mitsuba.cli import main as cli_main
-from apit_mitsuba.report import SECTIONS, build_report, local_targets
+from apit_mitsuba.comparison.report import SECTIONS, build_report, local_targets
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM_NAMES = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")

@@ -1,6 +1,6 @@
 """The stability cases of issue 6 at reduced sizes, on both build methods.
 
-Each test runs one case of :mod:`apit_ref.cases` / :mod:`apit_mitsuba.shading_cases`
+Each test runs one case of :mod:`apit_ref.cases` / :mod:`apit_ref.cases.shading`
 (``fast=True``) and asserts every criterion it states against its independent reference
 (Embree, the float64 brute force, or an analytic value); the full sizes run in
 ``experiments/stability.py`` and end in ``reports/stability.md``. Rows that the cases mark as
@@ -159,7 +159,7 @@ def test_budget_refusals(method):
 # --- the Mitsuba side -----------------------------------------------------------------
 
 def _shading():
-    from apit_mitsuba import shading_cases
+    from apit_ref.cases import shading as shading_cases
     return shading_cases
 
 

@@ -24,14 +24,18 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from apit_mitsuba import agreement, backends, gallery, scenes, whitted
+from apit_mitsuba.comparison import agreement
+from apit_mitsuba.intersection import backends
+from apit_mitsuba.scenes import stock as gallery
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator import whitted
 from apit_mitsuba.cli import main as cli_main
-from apit_mitsuba.render import make_integrator, render_progressive
-from apit_mitsuba.tessellate import segments, tessellate_scene
+from apit_mitsuba.integrator.render import make_integrator, render_progressive
+from apit_mitsuba.intersection.tessellate import segments, tessellate_scene
 
 
 def relmse(a, ref):
-    """Relative MSE with eps 0.01 (as :mod:`apit_mitsuba.image_metrics`)."""
+    """Relative MSE with eps 0.01 (as :mod:`apit_mitsuba.comparison.image_metrics`)."""
     return float(np.mean((a - ref) ** 2 / (ref ** 2 + 1e-2)))
 
 

@@ -1,4 +1,4 @@
-"""The wavefront form of ``apit_whitted`` (``loop='wavefront'``, :mod:`apit_mitsuba.wavefront`)
+"""The wavefront form of ``apit_whitted`` (``loop='wavefront'``, :mod:`apit_mitsuba.integrator.wavefront`)
 against the megakernel (``loop='symbolic'``), the independent reference here: both forms
 follow the same paths with the same random numbers, so with the same seed the frames and
 their hit signatures (every hit, shadow answer and branch choice of every path) must be
@@ -19,7 +19,7 @@ import pytest
 import mitsuba as mi
 
 from apit_mitsuba import scenes
-from apit_mitsuba.render import make_integrator
+from apit_mitsuba.integrator.render import make_integrator
 
 
 def _frames(scene, backend, spp=2, seed=5, **kw):
@@ -98,7 +98,7 @@ def test_cli_renders_with_the_wavefront_loop(tmp_path):
     """``apit render --loop wavefront`` writes the megakernel's image; with the split it
     is one line naming both options and exit 2."""
     from apit_mitsuba.cli import main as cli_main
-    from apit_mitsuba.images import read_image
+    from apit_mitsuba.comparison.images import read_image
 
     out = {}
     for loop in ("symbolic", "wavefront"):

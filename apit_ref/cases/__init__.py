@@ -14,7 +14,7 @@ By theme:
 ``CASES`` lists every case in report order; ``tests/test_stability.py`` runs each one with
 ``fast=True``, ``experiments/stability.py`` runs them all at full size into
 ``reports/stability.md``. The shading cases of the Mitsuba side are in
-:mod:`apit_mitsuba.shading_cases` (same record format).
+:mod:`.shading` (same record format).
 
 Meshes come from ``$APIT_DATA_DIR``; a case that needs a missing one raises
 :class:`apit_ref.MeshNotFoundError` (the tests skip on it).

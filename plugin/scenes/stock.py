@@ -3,7 +3,7 @@
 They use Mitsuba's own plugins the way its example scenes do (``twosided`` diffuse walls,
 area lights, ``envmap``, ``plastic``, ``roughconductor``, ``thindielectric``, ``instance`` of a
 ``shapegroup``), with triangle meshes only (the icospheres are ``mi.Mesh`` objects; analytic
-spheres would need :mod:`.tessellate`). Each is a built-in scene of :mod:`.scenes` (``apit
+spheres would need :mod:`apit_mitsuba.intersection.tessellate`). Each is a built-in scene of :mod:`apit_mitsuba.scenes` (``apit
 scenes`` lists them); ``experiments/gallery.py`` renders each with every backend.
 
 - ``cornell``: Mitsuba's own Cornell box, ``mi.cornell_box()`` (area light, twosided diffuse),
@@ -26,7 +26,7 @@ import numpy as np
 
 import mitsuba as mi
 
-from . import scene_pieces as sc
+from . import pieces as sc
 
 T = mi.ScalarTransform4f
 

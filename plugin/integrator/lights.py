@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import mitsuba as mi
 
-from .shapes import SceneElementError
+from apit_mitsuba.intersection.shapes import SceneElementError
 
 E = mi.EmitterFlags
 

@@ -34,9 +34,10 @@ from pathlib import Path
 
 import mitsuba as mi
 
-from . import agreement, image_metrics, images, scenes
-from .render import make_integrator, render_to_files
-from .render import full_kernel_ops, render_progressive
+from . import agreement, image_metrics, images
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator.render import make_integrator, render_to_files
+from apit_mitsuba.integrator.render import full_kernel_ops, render_progressive
 
 BACKEND_ORDER = ("mitsuba", "apit", "apit_fast", "abuffer")
 
@@ -231,7 +232,7 @@ def _markdown(r: dict) -> str:
         f"{r['machine']['cores']} CPU cores ({r['machine']['cpu']}), Mitsuba variant "
         f"`{r['variant']}`" + _load_text(r["machine"]) + ".",
         "",
-        f"Scene `default` (generated in code, `plugin/scenes.py`): a closed box with "
+        f"Scene `default` (generated in code, `plugin/scenes/`): a closed box with "
         f"checkerboard-textured diffuse walls, a mirror in the back-right corner, a glass "
         f"icosphere (1,280 triangles, Schlick Fresnel, eta 1.5), a diffuse cube, one point "
         f"light. Film {w}x{h}, box filter; {r['spp']} samples per pixel rendered as "

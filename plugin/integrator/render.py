@@ -34,7 +34,8 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import images, scenes
+from apit_mitsuba.comparison import images
+from apit_mitsuba import scenes
 
 
 def frame_seed(seed: int, frame: int) -> int:
@@ -251,7 +252,7 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
     (plus the image under the key ``"_image"``, not written to the JSON).
 
     ``defines`` set ``<default>`` parameters of an XML scene (``apit render -D``);
-    ``tessellate`` turns analytic shapes into meshes first (:mod:`.tessellate`). The scene
+    ``tessellate`` turns analytic shapes into meshes first (:mod:`apit_mitsuba.intersection.tessellate`). The scene
     is checked (:func:`.plan.plan_scene`) before anything renders, so an unsupported element
     is one :class:`~.shapes.SceneElementError` naming it. Rays that reached the A-PIT walk's
     step cap are counted (``capped_rays``) and warned about."""
@@ -263,7 +264,7 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
     sc = loaded_scene if loaded_scene is not None else scenes.load_scene(
         scene, width, height, **(defines or {}))
     if tessellate:
-        from .tessellate import tessellate_scene
+        from apit_mitsuba.intersection.tessellate import tessellate_scene
 
         sc = tessellate_scene(sc, tessellate)
     load_ms = (time.perf_counter() - t_load) * 1e3

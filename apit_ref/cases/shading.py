@@ -25,7 +25,7 @@ import mitsuba as mi
 import numpy as np
 
 from apit_mitsuba import scenes as plugin_scenes
-from apit_mitsuba import whitted
+from apit_mitsuba.integrator import whitted
 
 from apit_ref.cases import record
 

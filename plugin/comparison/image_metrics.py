@@ -358,7 +358,7 @@ def markdown(results, md_dir, title: str | None = None, intro: str | None = None
     for r in results:
         lines.append(f"- {r['label_a']}: A = `{r['a']}`, B = `{r['b']}` (reference), "
                      f"{r['width']}x{r['height']} pixels")
-    lines += ["", "Written by `apit compare` (`plugin/image_metrics.py`).", ""]
+    lines += ["", "Written by `apit compare` (`plugin/comparison/image_metrics.py`).", ""]
     lines += table_rows(results)
     for r in results:
         if not r["files"]:

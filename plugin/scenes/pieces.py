@@ -1,6 +1,6 @@
 """Pieces of the built-in scenes: materials, walls, meshes, a camera (``mi.load_dict``
-dictionaries and in-memory meshes). :mod:`.scenes` (the built-in scenes) and
-:mod:`.gallery` (the stock-style scenes) are both made of them.
+dictionaries and in-memory meshes). :mod:`apit_mitsuba.scenes` (the built-in scenes) and
+:mod:`.stock` (the stock-style scenes) are both made of them.
 """
 from __future__ import annotations
 

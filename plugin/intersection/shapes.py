@@ -112,7 +112,7 @@ def _check_shape(shape, label: str):
             f"triangles, so apit_whitted renders triangle meshes only (with every backend, so "
             f"that images compare like with like); tessellate it: the integrator's "
             f"tessellate=1e-3, `apit render ... --tessellate 1e-3`, or "
-            f"apit_mitsuba.tessellate.tessellate_scene(scene, 1e-3)"
+            f"apit_mitsuba.intersection.tessellate.tessellate_scene(scene, 1e-3)"
             + (f" (its BSDF is {shape.bsdf().id()!r})" if shape.bsdf() is not None else ""))
     raise SceneElementError(
         f"shape {label} is a {kind} ({shape.class_name()}); apit_whitted renders triangle "

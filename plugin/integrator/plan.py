@@ -1,6 +1,6 @@
 """What a scene needs from the Whitted kernel, decided in Python before the kernel is traced.
 
-:func:`plan_scene` walks the scene once per frame: its meshes (:mod:`.shapes`), BSDFs
+:func:`plan_scene` walks the scene once per frame: its meshes (:mod:`apit_mitsuba.intersection.shapes`), BSDFs
 (:mod:`.materials`) and emitters (:mod:`.lights`), and raises
 :class:`~.shapes.SceneElementError` (an :class:`UnsupportedSceneError`) naming the element's
 id and type for anything the integrator cannot render, before anything is rendered. The
@@ -17,7 +17,7 @@ import mitsuba as mi
 
 from . import materials as mat
 from .lights import LightPlan, plan_lights
-from .shapes import SceneElementError, scene_parts
+from apit_mitsuba.intersection.shapes import SceneElementError, scene_parts
 
 #: The error every unsupported scene element raises (a ``ValueError``).
 UnsupportedSceneError = SceneElementError

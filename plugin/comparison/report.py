@@ -223,7 +223,7 @@ def build_report(reports_dir="reports") -> dict:
     nav = "".join(f'<li><a href="#{sid}">{html.escape(h)}</a></li>' for sid, h, _ in bodies)
     head_html = [
         "<h1>apit: the report</h1>",
-        f"<p>Assembled {assembled} by <code>apit report</code> (<code>plugin/report.py</code>) "
+        f"<p>Assembled {assembled} by <code>apit report</code> (<code>plugin/comparison/report.py</code>) "
         f"from the Markdown that each experiment wrote into <code>reports/</code>; every "
         f"section says how and where it was measured. Files taken: "
         f"{_md_inline(taken)}.</p>",
@@ -250,7 +250,7 @@ def build_report(reports_dir="reports") -> dict:
 
     # --- Markdown twin ---
     lines = ["# apit: the report", "",
-             f"Assembled {assembled} by `apit report` (`plugin/report.py`) from the Markdown "
+             f"Assembled {assembled} by `apit report` (`plugin/comparison/report.py`) from the Markdown "
              f"that each experiment wrote into `reports/`; every section says how and where "
              f"it was measured. The same content as [index.html](index.html). Files taken: "
              f"{taken}.", ""]

@@ -38,10 +38,10 @@ class SceneDataError(FileNotFoundError):
 
 
 # --------------------------------------------------------------------------------------
-# Pieces (plugin/scene_pieces.py; re-exported: tests and scripts use scenes.camera etc.)
+# Pieces (plugin/scenes/pieces.py; re-exported: tests and scripts use scenes.camera etc.)
 # --------------------------------------------------------------------------------------
 
-from .scene_pieces import (LIGHT, MIRROR, box_walls, camera, checkerboard, diffuse,  # noqa: E402,F401
+from .pieces import (LIGHT, MIRROR, box_walls, camera, checkerboard, diffuse,  # noqa: E402,F401
                            glass, glass_ball, icosphere, mesh, textured)
 
 
@@ -178,7 +178,7 @@ SCENES: dict[str, Callable[..., dict]] = {
     "diffuse": diffuse_scene,
 }
 
-from .gallery import GALLERY  # noqa: E402  (the gallery builds on the pieces above)
+from .stock import GALLERY  # noqa: E402  (the gallery builds on the pieces above)
 
 SCENES.update(GALLERY)
 
@@ -239,7 +239,7 @@ def load_scene(scene: str, width: int | None = None, height: int | None = None,
     ``params`` any other ``<default>`` parameter the file declares (e.g. ``backend``,
     ``resolution``, ``max_depth``, ``spp``); ``data_dir`` defaults to :func:`data_dir`, and a
     mesh missing from it is a :class:`SceneDataError` that names the file, the folder and
-    where to get it. :mod:`.render` renders with its own ``apit_whitted`` instance, whatever
+    where to get it. :mod:`apit_mitsuba.integrator.render` renders with its own ``apit_whitted`` instance, whatever
     the file's integrator element says.
     """
     if scene in SCENES:

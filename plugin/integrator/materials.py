@@ -29,7 +29,7 @@ import numpy as np
 
 import mitsuba as mi
 
-from .shapes import SceneElementError, registry_id
+from apit_mitsuba.intersection.shapes import SceneElementError, registry_id
 
 F = mi.BSDFFlags
 

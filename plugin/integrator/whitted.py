@@ -26,7 +26,7 @@ The accumulated sums of the paper (eq. 4 and the corrected eq. 7): with branches
 random the factors R and 1 - R are absorbed into the choice, so a path adds ``beta * I(x_k)``
 at each vertex, ``beta`` the product of the delta weights so far.
 
-Intersection goes through :mod:`.backends` only; shading is Mitsuba's own
+Intersection goes through :mod:`apit_mitsuba.intersection.backends` only; shading is Mitsuba's own
 ``compute_surface_interaction`` and BSDF / emitter interfaces, so images differ between
 backends only where hits differ.
 
@@ -54,7 +54,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from .backends import BACKENDS, IntersectionBackend, make_backend
+from apit_mitsuba.intersection.backends import BACKENDS, IntersectionBackend, make_backend
 from .materials import DELTA, DELTA_TRANSMISSION, has_any
 from .fresnel import FRESNEL_MODES, fresnel_exact, fresnel_schlick  # noqa: F401
 from .wavefront import trace_paths
@@ -138,7 +138,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
        - |string|
        - Form of the bounce loop: ``symbolic`` (one kernel, the megakernel) or
          ``evaluated`` (Dr.Jit's evaluated loop), or ``wavefront`` (one bounce at a time,
-         finished paths compacted away: :mod:`apit_mitsuba.wavefront`; the same image).
+         finished paths compacted away: :mod:`apit_mitsuba.integrator.wavefront`; the same image).
          (Default: ``symbolic``)
      * - hit_signature
        - |bool|
@@ -157,7 +157,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
        - |float|
        - Render analytic shapes (``sphere``, ``disk``, ``cylinder``) as triangle meshes whose
          circles lie within this fraction of their radius of the true ones
-         (:mod:`apit_mitsuba.tessellate`), with every backend (``mitsuba`` included, so
+         (:mod:`apit_mitsuba.intersection.tessellate`), with every backend (``mitsuba`` included, so
          images compare like with like); the integrator traces a copy of the scene with
          the meshes in place of the shapes. ``0`` (default): analytic shapes are an error
          naming them and this option.
@@ -254,7 +254,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         if self.tessellate <= 0.0:
             return scene
         if self._proxy is None or self._proxy[0] is not scene:
-            from .tessellate import tessellate_scene
+            from apit_mitsuba.intersection.tessellate import tessellate_scene
 
             self._proxy = (scene, tessellate_scene(scene, self.tessellate))
         return self._proxy[1]

@@ -75,7 +75,7 @@ def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.
     """The integrator's paths for the film samples ``ray`` (one per lane), one bounce at a
     time: ``(L, hit, sig, cost)`` per lane, as the megakernel's ``_path`` returns them.
 
-    ``integrator`` is the :class:`~apit_mitsuba.whitted.WhittedIntegrator` (its ``_vertex``,
+    ``integrator`` is the :class:`~apit_mitsuba.integrator.whitted.WhittedIntegrator` (its ``_vertex``,
     ``_choose``, ``_roulette``, ``_continues``, ``_mix`` and options). Sets
     ``integrator.wavefront_sizes``: the number of live paths traced at each bounce.
     """

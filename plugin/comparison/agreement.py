@@ -34,7 +34,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import backends
+from apit_mitsuba.intersection import backends
 
 CLASSES = ("tie_shared_edge", "tie_same_distance", "edge_graze", "endpoint_tie", "t_only",
            "unexplained")
@@ -368,9 +368,9 @@ def _path_divergence(ref: list[RayBatch], got: list[RayBatch], lane: int, tol: f
 
 
 def _frame_images(scene, backend, frames, seed, spp_per_frame, settings):
-    """Each frame of a :func:`~apit_mitsuba.render.render_progressive` render as its own
+    """Each frame of a :func:`~apit_mitsuba.integrator.render.render_progressive` render as its own
     image (the same seeds), to find the frames in which a pixel differs."""
-    from .render import frame_seed
+    from apit_mitsuba.integrator.render import frame_seed
 
     integ = mi.load_dict({"type": "apit_whitted", "backend": backend, **settings})
     integ.prepare(scene)
@@ -427,7 +427,7 @@ def explain_differing_pixels(scene: mi.Scene, mask: np.ndarray, backend: str,
                              resolution: int = 128, fresnel: str = "schlick",
                              max_examples: int = 10, all_frames: bool = False) -> dict:
     """Why the pixels of ``mask`` differ between renders by ``backend`` and ``reference``
-    (:func:`~apit_mitsuba.render.render_progressive` with these settings), from their rays.
+    (:func:`~apit_mitsuba.integrator.render.render_progressive` with these settings), from their rays.
 
     First each frame (seed ``frame_seed(seed, f)``) is rendered alone by both backends, to
     find the frames in which a differing pixel's own samples differ (the pixel rule of
@@ -448,7 +448,7 @@ def explain_differing_pixels(scene: mi.Scene, mask: np.ndarray, backend: str,
         ``examples`` (pixel (x, y), frame, class).
     """
     from .image_metrics import differing_mask
-    from .render import frame_seed
+    from apit_mitsuba.integrator.render import frame_seed
 
     film = scene.sensors()[0].film()
     rfilter = film.rfilter()
