@@ -60,15 +60,28 @@ def test_embree_t_is_in_units_of_the_direction():
 
 
 def test_tmax_is_exclusive_in_both_references():
-    """A hit exactly at t == tmax does not count (hits need t < tmax)."""
+    """A hit exactly at t == tmax does not count (hits need t < tmax).
+
+    The float64 brute force computes t = 1 exactly for this ray, so tmax = 1 excludes it.
+    Embree computes t in float32 with an instruction set chosen at run time (SSE, AVX2,
+    AVX-512), so its t for the same ray may be 1 or 0.99999994: its boundary is checked at
+    its own t (tmax = t excludes the hit, the next float above includes it), which holds
+    whatever the CPU, and away from the boundary on both sides."""
     v, f = meshes.single_triangle()
     o = np.array([[0.25, 0.25, 1.0]] * 3, np.float32)
     d = np.array([[0, 0, -1.0]] * 3, np.float32)
-    tmax = np.array([1.0, np.nextafter(np.float32(1), np.float32(2)), 0.5], np.float32)
-    for occ in (EmbreeReference(v, f).occluded(o, d, tmax), brute.occluded(v, f, o, d, tmax)):
-        np.testing.assert_array_equal(occ, [False, True, False])
-    for h in (EmbreeReference(v, f).intersect(o, d, tmax), brute.intersect(v, f, o, d, tmax)):
-        np.testing.assert_array_equal(h.prim, [-1, 0, -1])
+    above = np.nextafter(np.float32(1), np.float32(2))
+    tmax = np.array([1.0, above, 0.5], np.float32)
+    np.testing.assert_array_equal(brute.occluded(v, f, o, d, tmax), [False, True, False])
+    np.testing.assert_array_equal(brute.intersect(v, f, o, d, tmax).prim, [-1, 0, -1])
+
+    emb = EmbreeReference(v, f)
+    t_e = np.float32(emb.intersect(o[:1], d[:1]).t[0])
+    assert abs(float(t_e) - 1.0) <= 2e-7, t_e          # within float32 rounding of the truth
+    at = np.array([t_e, np.nextafter(t_e, np.float32(2)), 0.999, 1.001, 0.5], np.float32)
+    oo, dd = np.repeat(o[:1], len(at), 0), np.repeat(d[:1], len(at), 0)
+    np.testing.assert_array_equal(emb.occluded(oo, dd, at), [False, True, False, True, False])
+    np.testing.assert_array_equal(emb.intersect(oo, dd, at).prim, [-1, 0, -1, 0, -1])
 
 
 def test_misses_are_inf_and_minus_one():
