@@ -22,7 +22,7 @@ import drjit as dr
 import numpy as np
 
 from . import fragments as _frag
-from .node_lists import NodeLists, build_node_lists
+from .node_lists import NodeLists, PixelLists, build_node_lists, pixel_sorted
 from .occupancy import Occupancy, build_occupancy
 from .trees import PitTrees, build_pit
 from .variant import backend, types
@@ -44,6 +44,10 @@ class FastOptions:
     (:mod:`.node_lists`)."""
     skip: bool = True
     sorted_lists: bool = True
+    #: ``direct``, the direct path: a ray whose stretch in the pixel it enters reaches its
+    #: own end scans that pixel's fragments sorted by depth (:class:`.node_lists.PixelLists`)
+    #: instead of its tree, and stops as soon as no remaining fragment can be nearer.
+    direct: bool = True
 MAX_RESOLUTION = 16384
 
 
@@ -153,6 +157,7 @@ class Accel:
         self.lists: NodeLists | None = None
         self.occupancy: Occupancy | None = None
         self.fast: FastOptions | None = None
+        self.pixel_lists: PixelLists | None = None
 
     # --- queries -------------------------------------------------------------
     def _rays(self, origins, directions, tmax):
@@ -248,6 +253,27 @@ class Accel:
         return (f"Accel(method={self.method!r}, resolution={self.resolution}, "
                 f"triangles={s.get('triangles')}, fragments={s.get('fragments')}, "
                 f"nodes={s.get('nodes')}, bytes={s.get('bytes')})")
+
+
+def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax):
+    """``frags`` (the node lists) followed by the two pixel lists of
+    :class:`.node_lists.PixelLists` (built from the pixel-sorted fragments), and their
+    offsets."""
+    n_old, nf = dr.width(frags.tri), dr.width(frag_tri)
+    total = n_old + 2 * nf
+    out = [dr.zeros(T.UInt32, total), dr.zeros(T.Float, total), dr.zeros(T.Float, total)]
+    dst = dr.arange(T.UInt32, n_old)
+    for arr, src in zip(out, (frags.tri, frags.wmin, frags.wmax)):
+        dr.scatter(arr, src, dst)
+    # Opaque offsets: literal sizes would compile new kernels for every scene.
+    a, b = dr.opaque(T.UInt32, n_old), dr.opaque(T.UInt32, n_old + nf)
+    for base, key in ((a, wmin), (b, -wmax)):
+        p = pixel_sorted(frag_pixel, key)
+        dst = base + dr.arange(T.UInt32, nf)
+        for arr, src in zip(out, (frag_tri, wmin, wmax)):
+            dr.scatter(arr, dr.gather(type(src), src, p), dst)
+    dr.eval(*out)
+    return FragmentArrays(*out), PixelLists(a, b)
 
 
 def _as_array3f(x, name):
@@ -439,6 +465,15 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         occ_bytes = 0
         if method == "fast":
             acc.fast = fast
+            if fast.direct and nfrag:
+                t0 = time.perf_counter()
+                acc.frags, acc.pixel_lists = _with_pixel_lists(acc.frags, frag_tri, frag_pixel,
+                                                               wmin, wmax)
+                dr.sync_thread()
+                phases["pixel_lists"] = (time.perf_counter() - t0) * 1e3
+            else:
+                z = dr.opaque(T.UInt32, 0)
+                acc.pixel_lists = PixelLists(z, z)
             acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax = (
                 acc.frags.tri, acc.frags.wmin, acc.frags.wmax)
             if fast.skip:
@@ -460,7 +495,9 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         nbytes = nfrag * 12 + npix * 12 + nnodes * 24 + occ_bytes
         if method == "fast":
             nbytes += nfrag * 12 if fast.sorted_lists else 0
+            nbytes += nfrag * 24 if fast.direct else 0
             stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,
+                                   direct=fast.direct,
                                    levels=acc.occupancy.top + 1 if fast.skip else 1))
     # Dr.Jit refuses a gather from an empty array even in masked-off lanes: an empty scene
     # (or one with no fragments) gets one entry that no pixel or near list refers to.

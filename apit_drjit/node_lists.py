@@ -65,3 +65,27 @@ def build_node_lists(frag_tri, wmin, wmax, order, node_of, node_begin) -> NodeLi
                     dr.gather(T.Float, wmax, src), dr.opaque(T.UInt32, nf))
     dr.eval(res.frag_tri, res.frag_wmin, res.frag_wmax)
     return res
+
+
+@dataclass
+class PixelLists:
+    """Each pixel's fragments sorted by depth, for the ``fast`` walk's direct path: a ray
+    whose stretch in a pixel reaches the end of the ray (a ray from the centre, or one aimed
+    at it: camera rays, shadow rays to a light-centred structure) scans that pixel's list
+    instead of walking its tree (:mod:`.walk_fast`).
+
+    Stored in the structure's fragment arrays after the node lists: list A (pixel-contiguous,
+    ``wmin`` ascending inside a pixel) from ``a``, list B (``wmax`` descending) from ``b``;
+    pixel ``p``'s entries are ``a + offset[p] .. + count[p]`` (and likewise from ``b``), with
+    the A-Buffer's per-pixel ``offset`` / ``count``. The stop rules of the node lists hold
+    unchanged (each list is sorted): A stops at the first ``wmin > hi``, B at the first
+    ``wmax < lo``. ``a`` and ``b`` are opaque UInt32 (no kernel depends on their values)."""
+    a: object
+    b: object
+
+
+def pixel_sorted(frag_pixel, key):
+    """Permutation of the pixel-sorted fragments that keeps pixels contiguous (in pixel
+    order) and sorts each pixel's fragments by ``key`` ascending (stable)."""
+    p = dr.argsort(key)
+    return dr.gather(T.UInt32, p, dr.argsort(dr.gather(T.UInt32, frag_pixel, p)))

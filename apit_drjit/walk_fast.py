@@ -129,6 +129,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     opts = data.fast
     skip = opts.skip
     sorted_lists = opts.sorted_lists
+    direct = opts.direct
     top = data.occupancy.top if skip else 0
     cap = 12 * n + 16
     half = data.lists.half
@@ -199,7 +200,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                     c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
 
         def advance(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                    from_, pending_jump, steps, capped, c0, best_t):
+                    from_, pending_jump, steps, capped, c0, best_t, fcur, fend, mode):
             """Section 1, for the lanes with nothing left to examine (a real branch: packets
             whose lanes are all busy skip it)."""
             leave = T.Bool(loaded)
@@ -239,10 +240,38 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             loaded = dr.select(leave, False, dr.select(enter, True, loaded))
             t_out = dr.select(enter, t_exit, t_out)
             m_out = dr.select(enter, m, m_out)
-            node = dr.select(enter, dr.gather(T.Int32, data.trees.entry, pixel, enter), node)
+            tree = enter
+            if direct:
+                # The direct path: the ray's stretch in this pixel reaches its end (past the
+                # centre ball, if it still has to cross it), so no later frustum can hold a
+                # hit; scan the pixel's fragments sorted by depth instead of its tree.
+                final = (t_exit >= best_t) | (pending_jump & (t_exit >= tb0) & (tb1 >= best_t))
+                straight = enter & final
+                tree = enter & ~final
+                if any_hit:
+                    # The list whose stop rule leaves fewer fragments to examine: A examines
+                    # those with wmin <= hi, B those with wmax >= lo.
+                    if skip:
+                        plo, phi = tlo, thi
+                    else:
+                        plo = dr.gather(T.Float, data.pixels.wlo, pixel, straight)
+                        phi = dr.gather(T.Float, data.pixels.whi, pixel, straight)
+                    use_b = (phi - lo) < (hi - plo)
+                else:
+                    # Closest hit: nearest fragments first along the ray, so the scan stops
+                    # soon after the first hit.
+                    use_b = zd < 0
+                off = dr.gather(T.UInt32, data.pixels.offset, pixel, straight)
+                cnt = dr.gather(T.UInt32, data.pixels.count, pixel, straight)
+                b0 = dr.select(use_b, data.pixel_lists.b, data.pixel_lists.a) + off
+                fcur = dr.select(straight, b0, fcur)
+                fend = dr.select(straight, b0 + cnt, fend)
+                mode = dr.select(straight, dr.select(use_b, T.UInt32(SCAN_ABOVE),
+                                                     T.UInt32(SCAN_BELOW)), mode)
+            node = dr.select(tree, dr.gather(T.Int32, data.trees.entry, pixel, tree), node)
             from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
             return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                    from_, pending_jump, steps, capped, c0, best_t)
+                    from_, pending_jump, steps, capped, c0, best_t, fcur, fend, mode)
 
         def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
             """One move of the stackless pre-order walk (parent links) of a pixel's PIT; on
@@ -285,10 +314,11 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             # --- 1. Move, descend or enter a pixel ---
             idle = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node < 0)
             (s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd, s.zd, s.loaded,
-             s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped, c0, _) = if_(
+             s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped, c0, _,
+             s.fcur, s.fend, s.mode) = if_(
                 idle, advance, s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd,
                 s.zd, s.loaded, s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped,
-                c0, s.best_t)
+                c0, s.best_t, s.fcur, s.fend, s.mode)
             lo, hi = depth_interval(data, s.t_in, s.t_out, s.best_t, s.z0, s.zd)
 
             # --- 2. One move of the pixel's tree walk ---
