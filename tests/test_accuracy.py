@@ -66,8 +66,8 @@ class DropEvery(backends.IntersectionBackend):
         pi.t = dr.select(drop, dr.inf, pi.t)
         return pi
 
-    def occluded(self, scene, ray, active):
-        return self.inner.occluded(scene, ray, active)
+    def occluded(self, scene, ray, active, light=None):
+        return self.inner.occluded(scene, ray, active, light)
 
 
 @pytest.mark.skipif(not (scenes.data_dir() / "bunny.ply").is_file(), reason="bunny.ply missing")

@@ -50,33 +50,35 @@ class RecordingBackend(backends.IntersectionBackend):
     def prepare(self, scene, parts=None):
         self.inner.prepare(scene, parts)
 
-    def _keep(self, kind, ray, active):
+    def _keep(self, kind, ray, active, light=None):
         ray, active = mi.Ray3f(ray), mi.Bool(active)
         # Evaluated with the frame's own kernels: read back later, the rays would otherwise
         # be recomputed one variable at a time (in evaluated loops only; see record_rays).
         if not dr.flag(dr.JitFlag.SymbolicScope):
             dr.schedule(ray.o, ray.d, ray.maxt, active)
-        self.calls.append((kind, ray, active))
+        self.calls.append((kind, ray, active, light))
 
     def intersect(self, scene, ray, active, coherent=False):
         self._keep("closest", ray, active)
         return self.inner.intersect(scene, ray, active, coherent)
 
-    def occluded(self, scene, ray, active):
-        self._keep("shadow", ray, active)
-        return self.inner.occluded(scene, ray, active)
+    def occluded(self, scene, ray, active, light=None):
+        self._keep("shadow", ray, active, light)
+        return self.inner.occluded(scene, ray, active, light)
 
 
 class RayBatch(NamedTuple):
     """One ray batch the integrator traced: ``kind`` (``"closest"`` or ``"shadow"``), the
     active rays' ``o``, ``d`` (R, 3) float32 and ``tmax`` (R,), and ``lane``, each ray's
     position in the frame's wavefront (lane ``i`` is sample ``i % spp`` of pixel ``i // spp``,
-    row-major, as Mitsuba's ``SamplingIntegrator.render`` lays them out)."""
+    row-major, as Mitsuba's ``SamplingIntegrator.render`` lays them out); ``light``: the
+    delta light a shadow batch goes to (None: not known), passed on when it is replayed."""
     kind: str
     o: np.ndarray
     d: np.ndarray
     tmax: np.ndarray
     lane: np.ndarray
+    light: object = None
 
 
 def record_rays(scene: mi.Scene, backend: str = "mitsuba", max_depth: int = 8, seed: int = 0,
@@ -96,14 +98,14 @@ def record_rays(scene: mi.Scene, backend: str = "mitsuba", max_depth: int = 8, s
     img = mi.render(scene, integrator=integ, spp=spp, seed=seed)
     dr.eval(img)
     out = []
-    for kind, ray, active in rec.calls:
+    for kind, ray, active, light in rec.calls:
         n = dr.width(ray.o)
         act = np.broadcast_to(np.array(active, bool), (n,))
         o = np.array(ray.o, np.float32).reshape(3, -1).T
         d = np.array(ray.d, np.float32).reshape(3, -1).T
         t = np.broadcast_to(np.array(ray.maxt, np.float32), (n,))
         o, d = np.broadcast_to(o, (n, 3)), np.broadcast_to(d, (n, 3))
-        out.append(RayBatch(kind, o[act], d[act], t[act].copy(), np.nonzero(act)[0]))
+        out.append(RayBatch(kind, o[act], d[act], t[act].copy(), np.nonzero(act)[0], light))
     return out
 
 
@@ -122,10 +124,10 @@ def _closest(backend, scene, o, d, t):
             "u": np.array(pi.prim_uv.x, np.float64), "v": np.array(pi.prim_uv.y, np.float64)}
 
 
-def _occluded(backend, scene, o, d, t):
+def _occluded(backend, scene, o, d, t, light=None):
     ray = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
     ray.maxt = mi.Float(t)
-    return np.array(backend.occluded(scene, ray, mi.Bool(True)), bool)
+    return np.array(backend.occluded(scene, ray, mi.Bool(True), light), bool)
 
 
 def _faces(scene):
@@ -187,7 +189,8 @@ def hit_agreement(scene: mi.Scene, rays: list, a: backends.IntersectionBackend,
                         "b": [int(hb["shape"][i]), int(hb["prim"][i]), float(hb["t"][i])]}
                 note(_classify_closest(ha, hb, i, tol, faces, edge_eps), kind, i, info)
         else:
-            oa, ob = _occluded(a, scene, o, d, t), _occluded(b, scene, o, d, t)
+            light = rays[batch].light
+            oa, ob = _occluded(a, scene, o, d, t, light), _occluded(b, scene, o, d, t, light)
             idx = np.nonzero(oa != ob)[0]
             if len(idx):
                 # The occluder as each backend sees it (closest hit on the segment).
@@ -311,7 +314,7 @@ def _restrict(rays: list[RayBatch], lanes: np.ndarray) -> list[RayBatch]:
     out = []
     for b in rays:
         keep = np.isin(b.lane, lanes)
-        out.append(RayBatch(b.kind, b.o[keep], b.d[keep], b.tmax[keep], b.lane[keep]))
+        out.append(RayBatch(b.kind, b.o[keep], b.d[keep], b.tmax[keep], b.lane[keep], b.light))
     return out
 
 
@@ -399,9 +402,10 @@ def _rounding_flip(scene, be_ref, ref, got, lane, tol, faces, edge_eps=1e-4):
         ia = int(np.searchsorted(ref[k].lane, lane))
         ib = int(np.searchsorted(got[k].lane, lane))
         pairs.append((k, ref[k].kind, oa, da, float(ref[k].tmax[ia]), ob, db,
-                      float(got[k].tmax[ib])))
-    for kind in ("closest", "shadow"):
-        sel = [x for x in pairs if x[1] == kind]
+                      float(got[k].tmax[ib]), ref[k].light))
+    for kind, light in [("closest", None)] + [("shadow", b.light) for b in
+                                              {id(r.light): r for r in ref}.values()]:
+        sel = [x for x in pairs if x[1] == kind and (kind == "closest" or x[8] is light)]
         if not sel:
             continue
         arr = lambda i: np.array([x[i] for x in sel], np.float32)  # noqa: E731
@@ -411,8 +415,8 @@ def _rounding_flip(scene, be_ref, ref, got, lane, tol, faces, edge_eps=1e-4):
             same = (ha["valid"] == hb["valid"]) & (ha["shape"] == hb["shape"]) & \
                 (ha["prim"] == hb["prim"])
         else:
-            same = _occluded(be_ref, scene, arr(2), arr(3), arr(4)) == \
-                _occluded(be_ref, scene, arr(5), arr(6), arr(7))
+            same = _occluded(be_ref, scene, arr(2), arr(3), arr(4), light) == \
+                _occluded(be_ref, scene, arr(5), arr(6), arr(7), light)
         for j in np.nonzero(~same)[0]:
             sub = (_classify_closest(hb, ha, j, tol, faces, edge_eps) if kind == "closest"
                    else _classify_shadow(hb, ha, j, float(sel[j][7]), tol, edge_eps))

@@ -431,11 +431,12 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         return self._settled(self.backend.intersect(scene, ray, active, coherent=coherent),
                              cost)
 
-    def _occluded(self, scene, ray, active, cost):
+    def _occluded(self, scene, ray, active, cost, light=None):
+        """Any hit through the backend; ``light``: the delta light the shadow ray goes to."""
         if self.complexity:
-            blocked, c = self.backend.occluded_cost(scene, ray, active)
+            blocked, c = self.backend.occluded_cost(scene, ray, active, light)
             return self._settled(blocked, cost + c)
-        return self._settled(self.backend.occluded(scene, ray, active), cost)
+        return self._settled(self.backend.occluded(scene, ray, active, light), cost)
 
     def _settled(self, answer, cost):
         """The wavefront form evaluates each query's answer at once: the bounce's later
@@ -496,7 +497,10 @@ class WhittedIntegrator(mi.SamplingIntegrator):
             f = bsdf.eval(ctx, si, si.to_local(ds.d), rough)
             # No shadow ray where nothing would arrive (the BSDF or the light gives 0).
             lit = rough & (ds.pdf > 0) & (dr.max(f * Li) > 0)
-            blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost)
+            blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost,
+                                           light if mi.has_flag(light.flags(),
+                                                                mi.EmitterFlags.DeltaPosition)
+                                           else None)
             if self.hit_signature:
                 sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
                                           mi.UInt32(0))

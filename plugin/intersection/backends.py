@@ -74,8 +74,12 @@ class IntersectionBackend:
         """Closest hit of ``ray`` in ``(0, ray.maxt)``; ``valid`` is False on a miss."""
         raise NotImplementedError
 
-    def occluded(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool) -> mi.Bool:
-        """True where anything is hit in ``(0, ray.maxt)`` (and ``active``)."""
+    def occluded(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
+                 light: mi.Emitter | None = None) -> mi.Bool:
+        """True where anything is hit in ``(0, ray.maxt)`` (and ``active``). ``light``: the
+        emitter the shadow ray goes to, when the caller knows it (the Whitted integrator's
+        rays from ``spawn_ray_to`` a delta light's position); a backend may answer such rays
+        from a structure centred on that light. The answer must not depend on it."""
         raise NotImplementedError
 
     def intersect_cost(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
@@ -85,9 +89,10 @@ class IntersectionBackend:
         counters (``mitsuba``, ``bruteforce``) report 0."""
         return self.intersect(scene, ray, active, coherent), mi.UInt32(0)
 
-    def occluded_cost(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool):
+    def occluded_cost(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
+                      light: mi.Emitter | None = None):
         """:meth:`occluded` plus its cost, as :meth:`intersect_cost`."""
-        return self.occluded(scene, ray, active), mi.UInt32(0)
+        return self.occluded(scene, ray, active, light), mi.UInt32(0)
 
     @property
     def stats(self) -> dict:
@@ -112,7 +117,7 @@ class MitsubaBackend(IntersectionBackend):
     def intersect(self, scene, ray, active, coherent=False):
         return scene.ray_intersect_preliminary(ray, coherent=coherent, active=active)
 
-    def occluded(self, scene, ray, active):
+    def occluded(self, scene, ray, active, light=None):
         return scene.ray_test(ray, active)
 
 
@@ -181,6 +186,14 @@ def sensor_position(scene: mi.Scene, sensor: int = 0) -> np.ndarray:
     return np.array(p, dtype=np.float64).reshape(-1)[:3]
 
 
+def light_position(emitter: mi.Emitter) -> np.ndarray:
+    """World-space position of a delta-position emitter (point, spot, projector), asked of
+    the emitter itself: the point its ``sample_direction`` returns."""
+    it = dr.zeros(mi.Interaction3f)
+    ds, _ = emitter.sample_direction(it, mi.Point2f(0.5, 0.5))
+    return np.array(ds.p, dtype=np.float64).reshape(-1)[:3]
+
+
 def geometry_key(scene: mi.Scene) -> tuple:
     """Identifies the scene's current geometry without reading it.
 
@@ -224,8 +237,13 @@ class StructureBackend(IntersectionBackend):
     """
 
     def __init__(self, name: str, build_fn: Callable, resolution: int = 128,
-                 center=None):
+                 center=None, light_resolution: int | None = None):
         self.name = name
+        #: Pixels per cube-face side of the structures centred on the scene's delta-position
+        #: lights (point, spot, projector); None: no light-centred structures, every shadow
+        #: ray goes to the observer's.
+        self.light_resolution = None if light_resolution is None else int(light_resolution)
+        self._lights = []   # [(emitter, position, accel, build_ms)]
         self._build_fn = build_fn
         self.resolution = int(resolution)
         self.center = None if center is None else np.asarray(center, np.float64).reshape(3)
@@ -244,7 +262,8 @@ class StructureBackend(IntersectionBackend):
         # new position (the old one would still be exact, only slower).
         key = (id(scene), geometry_key(scene),
                tuple(self.center) if self.center is not None
-               else tuple(float(x) for x in sensor_position(scene)))
+               else tuple(float(x) for x in sensor_position(scene)),
+               self._light_key(scene))
         if self._accel is not None and key == self._key:
             return
         tris = scene_triangles(scene, parts)
@@ -272,10 +291,45 @@ class StructureBackend(IntersectionBackend):
         self._triangles = len(tris["faces"])
         self._instances = sum(p.instance is not None for p in parts)
         self._center_used = np.asarray(center, np.float64)
+        self._build_lights(scene, tris)
         self._key = key
         self._kept = [(p.mesh.vertex_positions_buffer(), p.mesh.faces_buffer()) for p in parts]
         self.builds += 1
         self.reset_capped()
+
+    def _build_lights(self, scene, tris):
+        """One structure centred on each delta-position light (point, spot, projector), for
+        the shadow rays that go to it: they start at a surface and aim at the centre, so they
+        take the ``fast`` walk's direct path (one pixel, its fragments by depth). Built only
+        when :attr:`light_resolution` is set and the scene has such lights."""
+        self._lights = []
+        if self.light_resolution is None:
+            return
+        for emitter in scene.emitters():
+            if not mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaPosition):
+                continue
+            position = light_position(emitter)
+            t0 = time.perf_counter()
+            accel = self._build_fn(tris["vertices"], tris["faces"], position,
+                                   self.light_resolution)
+            dr.eval()
+            dr.sync_thread()
+            self._lights.append((emitter, position, accel, (time.perf_counter() - t0) * 1e3))
+
+    def _for_light(self, light):
+        """The structure that answers shadow rays to ``light`` (its own, else the observer's)."""
+        if light is not None:
+            for emitter, _, accel, _ in self._lights:
+                if emitter is light or emitter == light:
+                    return accel
+        return self._accel
+
+    def _light_key(self, scene) -> tuple:
+        """The delta-position lights' positions (a light that moved gets a new structure)."""
+        if self.light_resolution is None:
+            return ()
+        return tuple(tuple(float(x) for x in light_position(e)) for e in scene.emitters()
+                     if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition))
 
     def _require(self):
         if self._accel is None:
@@ -346,19 +400,21 @@ class StructureBackend(IntersectionBackend):
         pi.instance = dr.gather(mi.ShapePtr, self._part_instance, part, valid)
         return pi
 
-    def occluded(self, scene, ray, active):
+    def occluded(self, scene, ray, active, light=None):
         self._require()
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))
+        accel = self._for_light(light)
+        return active & mi.Bool(accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))
 
-    def occluded_cost(self, scene, ray, active):
+    def occluded_cost(self, scene, ray, active, light=None):
         self._require()
         if not self._counted:
-            return super().occluded_cost(scene, ray, active)
+            return super().occluded_cost(scene, ray, active, light)
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        occ, cnt = self._accel.occluded_counted(ray.o, ray.d, tmax, **self._query_kw())
+        accel = self._for_light(light)
+        occ, cnt = accel.occluded_counted(ray.o, ray.d, tmax, **self._query_kw())
         cost = mi.UInt32(cnt["frusta"]) + mi.UInt32(cnt["fragments"])
         return active & mi.Bool(occ), dr.select(active, cost, 0)
 
@@ -366,7 +422,8 @@ class StructureBackend(IntersectionBackend):
 
     @property
     def build_ms(self):
-        return self._build_ms
+        """The last build: the observer's structure and every light's."""
+        return self._build_ms + sum(b for *_, b in self._lights)
 
     @property
     def stats(self):
@@ -376,6 +433,13 @@ class StructureBackend(IntersectionBackend):
                "resolution": self.resolution,
                "center": [float(c) for c in self._center_used], "builds": self.builds}
         out.update(_plain(getattr(self._accel, "stats", {}) or {}))
+        if self._lights:
+            out["observer_build_ms"] = float(self._build_ms)
+            out["lights"] = [{"light": emitter.class_name(), "position": [float(x) for x in p],
+                              "resolution": self.light_resolution, "build_ms": float(b),
+                              "fragments": int(accel.stats.get("fragments", 0)),
+                              "bytes": int(accel.stats.get("bytes", 0))}
+                             for emitter, p, accel, b in self._lights]
         return out
 
 
@@ -406,6 +470,9 @@ def _bruteforce_build(vertices, faces, center, resolution):
     return BruteForceAccel(vertices, faces)
 
 
+#: ``apit_fast``'s light-centred structures: pixels per cube-face side.
+LIGHT_RESOLUTION = 256
+
 #: name -> factory(resolution, center) of every backend. Adding a backend is one entry here.
 BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
     "mitsuba": lambda resolution=128, center=None: MitsubaBackend(),
@@ -414,7 +481,8 @@ BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
     "abuffer": lambda resolution=128, center=None: StructureBackend(
         "abuffer", _core_build("abuffer"), resolution, center),
     "apit_fast": lambda resolution=128, center=None: StructureBackend(
-        "apit_fast", _core_build("fast"), resolution, center),
+        "apit_fast", _core_build("fast"), resolution, center,
+        light_resolution=LIGHT_RESOLUTION),
     "bruteforce": lambda resolution=128, center=None: StructureBackend(
         "bruteforce", _bruteforce_build, resolution, center),
 }

@@ -50,7 +50,7 @@ def data_dir() -> Path:
     env = os.environ.get(DATA_DIR_ENV)
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "meshes"
+    return Path(__file__).resolve().parents[3] / "shared" / "data" / "meshes"
 
 
 #: Where each of the paper's meshes comes from (the exact copies are listed, with commits and
@@ -205,7 +205,7 @@ PAPER_SCENES = {"paper_bunny": "bunny.xml", "paper_armadillo": "armadillo.xml",
 
 def scenes_folder() -> Path:
     """The repository's ``scenes/`` folder (the paper's scenes as XML)."""
-    return Path(__file__).resolve().parent.parent / "scenes"
+    return Path(__file__).resolve().parents[2] / "scenes"
 
 
 def scene_path(scene: str) -> Path | None:
