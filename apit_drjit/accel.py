@@ -48,7 +48,12 @@ class FastOptions:
     #: own end scans that pixel's fragments sorted by depth (:class:`.node_lists.PixelLists`)
     #: instead of its tree, and stops as soon as no remaining fragment can be nearer.
     direct: bool = True
+    #: Pixels per face side of the direct path's lists: ``direct_factor`` times N, at most
+    #: ``DIRECT_MAX_RESOLUTION`` (finer pixels hold fewer triangles, so a camera ray tests
+    #: fewer of them; a ray whose stretch does not stay inside one fine pixel walks the tree).
+    direct_factor: int = 4
 MAX_RESOLUTION = 16384
+DIRECT_MAX_RESOLUTION = 1024
 
 
 class BudgetError(MemoryError):
@@ -255,10 +260,31 @@ class Accel:
                 f"nodes={s.get('nodes')}, bytes={s.get('bytes')})")
 
 
-def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax):
+def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o, est,
+                 max_bytes):
+    """The direct path's fragments at ``direct_factor * N`` pixels per side (the same
+    exact, padded fragments as the structure's own, at the finer resolution):
+    ``(tri, pixel, wmin, wmax, count, offset, resolution)``, pixel-sorted."""
+    nd = int(max(n, min(n * max(int(fast.direct_factor), 1), DIRECT_MAX_RESOLUTION)))
+    *pairs, _ = _frag.build_pairs(qx, qy, qz, ids, nd, pad_uv, near_o)
+    candidates = int(dr.sum(pairs[5])[0]) if dr.width(pairs[5]) else 0
+    need = est + candidates * _frag.BYTES_PER_CANDIDATE + 6 * nd * nd * 8
+    if need > max_bytes:
+        raise BudgetError(
+            f"build(resolution={n}, method='fast'): the direct path's lists at {nd} pixels per "
+            f"side ({candidates:,} candidate pairs) need about {_gib(need)}, over the budget "
+            f"max_bytes={_gib(max_bytes)}; lower direct_factor or raise max_bytes")
+    (tri, pixel, wmin, wmax), _ = _frag.build_candidates(qx, qy, qz, pairs, nd, pad_uv,
+                                                        pad_w_rel, pad_abs_o)
+    count, offset = _frag.pixel_offsets(pixel, 6 * nd * nd)
+    return tri, pixel, wmin, wmax, count, offset, nd
+
+
+def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, count, offset,
+                      nd):
     """``frags`` (the node lists) followed by the two pixel lists of
-    :class:`.node_lists.PixelLists` (built from the pixel-sorted fragments), and their
-    offsets."""
+    :class:`.node_lists.PixelLists` (built from the direct grid's pixel-sorted fragments),
+    and their offsets."""
     n_old, nf = dr.width(frags.tri), dr.width(frag_tri)
     total = n_old + 2 * nf
     out = [dr.zeros(T.UInt32, total), dr.zeros(T.Float, total), dr.zeros(T.Float, total)]
@@ -273,7 +299,7 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax):
         for arr, src in zip(out, (frag_tri, wmin, wmax)):
             dr.scatter(arr, dr.gather(type(src), src, p), dst)
     dr.eval(*out)
-    return FragmentArrays(*out), PixelLists(a, b)
+    return FragmentArrays(*out), PixelLists(a, b, count, offset, nd)
 
 
 def _as_array3f(x, name):
@@ -417,6 +443,13 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     dr.sync_thread()
     phases["scan"] = (time.perf_counter() - t0) * 1e3
     nfrag = int(dr.width(frag_tri))
+    direct_grid = None
+    if method == "fast" and fast.direct and nfrag:
+        t0 = time.perf_counter()
+        direct_grid = _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o,
+                                   est, max_bytes)
+        dr.sync_thread()
+        phases["direct_lists"] = (time.perf_counter() - t0) * 1e3
     del qx, qy, qz
 
     acc.near = NearList(near_tris, near_count, dr.opaque(T.UInt32, near_count), near_o,
@@ -465,15 +498,11 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         occ_bytes = 0
         if method == "fast":
             acc.fast = fast
-            if fast.direct and nfrag:
-                t0 = time.perf_counter()
-                acc.frags, acc.pixel_lists = _with_pixel_lists(acc.frags, frag_tri, frag_pixel,
-                                                               wmin, wmax)
-                dr.sync_thread()
-                phases["pixel_lists"] = (time.perf_counter() - t0) * 1e3
+            if direct_grid is not None:
+                acc.frags, acc.pixel_lists = _with_pixel_lists(acc.frags, *direct_grid)
             else:
                 z = dr.opaque(T.UInt32, 0)
-                acc.pixel_lists = PixelLists(z, z)
+                acc.pixel_lists = PixelLists(z, z, dr.zeros(T.UInt32, 1), dr.zeros(T.UInt32, 1), 0)
             acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax = (
                 acc.frags.tri, acc.frags.wmin, acc.frags.wmax)
             if fast.skip:
@@ -495,7 +524,11 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         nbytes = nfrag * 12 + npix * 12 + nnodes * 24 + occ_bytes
         if method == "fast":
             nbytes += nfrag * 12 if fast.sorted_lists else 0
-            nbytes += nfrag * 24 if fast.direct else 0
+            if direct_grid is not None:
+                nd = acc.pixel_lists.resolution
+                nbytes += dr.width(direct_grid[0]) * 24 + 6 * nd * nd * 8
+                stats["direct_resolution"] = nd
+                stats["direct_fragments"] = int(dr.width(direct_grid[0]))
             stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,
                                    direct=fast.direct,
                                    levels=acc.occupancy.top + 1 if fast.skip else 1))

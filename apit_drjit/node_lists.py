@@ -74,14 +74,19 @@ class PixelLists:
     at it: camera rays, shadow rays to a light-centred structure) scans that pixel's list
     instead of walking its tree (:mod:`.walk_fast`).
 
-    Stored in the structure's fragment arrays after the node lists: list A (pixel-contiguous,
-    ``wmin`` ascending inside a pixel) from ``a``, list B (``wmax`` descending) from ``b``;
-    pixel ``p``'s entries are ``a + offset[p] .. + count[p]`` (and likewise from ``b``), with
-    the A-Buffer's per-pixel ``offset`` / ``count``. The stop rules of the node lists hold
-    unchanged (each list is sorted): A stops at the first ``wmin > hi``, B at the first
-    ``wmax < lo``. ``a`` and ``b`` are opaque UInt32 (no kernel depends on their values)."""
+    The lists belong to their own, finer A-Buffer of the same centre (``resolution`` pixels
+    per face side, a multiple of the structure's N, with the same exact padded fragments):
+    fewer triangles per pixel, so a camera ray tests fewer. Stored in the structure's
+    fragment arrays after the node lists: list A (pixel-contiguous, ``wmin`` ascending inside
+    a pixel) from ``a``, list B (``wmax`` descending) from ``b``; fine pixel ``p``'s entries
+    are ``a + offset[p] .. + count[p]`` (and likewise from ``b``). The stop rules of the node
+    lists hold unchanged (each list is sorted): A stops at the first ``wmin > hi``, B at the
+    first ``wmax < lo``. ``a`` and ``b`` are opaque UInt32 (no kernel depends on them)."""
     a: object
     b: object
+    count: object
+    offset: object
+    resolution: int
 
 
 def pixel_sorted(frag_pixel, key):

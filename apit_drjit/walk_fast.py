@@ -49,7 +49,8 @@ from dataclasses import dataclass, fields, is_dataclass
 
 import drjit as dr
 
-from .cube import dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face, to_face
+from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
+                   pixel_planes, to_face)
 from .occupancy import wanted_bits
 from .variant import types
 from .triangle import ray_setup
@@ -245,9 +246,26 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                 # The direct path: the ray's stretch in this pixel reaches its end (past the
                 # centre ball, if it still has to cross it), so no later frustum can hold a
                 # hit; scan the pixel's fragments sorted by depth instead of its tree.
-                final = (t_exit >= best_t) | (pending_jump & (t_exit >= tb0) & (tb1 >= best_t))
-                straight = enter & final
-                tree = enter & ~final
+                def reaches_end(t_leave):
+                    return (t_leave >= best_t) | (pending_jump & (t_leave >= tb0) & (tb1 >= best_t))
+
+                # The pixel of the direct path's finer grid where the stretch starts, and
+                # whether the stretch stays inside it to the end (else: the tree).
+                pl = data.pixel_lists
+                nd = pl.resolution
+                xs, ys, zs = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0), dr.fma(t_in, zd, z0)
+                inv_s = dr.rcp(zs)
+                fi = pixel_index_1d(xs * inv_s, nd)
+                fj = pixel_index_1d(ys * inv_s, nd)
+                fu0, fu1 = pixel_bounds(fi, nd)
+                fv0, fv1 = pixel_bounds(fj, nd)
+                inside = T.Bool(True)
+                for value in pixel_planes(xs, ys, zs, fu0, fu1, fv0, fv1):
+                    inside = inside & (value >= 0)
+                t_fine, _ = frustum_exit(fu0, fu1, fv0, fv1, t_in, x0, y0, z0, xd, yd, zd)
+                straight = enter & reaches_end(t_exit) & inside & reaches_end(t_fine)
+                tree = enter & ~straight
+                fine = (f * nd + fj) * nd + fi
                 if any_hit:
                     # The list whose stop rule leaves fewer fragments to examine: A examines
                     # those with wmin <= hi, B those with wmax >= lo.
@@ -261,9 +279,9 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                     # Closest hit: nearest fragments first along the ray, so the scan stops
                     # soon after the first hit.
                     use_b = zd < 0
-                off = dr.gather(T.UInt32, data.pixels.offset, pixel, straight)
-                cnt = dr.gather(T.UInt32, data.pixels.count, pixel, straight)
-                b0 = dr.select(use_b, data.pixel_lists.b, data.pixel_lists.a) + off
+                off = dr.gather(T.UInt32, pl.offset, fine, straight)
+                cnt = dr.gather(T.UInt32, pl.count, fine, straight)
+                b0 = dr.select(use_b, pl.b, pl.a) + off
                 fcur = dr.select(straight, b0, fcur)
                 fend = dr.select(straight, b0 + cnt, fend)
                 mode = dr.select(straight, dr.select(use_b, T.UInt32(SCAN_ABOVE),
