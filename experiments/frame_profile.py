@@ -124,7 +124,10 @@ def counters_of(inner, query, ray, active, light) -> dict:
     d = np.array(ray.d, np.float32).reshape(3, -1).T[act]
     t = np.broadcast_to(np.array(ray.maxt, np.float32), act.shape)[act]
     if query == "closest":
-        cnt = accel.intersect(o, d, t, counters=True).counters
+        ray_np = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
+        t_np = mi.Float(t)
+        cnt = B._merge_hits(inner._routed(ray_np, t_np, lambda a, tm: a.intersect(
+            ray_np.o, ray_np.d, tm, counters=True))).counters
     else:
         cnt = accel.occluded_counted(o, d, t)[1]
     return {k: float(np.mean(np.asarray(v))) for k, v in cnt.items()}

@@ -194,6 +194,51 @@ def light_position(emitter: mi.Emitter) -> np.ndarray:
     return np.array(ds.p, dtype=np.float64).reshape(-1)[:3]
 
 
+def mirror_plane(part, tris, index: int, rel: float = 1e-6):
+    """``(unit normal, offset)`` of the plane ``n . p = offset`` holding every triangle of the
+    top-level part ``index`` when its BSDF reflects only, through delta lobes (a mirror), else
+    None."""
+    from apit_mitsuba.integrator.materials import DELTA_TRANSMISSION
+    if part.instance is not None:
+        return None
+    bsdf = part.mesh.bsdf()
+    flags = int(bsdf.flags()) if bsdf is not None else 0
+    BF = mi.BSDFFlags
+    if not flags & int(BF.DeltaReflection) or flags & (int(BF.Smooth) | DELTA_TRANSMISSION):
+        return None
+    f = tris["faces"][tris["prim_part"] == index]
+    v = tris["vertices"].astype(np.float64)
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    normals = np.cross(p1 - p0, p2 - p0)
+    k = int(np.argmax(np.linalg.norm(normals, axis=1)))
+    n = normals[k] / np.linalg.norm(normals[k])
+    offset = float(n @ p0[k])
+    pts = v[np.unique(f)]
+    size = float(np.ptp(pts, axis=0).max()) or 1.0
+    if np.abs(pts @ n - offset).max() > rel * max(size, float(np.abs(pts).max())):
+        return None
+    return n, offset
+
+
+def _merge_hits(parts):
+    """One :class:`apit_drjit.accel.Hits` from the routed queries of
+    :meth:`StructureBackend._routed` (each lane answered by the structure it was routed to)."""
+    if len(parts) == 1:
+        return parts[0][1]
+    from apit_drjit.accel import Hits
+    mask0, base = parts[-1]
+    out = Hits(base.t, base.prim, base.u, base.v, base.capped, dict(base.counters))
+    for mask, h in parts[:-1]:
+        out.t = dr.select(mask, h.t, out.t)
+        out.prim = dr.select(mask, h.prim, out.prim)
+        out.u = dr.select(mask, h.u, out.u)
+        out.v = dr.select(mask, h.v, out.v)
+        out.capped = dr.select(mask, h.capped, out.capped)
+        for k in out.counters:
+            out.counters[k] = dr.select(mask, h.counters[k], out.counters[k])
+    return out
+
+
 def geometry_key(scene: mi.Scene) -> tuple:
     """Identifies the scene's current geometry without reading it.
 
@@ -237,8 +282,15 @@ class StructureBackend(IntersectionBackend):
     """
 
     def __init__(self, name: str, build_fn: Callable, resolution: int = 128,
-                 center=None, light_resolution: int | None = None):
+                 center=None, light_resolution: int | None = None,
+                 mirror_centres: bool = False):
         self.name = name
+        #: Build a structure around the observer's mirror image in each planar mirror (a
+        #: mesh whose BSDF only reflects, deltas only, all of it in one plane): the first
+        #: reflection of a camera ray in it passes through that point, so it takes the direct
+        #: path there. Closest-hit rays are routed to it by their line (see :meth:`intersect`).
+        self.mirror_centres = bool(mirror_centres)
+        self._mirrors = []  # [(centre, accel, build_ms)]
         #: Pixels per cube-face side of the structures centred on the scene's delta-position
         #: lights (point, spot, projector); None: no light-centred structures, every shadow
         #: ray goes to the observer's.
@@ -292,6 +344,7 @@ class StructureBackend(IntersectionBackend):
         self._instances = sum(p.instance is not None for p in parts)
         self._center_used = np.asarray(center, np.float64)
         self._build_lights(scene, tris)
+        self._build_mirrors(tris, center)
         self._key = key
         self._kept = [(p.mesh.vertex_positions_buffer(), p.mesh.faces_buffer()) for p in parts]
         self.builds += 1
@@ -315,6 +368,44 @@ class StructureBackend(IntersectionBackend):
             dr.eval()
             dr.sync_thread()
             self._lights.append((emitter, position, accel, (time.perf_counter() - t0) * 1e3))
+
+    def _build_mirrors(self, tris, center):
+        """One structure around the observer's image in each planar mirror (see
+        :attr:`mirror_centres`)."""
+        self._mirrors = []
+        if not self.mirror_centres:
+            return
+        c = np.asarray(center, np.float64)
+        for k, part in enumerate(tris["parts"]):
+            plane = mirror_plane(part, tris, k)
+            if plane is None:
+                continue
+            n, offset = plane
+            image = c - 2.0 * (float(n @ c) - offset) * n
+            t0 = time.perf_counter()
+            accel = self._build_fn(tris["vertices"], tris["faces"], image, self.resolution)
+            dr.eval()
+            dr.sync_thread()
+            self._mirrors.append((image, accel, (time.perf_counter() - t0) * 1e3))
+
+    def _routed(self, ray, tmax, query):
+        """``query(accel, tmax)`` for every structure, each on the rays routed to it: rays whose
+        line passes through a mirror image of the observer (within 1e-3 rad, leaving it) go to
+        that image's structure, the others to the observer's. The answer does not depend on
+        the routing (every structure is exact for every ray), only its cost does."""
+        if not self._mirrors:
+            return [(None, query(self._accel, tmax))]
+        rest = dr.full(mi.Bool, True, dr.width(tmax))
+        out = []
+        for image, accel, _ in self._mirrors:
+            q = ray.o - mi.Point3f(*(float(x) for x in image))
+            along = dr.dot(q, ray.d)
+            perp2 = dr.squared_norm(q) * dr.squared_norm(ray.d) - dr.square(along)
+            mine = rest & (along > 0) & (perp2 <= ROUTE_SIN2 * dr.squared_norm(q) * dr.squared_norm(ray.d))
+            rest &= ~mine
+            out.append((mine, query(accel, dr.select(mine, tmax, 0.0))))
+        out.append((rest, query(self._accel, dr.select(rest, tmax, 0.0))))
+        return out
 
     def _for_light(self, light):
         """The structure that answers shadow rays to ``light`` (its own, else the observer's)."""
@@ -368,8 +459,9 @@ class StructureBackend(IntersectionBackend):
         active = mi.Bool(active)
         # Inactive lanes get an empty interval: the walk stops before its first frustum.
         tmax = dr.select(active, ray.maxt, 0.0)
-        hits = self._accel.intersect(ray.o, ray.d, tmax, **self._query_kw())
-        return self._preliminary(scene, hits, active)
+        kw = self._query_kw()
+        parts = self._routed(ray, tmax, lambda a, tm: a.intersect(ray.o, ray.d, tm, **kw))
+        return self._preliminary(scene, _merge_hits(parts), active)
 
     def intersect_cost(self, scene, ray, active, coherent=False):
         self._require()
@@ -377,7 +469,9 @@ class StructureBackend(IntersectionBackend):
             return super().intersect_cost(scene, ray, active, coherent)
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        hits = self._accel.intersect(ray.o, ray.d, tmax, counters=True, **self._query_kw())
+        kw = self._query_kw()
+        hits = _merge_hits(self._routed(ray, tmax, lambda a, tm: a.intersect(
+            ray.o, ray.d, tm, counters=True, **kw)))
         cost = mi.UInt32(hits.counters["frusta"]) + mi.UInt32(hits.counters["fragments"])
         return self._preliminary(scene, hits, active), dr.select(active, cost, 0)
 
@@ -422,8 +516,9 @@ class StructureBackend(IntersectionBackend):
 
     @property
     def build_ms(self):
-        """The last build: the observer's structure and every light's."""
-        return self._build_ms + sum(b for *_, b in self._lights)
+        """The last build: the observer's structure, every light's and every mirror image's."""
+        return (self._build_ms + sum(b for *_, b in self._lights)
+                + sum(b for *_, b in self._mirrors))
 
     @property
     def stats(self):
@@ -440,6 +535,10 @@ class StructureBackend(IntersectionBackend):
                               "fragments": int(accel.stats.get("fragments", 0)),
                               "bytes": int(accel.stats.get("bytes", 0))}
                              for emitter, p, accel, b in self._lights]
+        if self._mirrors:
+            out["mirror_images"] = [{"position": [float(x) for x in c], "build_ms": float(b),
+                                     "fragments": int(accel.stats.get("fragments", 0))}
+                                    for c, accel, b in self._mirrors]
         return out
 
 
@@ -470,8 +569,13 @@ def _bruteforce_build(vertices, faces, center, resolution):
     return BruteForceAccel(vertices, faces)
 
 
+#: Rays whose line passes within this angle (squared sine) of a mirror image of the observer
+#: are routed to its structure. The spawn offset moves a reflected ray's origin off the
+#: mirror, so its line misses the image by ~5e-5 rad (Armadillo scene); routing decides the
+#: cost only, never the answer.
+ROUTE_SIN2 = 1e-6
 #: ``apit_fast``'s light-centred structures: pixels per cube-face side.
-LIGHT_RESOLUTION = 256
+LIGHT_RESOLUTION = 128
 
 #: name -> factory(resolution, center) of every backend. Adding a backend is one entry here.
 BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
@@ -482,7 +586,7 @@ BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
         "abuffer", _core_build("abuffer"), resolution, center),
     "apit_fast": lambda resolution=128, center=None: StructureBackend(
         "apit_fast", _core_build("fast"), resolution, center,
-        light_resolution=LIGHT_RESOLUTION),
+        light_resolution=LIGHT_RESOLUTION, mirror_centres=True),
     "bruteforce": lambda resolution=128, center=None: StructureBackend(
         "bruteforce", _bruteforce_build, resolution, center),
 }
