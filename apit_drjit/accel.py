@@ -143,9 +143,10 @@ class Accel:
     ``pad_w_rel`` / ``pad_w_abs``: depth padding of ray intervals (as the fragments');
     ``tris`` (:class:`TriangleArrays`), ``near`` (:class:`NearList`), ``frags``
     (:class:`FragmentArrays`), ``pixels`` (:class:`PixelArrays`); ``pit`` and ``fast``:
-    ``trees`` (:class:`.trees.PitTrees`); ``fast``: ``options`` (:class:`FastOptions`),
+    ``trees`` (:class:`.trees.PitTrees`); ``fast``: ``fast`` (its :class:`FastOptions`),
     ``lists`` (:class:`.node_lists.NodeLists`), ``occupancy``
-    (:class:`.occupancy.Occupancy`, None without skipping). ``stats`` holds fragments, nodes,
+    (:class:`.occupancy.Occupancy`, None without skipping), ``pixel_lists``
+    (:class:`.node_lists.PixelLists`, the direct path's finer grid). ``stats`` holds fragments, nodes,
     bytes, tree heights, empty pixels, near/degenerate/non-finite triangle counts and
     per-phase build times.
     """
@@ -188,7 +189,9 @@ class Accel:
         the price of a sort; not inside a symbolic loop.
         ``refill`` (method ``fast``): lanes take rays from a shared queue and start the next
         ray as soon as theirs is done (:func:`.walk_fast._refill`): the same hits, SIMD
-        packets kept full; not inside a symbolic loop.
+        packets kept full; not inside a symbolic loop. Below
+        :data:`.walk_fast.REFILL_MIN_RAYS` (1,024) rays the one-ray-per-lane walk runs
+        instead (the refill loop's own cost exceeded what it saved there): the same answers.
         """
         o, d, tm = self._rays(origins, directions, tmax)
         r = self._query(o, d, tm, any_hit=False, counters=counters, sort=sort, refill=refill)

@@ -25,7 +25,6 @@ without them the loop state and the kernel do not contain them.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 import drjit as dr
@@ -39,31 +38,16 @@ T = types()
 INF = float("inf")
 NONE = 0xFFFFFFFF
 FROM_PARENT, FROM_LEFT, FROM_RIGHT = 0, 1, 2
-#: Inner blocks as real branches (``dr.if_stmt``) instead of masked straight-line code.
-BRANCHES = os.environ.get("APIT_WALK_BRANCHES", "1") == "1"
-#: Loop form. ``flat`` (default): every iteration takes one find step (section 1-3 of
-#: ``find_body``) and then tests the candidate triangle of the lanes that have one.
-#: ``nested``: an inner loop finds each lane's next candidate, then the outer loop tests;
-#: the lanes of a SIMD packet that found theirs wait there for the others, and since the
-#: A-PIT's depth filter makes candidates rare and irregular, the wait dominates: the flat
-#: form measured 1.7-2.5x faster for ``pit`` on rays from surfaces and shadow rays (three
-#: meshes, N = 64-256, 100,000 rays) and 0.8-1.4x, mostly within noise, for ``abuffer``
-#: (``reports/bench_loop_form.md``). ``APIT_WALK_LOOP=nested`` keeps the old form. Read
-#: when a query is traced, so a test can switch it.
-LOOP = os.environ.get("APIT_WALK_LOOP", "flat")
-LOOP_FORMS = ("flat", "nested")
+#: The walk's loop form is flat: every iteration takes one find step and then tests the
+#: candidate triangle of the lanes that have one. (A nested form, an inner loop finding each
+#: lane's next candidate, measured 1.7-2.5x slower for ``pit`` on rays from surfaces and
+#: shadow rays, ``reports/bench_loop_form.md``, 2026-12-14, and was removed; so was the
+#: switch to masked straight-line code instead of real branches, measured 20x slower on a
+#: rare branch.)
 #: The ball the walk jumps has this fraction of the near list's radius: a triangle that
 #: reaches into the jumped ball lies within the listing radius with a margin of half that
 #: radius, far above the float32 rounding of either distance (``tests/test_near_centre.py``).
 BALL_FRACTION = 0.5
-
-
-def _check_loop(value, name: str) -> None:
-    if value not in LOOP_FORMS:
-        raise ValueError(f"{name}={value!r}: expected 'flat' or 'nested'")
-
-
-_check_loop(LOOP, "APIT_WALK_LOOP")
 
 
 @dataclass
@@ -254,7 +238,32 @@ def next_face(st: Start, n: int, f, m, jump, t_exit):
     ci, cj = pixel_of_face(q_e, nf, n)
     x0, y0, z0 = to_face(q0, nf)
     xd, yd, zd = to_face(d, nf)
+    ci, cj = settle(ci, cj, dr.select(jump, st.tb1, t_exit), x0, y0, z0, xd, yd, zd, n,
+                    T.Bool(True), T.Bool(True))
     return nf, ci, cj, x0, y0, z0, xd, yd, zd
+
+
+def settle(i, j, t, x0, y0, z0, xd, yd, zd, n: int, fix_u, fix_v):
+    """The landing pixel ``(i, j)`` at ``t``, moved by one pixel along each axis where
+    ``fix_u`` / ``fix_v`` where the walk's own plane arithmetic puts the ray outside it.
+
+    A landing pixel found from a division (``pixel_of_face`` of the exit point, after a face
+    crossing, a tile leap's exit along its border, or the centre-ball jump) can disagree with
+    the plane tests that decide every later exit by a rounding error, which near the centre
+    is ``ulp(|q0|) / z`` and can exceed the fragments' padding. A ray landed beside its true
+    pixel and moving into the landed one would skip the true pixel's stretch. After this step
+    the ray is inside the landing pixel by the same plane values that :func:`frustum_exit`
+    uses, so the frusta it visits still partition its parameter range. The exit axis of an
+    in-face step is not corrected (its neighbour is exact; correcting it could step back)."""
+    x, y, z = dr.fma(t, xd, x0), dr.fma(t, yd, y0), dr.fma(t, zd, z0)
+    u0, u1 = pixel_bounds(i, n)
+    v0, v1 = pixel_bounds(j, n)
+    p = pixel_planes(x, y, z, u0, u1, v0, v1)
+    i = dr.select(fix_u & (p[0] < 0) & (i > 0), i - 1,
+                  dr.select(fix_u & (p[1] < 0) & (i < n - 1), i + 1, i))
+    j = dr.select(fix_v & (p[2] < 0) & (j > 0), j - 1,
+                  dr.select(fix_v & (p[3] < 0) & (j < n - 1), j + 1, j))
+    return i, j
 
 
 # No in-place operators (``a |= b``) inside branch functions: Dr.Jit arrays are
@@ -262,10 +271,7 @@ def next_face(st: Start, n: int, f, m, jump, t_exit):
 def if_(cond, fn, *args):
     """Symbolic branch: Dr.Jit's LLVM backend really skips it for SIMD packets whose
     lanes are all False (measured 20x faster than a masked select on a rare branch)."""
-    if BRANCHES:
-        return dr.if_stmt(args=args, cond=cond, true_fn=fn, false_fn=lambda *a: a)
-    new = fn(*args)
-    return tuple(dr.select(cond, b, a) for a, b in zip(args, new))
+    return dr.if_stmt(args=args, cond=cond, true_fn=fn, false_fn=lambda *a: a)
 
 
 def examine_candidate(data, rs: RaySetup, s, any_hit: bool):
@@ -412,7 +418,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
 
     def find_body(s: WalkState) -> WalkState:
         """One find step: next frustum, one tree move, one fragment through the depth filter
-        (the body of the flat loop; repeated until a candidate in the nested form)."""
+        (the first part of the flat loop's body)."""
         c0 = s.counters.frusta if counters else T.UInt32(0)
         c1 = s.counters.nodes if counters else T.UInt32(0)
 
@@ -449,13 +455,7 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         return s
 
     def body(s: WalkState):
-        # --- Find the next candidate triangle (one step, or an inner loop: see LOOP) ---
-        _check_loop(LOOP, "apit_drjit.walk.LOOP")
-        if LOOP == "flat":
-            s = find_body(s)
-        else:
-            (s,) = dr.while_loop((s,), lambda s: s.active & (s.cand == NONE),
-                                 lambda s: (find_body(s),))
+        s = find_body(s)
         # --- Watertight triangle test on it (expensive, once per outer step) ---
         return (examine_candidate(data, rs, s, any_hit),)
 

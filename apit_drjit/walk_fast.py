@@ -30,18 +30,30 @@ puts the ray at most float32 error away from the pixel's border, inside its padd
 same argument as :mod:`.walk`'s face crossing). The near list and the centre ball are
 handled exactly as in :mod:`.walk` (:func:`.walk.start`).
 
-Options (``Accel.fast``, set by ``build(..., method="fast", skip=..., sorted_lists=...)``)
-switch each idea off for measurement: without ``skip`` the walk moves pixel by pixel and
-uses the pixel's exact depth bounds, as ``pit`` does; without ``sorted_lists`` each node's
-fragments are scanned whole, as ``pit`` does.
+Options (``Accel.fast``, a :class:`~apit_drjit.accel.FastOptions` given as
+``build(..., method="fast", fast=FastOptions(...))``) switch each idea off for measurement:
+without ``skip`` the walk moves pixel by pixel and uses the pixel's exact depth bounds, as
+``pit`` does; without ``sorted_lists`` each node's fragments are scanned whole, as ``pit``
+does; without ``direct`` a ray's last pixel is walked by its tree too.
+
+The direct path (``direct``): when a ray enters a pixel and its stretch there reaches its own
+end (``t_out >= best_t``, or the rest lies beyond the centre ball: a ray from the centre, a
+camera ray, or one aimed at it, a shadow ray in a light-centred structure), and the stretch
+also stays inside one pixel of the structure's finer direct grid
+(:class:`.node_lists.PixelLists`), the lane scans that fine pixel's fragments sorted by
+depth, with the node lists' stop rules: closest hit nearest-first along the ray (A when
+depth grows along it, B when it falls), any hit by the list whose stop rule leaves fewer.
+No later frustum can hold a hit, and every fragment overlapping the ray's depth range is
+examined, so the answer is the walk's.
 
 Lane refill (``query_fast(..., lanes=...)``, :func:`_refill`; ``Accel.intersect(...,
 refill=True)``) runs the same loop with lanes that take the next ray of a shared queue when
 theirs is done, for evaluated ray batches.
 
-Counters: ``frusta`` (moves: tiles leapt and pixels left, the first frustum included),
-``nodes``, ``fragments`` (examined), ``tests``, and ``iterations`` (loop iterations the ray
-was active in: what the time follows).
+Counters: ``frusta`` (the first frustum, then one per move: tiles leapt and pixels left;
+a camera ray that stays in its pixel counts 1, as in :mod:`.walk`), ``nodes``,
+``fragments`` (examined), ``tests``, and ``iterations`` (loop iterations the ray was active
+in: what the time follows).
 """
 from __future__ import annotations
 
@@ -55,7 +67,7 @@ from .occupancy import wanted_bits
 from .variant import types
 from .triangle import ray_setup
 from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, Start, depth_interval,
-                   examine_candidate, frustum_exit, if_, next_face, start)
+                   examine_candidate, frustum_exit, if_, next_face, settle, start)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -73,7 +85,10 @@ class FastCounters:
 
     @staticmethod
     def zero(width: int) -> "FastCounters":
-        return FastCounters(*(dr.zeros(T.UInt32, width) for _ in fields(FastCounters)))
+        """Counters of rays that have not moved: ``frusta`` is 1 (the first frustum, as
+        :class:`.walk.Counters` counts it), the others 0."""
+        return FastCounters(dr.full(T.UInt32, 1, width),
+                            *(dr.zeros(T.UInt32, width) for _ in fields(FastCounters)[1:]))
 
 
 @dataclass
@@ -186,6 +201,11 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             nj = dr.select(m == 2, a_j - 1, dr.select(m == 3, b_j, pv))
             i = dr.select(go & inner, ni, i)
             j = dr.select(go & inner, nj, j)
+            # The coordinate along the exit border came from a division: settle it by the
+            # plane tests (a corner exit may land in the diagonal neighbour).
+            along_v = go & inner & (m < 2)
+            along_u = go & inner & (m >= 2)
+            i, j = settle(i, j, t_exit, x0, y0, z0, xd, yd, zd, n, along_u, along_v)
 
             def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
                 return next_face(st, n, f, m, jump, t_exit)

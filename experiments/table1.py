@@ -252,7 +252,7 @@ HISTORY = """\
 bunny, 5.5x / 3.9x / 2.4x on the Armadillo, 2.5x / 2.1x / 1.9x on the Buddha at N = 64 / 128 /
 256; Mitsuba's Embree took 77 ms per bunny frame that day. The nested loop (an inner loop
 finds each ray's next candidate, the outer loop tests it) makes the lanes of a SIMD packet
-that found a candidate wait for the others; the flat loop (`apit_drjit/walk.py`, `LOOP`;
+that found a candidate wait for the others; the flat loop (`apit_drjit/walk.py`;
 `bench_loop_form.md`) removed that wait. Absolute times of two runs are not comparable (the
 machine's speed varied between days, as Embree's time shows); ratios within one run are."""
 

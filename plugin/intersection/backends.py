@@ -447,10 +447,12 @@ class StructureBackend(IntersectionBackend):
 
     # --- Queries ------------------------------------------------------------------
 
-    def _query_kw(self) -> dict:
+    def _query_kw(self, coherent: bool = False) -> dict:
         """Extra query arguments: lane refill for the ``fast`` walk where queries are
-        evaluated (:attr:`evaluated_queries`)."""
-        if self.evaluated_queries and getattr(self._accel, "method", None) == "fast":
+        evaluated (:attr:`evaluated_queries`), except for coherent rays (camera rays: their
+        packets are full already and refill measured 0.64-1.24x there, 2026-12-16)."""
+        if (self.evaluated_queries and not coherent
+                and getattr(self._accel, "method", None) == "fast"):
             return {"refill": True}
         return {}
 
@@ -459,7 +461,7 @@ class StructureBackend(IntersectionBackend):
         active = mi.Bool(active)
         # Inactive lanes get an empty interval: the walk stops before its first frustum.
         tmax = dr.select(active, ray.maxt, 0.0)
-        kw = self._query_kw()
+        kw = self._query_kw(coherent)
         parts = self._routed(ray, tmax, lambda a, tm: a.intersect(ray.o, ray.d, tm, **kw))
         return self._preliminary(scene, _merge_hits(parts), active)
 
@@ -469,7 +471,7 @@ class StructureBackend(IntersectionBackend):
             return super().intersect_cost(scene, ray, active, coherent)
         active = mi.Bool(active)
         tmax = dr.select(active, ray.maxt, 0.0)
-        kw = self._query_kw()
+        kw = self._query_kw(coherent)
         hits = _merge_hits(self._routed(ray, tmax, lambda a, tm: a.intersect(
             ray.o, ray.d, tm, counters=True, **kw)))
         cost = mi.UInt32(hits.counters["frusta"]) + mi.UInt32(hits.counters["fragments"])
