@@ -1,0 +1,194 @@
+"""Rays through a centre (issue 15): the ``fast`` walk's direct path, the light-centred
+structures and the mirror-image structures, each against an independent reference.
+
+- The direct path (:class:`apit_drjit.accel.FastOptions` ``direct``): rays from the centre
+  (camera rays) and rays aimed at it (shadow rays of a light-centred structure, closest and
+  any hit) against the float64 brute force, at two resolutions and direct-grid factors; the
+  path must really run (no tree node visited on most of those rays) and answer as the walk
+  does without it.
+- ``apit_fast``'s structure around each point / spot light: shadow rays from
+  ``spawn_ray_to`` the light, as the integrator traces them, answered through
+  ``occluded(..., light=emitter)``, against Mitsuba's own ``scene.ray_test``: every
+  differing ray a classified tie or graze, none unexplained.
+- ``apit_fast``'s structure around the observer's image in a planar mirror: the mirror's
+  reflections of camera rays, routed to it, against ``scene.ray_intersect_preliminary``.
+"""
+import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
+
+import numpy as np
+import pytest
+
+import drjit as dr
+import mitsuba as mi
+
+import apit_drjit
+from apit_drjit.accel import FastOptions
+from apit_mitsuba import scenes
+from apit_mitsuba.comparison import agreement
+from apit_mitsuba.intersection import backends
+from apit_ref import brute, meshes
+
+from _accel_harness import check_intersect
+
+CENTRE = np.array([0.31, 0.17, -0.23], np.float32)
+
+
+@pytest.fixture(scope="module")
+def box_scene():
+    v, f = meshes.icosphere(3)
+    v = (0.5 * v + np.array([-0.4, 0.2, 0.3])).astype(np.float32)
+    wv, wf = meshes.box_walls((-2, -2, -2), (2, 2, 2))
+    V = np.concatenate([v, wv]).astype(np.float32)
+    F = np.concatenate([f, wf + len(v)])
+    return V, F, meshes.open_scene_info(V, F, CENTRE, name="sphere_in_box")
+
+
+def _rays_from_centre(n, seed):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    return np.repeat(CENTRE[None], n, 0), d
+
+
+def _rays_to_centre(V, F, n, seed):
+    """From the surfaces seen from the centre (a receiver), aimed at the centre, ending just
+    short of it: the shadow rays of a light at the centre."""
+    o, d = _rays_from_centre(n, seed)
+    t = brute.intersect(V, F, o, d).t
+    p = (o + d * t[:, None]).astype(np.float32)
+    to = (CENTRE - p).astype(np.float32)
+    so = (p + 1e-4 * to).astype(np.float32)
+    return so, (CENTRE - so).astype(np.float32), np.full(n, 1 - 1e-4, np.float32)
+
+
+@pytest.mark.parametrize("resolution,factor", [(8, 1), (8, 4), (32, 4)])
+def test_direct_path_closest_hits_equal_the_brute_force(box_scene, resolution, factor):
+    """Camera rays (from the centre) and rays aimed at the centre, closest hit: the direct
+    path's hits are the float64 brute force's, and it is the path that ran (no tree node
+    visited on most rays)."""
+    V, F, info = box_scene
+    acc = apit_drjit.build(V, F, CENTRE, resolution, "fast", fast=FastOptions(direct_factor=factor))
+    assert acc.pixel_lists.resolution == min(resolution * factor, 1024)
+    o, d = _rays_from_centre(3000, 1)
+    ref = brute.intersect(V, F, o, d)
+    check_intersect(f"camera N={resolution} x{factor}", acc, box_scene, o, d, None, ref)
+    nodes = np.asarray(acc.intersect(o, d, counters=True).counters["nodes"])
+    assert (nodes == 0).mean() > 0.9, "the direct path did not run on camera rays"
+    so, sd, tm = _rays_to_centre(V, F, 3000, 2)
+    ref = brute.intersect(V, F, so, sd, tm)
+    check_intersect(f"to centre N={resolution} x{factor}", acc, box_scene, so, sd, tm, ref)
+
+
+@pytest.mark.parametrize("resolution", [8, 32])
+def test_direct_path_any_hit_equals_the_brute_force_and_the_tree(box_scene, resolution):
+    """Rays aimed at the centre from random points of the box (some blocked by the sphere,
+    some free), any hit: the same answers as the brute force and as the walk without the
+    direct path."""
+    V, F, info = box_scene
+    rng = np.random.default_rng(5)
+    o = rng.uniform(-1.9, 1.9, size=(4000, 3)).astype(np.float32)
+    d = (CENTRE - o).astype(np.float32)
+    tm = np.full(len(o), 1 - 1e-4, np.float32)
+    ref = brute.occluded(V, F, o, d, tm)
+    assert 0.05 < ref.mean() < 0.95
+    on = apit_drjit.build(V, F, CENTRE, resolution, "fast")
+    off = apit_drjit.build(V, F, CENTRE, resolution, "fast", fast=FastOptions(direct=False))
+    got_on = np.asarray(on.occluded(o, d, tm))
+    got_off = np.asarray(off.occluded(o, d, tm))
+    np.testing.assert_array_equal(got_on, ref)
+    np.testing.assert_array_equal(got_on, got_off)
+    _, cnt = on.occluded_counted(o, d, tm)
+    assert (np.asarray(cnt["nodes"]) == 0).mean() > 0.9, "the direct path did not run"
+
+
+def _lit_scene():
+    """The default scene's box, a coarse glass ball, a point light and a spot light."""
+    d = scenes.scene_dict("default", 16)
+    d["glass_ball"] = scenes.glass_ball((-0.35, -0.64, -0.3), 0.36, subdivisions=1)
+    d["spot"] = {"type": "spot", "cutoff_angle": 50.0, "intensity": {"type": "rgb", "value": 3.0},
+                 "to_world": mi.ScalarTransform4f().look_at(origin=[0.6, 0.8, 0.5],
+                                                            target=[0, -1, 0], up=[0, 0, 1])}
+    # A panel hanging under the lights, so that many shadow rays are blocked.
+    d["panel"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                  "to_world": mi.ScalarTransform4f().translate([0.1, 0.35, 0.0])
+                  @ mi.ScalarTransform4f().rotate([1, 0, 0], 90) @ mi.ScalarTransform4f().scale(0.45)}
+    return mi.load_dict(d)
+
+
+def _surface_points(scene, n, seed):
+    rng = np.random.default_rng(seed)
+    c = backends.sensor_position(scene)
+    d = rng.normal(size=(n, 3)).astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(*np.repeat(c[None], n, 0).T.astype(np.float32)),
+                   mi.Vector3f(*d.T))
+    return scene.ray_intersect(ray)
+
+
+def test_shadow_rays_to_each_delta_light_match_embree():
+    """Shadow rays as the integrator makes them (``spawn_ray_to`` each delta light from
+    surface points), answered from that light's own structure: Embree's answers, every
+    difference classified, none unexplained; one structure per point / spot light."""
+    scene = _lit_scene()
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    lights = [e for e in scene.emitters()
+              if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition)]
+    assert len(lights) == 2 and len(be.stats["lights"]) == 2
+    si = _surface_points(scene, 4096, 7)
+    for light in lights:
+        ds, _ = light.sample_direction(si, mi.Point2f(0.5, 0.5), si.is_valid())
+        ray = si.spawn_ray_to(ds.p)
+        active = si.is_valid()
+        ref = np.array(scene.ray_test(ray, active))
+        got = np.array(be.occluded(scene, ray, active, light))
+        assert 0.02 < ref.mean() < 0.98, "the test needs both blocked and free rays"
+        o = np.array(ray.o, np.float32).reshape(3, -1).T
+        dd = np.array(ray.d, np.float32).reshape(3, -1).T
+        t = np.array(ray.maxt, np.float32)
+        act = np.array(active, bool)
+        batch = agreement.RayBatch("shadow", o[act], dd[act], t[act].copy(),
+                                   np.arange(int(act.sum())), light)
+        r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
+        assert r["differ"] == np.count_nonzero((ref != got)[act])
+        bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
+        assert not bad, f"{light.class_name()}: unexplained differences {bad}"
+
+
+def _mirror_scene():
+    d = scenes.scene_dict("default", 16)
+    return mi.load_dict(d)
+
+
+def test_mirror_image_structure_answers_reflections_like_embree():
+    """The default scene's mirror: a structure around the observer's image in it; the
+    reflections of camera rays that hit the mirror are routed to it and answered as Embree
+    answers them (every difference classified)."""
+    scene = _mirror_scene()
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    assert len(be.stats.get("mirror_images", [])) >= 1
+    si = _surface_points(scene, 16384, 11)
+    bsdf = si.bsdf()
+    mirror = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.DeltaReflection) & \
+        ~mi.has_flag(bsdf.flags(), mi.BSDFFlags.DeltaTransmission)
+    wo = mi.reflect(si.wi)
+    ray = si.spawn_ray(si.to_world(wo))
+    n = int(np.count_nonzero(np.array(mirror)))
+    assert n > 200, "the test needs reflections"
+    image, _, _ = be._mirrors[0]
+    routed = be._routed(ray, dr.select(mirror, ray.maxt, 0.0), lambda a, tm: tm)
+    assert int(np.count_nonzero(np.array(routed[0][0]) & np.array(mirror))) > 0.9 * n
+    ref = scene.ray_intersect_preliminary(ray, active=mirror)
+    got = be.intersect(scene, ray, mirror)
+    act = np.array(mirror, bool)
+    same = (np.array(ref.valid) == np.array(got.valid)) & \
+        (np.array(ref.prim_index) == np.array(got.prim_index)) & \
+        (np.array(ref.shape_index) == np.array(got.shape_index))
+    o = np.array(ray.o, np.float32).reshape(3, -1).T
+    dd = np.array(ray.d, np.float32).reshape(3, -1).T
+    batch = agreement.RayBatch("closest", o[act], dd[act],
+                               np.full(int(act.sum()), np.inf, np.float32),
+                               np.arange(int(act.sum())))
+    r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
+    assert r["differ"] == np.count_nonzero(~same[act])
+    bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
+    assert not bad, f"unexplained differences {bad}"
