@@ -7,11 +7,14 @@ within a run; the date of each record is kept):
   (:func:`apit_ref.meshes.mesh_in_box`), N = ``--resolution``, the ray sets of
   :mod:`bench_queries`; methods: Mitsuba's Embree (``mitsuba``), the paper's ``pit``, and
   ``fast`` with all its ideas on, with each one off (``fast -skip``: no tile skipping;
-  ``fast -lists``: node lists scanned whole), with both off, and ``fast`` on rays sorted
-  by (direction octant, origin pixel) before the query (``fast +sorted``, the sort's own
-  time excluded: it is what a wavefront integrator would pay once per bounce), and ``fast``
-  with lane refill (``fast +refill``: lanes take the next ray of a shared queue as soon as
-  theirs is done, :func:`apit_drjit.walk_fast._refill`; for evaluated batches of rays).
+  ``fast -lists``: node lists scanned whole), with both off, without the direct path
+  (``fast -direct``: a ray's last pixel walked by its tree), ``fast`` tracing the rays in
+  (direction octant, origin pixel) order (``fast +sorted``: ``Accel.intersect(...,
+  sort=True)``, the sort's time included), ``fast`` with lane refill (``fast +refill``:
+  lanes take the next ray of a shared queue as soon as theirs is done,
+  :func:`apit_drjit.walk_fast._refill`; for evaluated batches of rays), and, on shadow rays
+  only, ``fast`` built around the rays' light (``fast @light``: every ray aims at the
+  centre and takes the direct path, as ``apit_fast``'s light-centred structures do).
 * ``scaling``: an icosphere of growing level (20 * 4^level triangles, radius 0.35) inside a
   closed box [-1, 1]^3, the centre at (0.6, 0.5, 0.55) outside the sphere, 100,000
   incoherent rays (uniform origins inside the box, uniform directions); ``pit``, ``fast``,
@@ -49,49 +52,39 @@ VARIANTS = {  # name -> build arguments (None: Mitsuba's Embree)
     "fast -skip": dict(method="fast", fast=FastOptions(skip=False)),
     "fast -lists": dict(method="fast", fast=FastOptions(sorted_lists=False)),
     "fast -skip -lists": dict(method="fast", fast=FastOptions(skip=False, sorted_lists=False)),
+    "fast -direct": dict(method="fast", fast=FastOptions(direct=False)),
     "fast +sorted": dict(method="fast"),
     "fast +refill": dict(method="fast"),
+    # The structure centred on the shadow rays' light (shadow rays only): each ray aims at
+    # the centre and takes the direct path; what apit_fast's light-centred structures buy.
+    "fast @light": dict(method="fast"),
 }
+#: Variants measured on some ray sets only.
+ONLY = {"fast @light": ("shadow",)}
 LEVELS = (5, 6, 7, 8)
 
 
-def ray_order(o, d, center, n: int) -> np.ndarray:
-    """Permutation sorting rays by direction octant, then by the cube pixel of the origin
-    seen from ``center`` (rays that walk the same frusta in the same direction end up in the
-    same SIMD packets)."""
-    q = o.astype(np.float64) - center
-    k = np.argmax(np.abs(q), axis=1)
-    w = np.abs(q[np.arange(len(q)), k]) + 1e-30
-    face = 2 * k + (q[np.arange(len(q)), k] < 0)
-    s = q[np.arange(len(q)), (k + 1) % 3] / w
-    t = q[np.arange(len(q)), (k + 2) % 3] / w
-    i = np.clip(((s + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
-    j = np.clip(((t + 1) * 0.5 * n).astype(np.int64), 0, n - 1)
-    octant = (d[:, 0] < 0) * 4 + (d[:, 1] < 0) * 2 + (d[:, 2] < 0)
-    return np.lexsort(((face * n + j) * n + i, octant))
-
-
-def measure(V, F, center, n: int, sets: dict, variants, repeats: int, label: dict, rec: Records):
-    """Time every variant on every ray set of ``sets`` (name -> (o, d, tmax, query))."""
+def measure(V, F, center, n: int, sets: dict, variants, repeats: int, label: dict, rec: Records,
+            light=None):
+    """Time every variant on every ray set of ``sets`` (name -> (o, d, tmax, query));
+    ``light``: the shadow rays' light (the centre of ``fast @light``)."""
     ms = mitsuba_scene(V, F)
     T = ad.types()
     for name in variants:
         args = VARIANTS[name]
-        todo = [s for s in sets if not rec.done(**label, ray_set=s, method=name)]
+        todo = [s for s in sets if not rec.done(**label, ray_set=s, method=name)
+                and s in ONLY.get(name, sets)]
         if not todo:
             continue
         acc = build_ms = None
         if args is not None:
-            ad.build(V, F, center, resolution=n, **args)  # compiles
+            at = light if name.endswith("@light") else center
+            ad.build(V, F, at, resolution=n, **args)  # compiles
             t0 = time.perf_counter()
-            acc = ad.build(V, F, center, resolution=n, **args)
+            acc = ad.build(V, F, at, resolution=n, **args)
             build_ms = (time.perf_counter() - t0) * 1e3
         for rs in todo:
             o, d, tmax, query = sets[rs]
-            if name.endswith("+sorted"):
-                p = ray_order(o, d, np.asarray(center, np.float64), n)
-                o, d = o[p], d[p]
-                tmax = None if tmax is None else tmax[p]
             tm = np.full(len(o), np.inf, np.float32) if tmax is None else tmax
             if acc is None:
                 _, comp, runs = timed(mitsuba_query_call(ms, query, o, d, tm), repeats)
@@ -99,7 +92,8 @@ def measure(V, F, center, n: int, sets: dict, variants, repeats: int, label: dic
             else:
                 O, D, TM = T.Array3f(o.T), T.Array3f(d.T), T.Float(tm)
                 _, comp, runs = timed(query_call(acc, query, O, D, TM,
-                                                 refill=name.endswith("+refill")), repeats)
+                                                 refill=name.endswith("+refill"),
+                                                 sort=name.endswith("+sorted")), repeats)
                 counted = (acc.occluded_counted(O, D, TM)[1] if query == "occluded"
                            else acc.intersect(O, D, TM, counters=True).counters)
                 cnt = {k: float(np.mean(np.asarray(v))) for k, v in counted.items()}
@@ -123,7 +117,7 @@ def ablation(args, rec):
             fam, query = RAY_SETS[rs]
             sets[rs] = (*raysets.FAMILIES[fam](scene, args.rays, 0, args.resolution), query)
         measure(V, F, info["center"], args.resolution, sets, list(VARIANTS), args.repeats,
-                dict(study="ablation", scene=mesh), rec)
+                dict(study="ablation", scene=mesh), rec, light=info["light"])
 
 
 def scaling(args, rec):
@@ -232,6 +226,17 @@ def targets(items) -> list:
             c = sc[-1]["mean_counters"]
             rows.append((f"`{m}` fragments examined / triangle tests at {sc[-1]['triangles']:,}",
                          "<= 4", c["fragments"] / c["tests"] if c.get("tests") else float("inf")))
+    # Issue 15: rays through a centre, every mesh box.
+    for scene in sorted({r["scene"] for r in items if r["study"] == "ablation"}):
+        f, e = get("ablation", scene, "primary", "fast"), get("ablation", scene, "primary", "mitsuba")
+        if f and e:
+            rows.append((f"`fast` / Embree, {scene} box, camera rays (from the centre)", ">= 2",
+                         f / e))
+        f, e = (get("ablation", scene, "shadow", "fast @light"),
+                get("ablation", scene, "shadow", "mitsuba"))
+        if f and e:
+            rows.append((f"`fast @light` / Embree any hit, {scene} box, shadow rays", ">= 1",
+                         f / e))
     if not rows:
         return []
     out = ["## Targets", "", "| target | wanted | measured | |", "|---|---:|---:|---|"]

@@ -63,11 +63,14 @@ def machine() -> str:
     return f"{cpu_model()}, {os.cpu_count()} threads, {platform.system()} {platform.release()}"
 
 
-def query_call(acc, query: str, O, D, TM, refill: bool = False):
+def query_call(acc, query: str, O, D, TM, refill: bool = False, sort: bool = False):
     """A function that runs one evaluated, synchronised query (``"intersect"``: closest hit,
     ``"occluded"``: any hit) of all rays through ``acc``: what the benchmarks time.
-    ``refill``: with lane refill (method ``fast``)."""
+    ``refill``: with lane refill (method ``fast``); ``sort``: the rays traced in
+    :meth:`apit_drjit.accel.Accel.ray_order` (the sort's time included)."""
     kw = {"refill": True} if refill else {}
+    if sort:
+        kw["sort"] = True
 
     def fn():
         if query == "occluded":
