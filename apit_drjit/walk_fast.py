@@ -387,11 +387,142 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
 
         return body
 
+    def walk_state(st):
+        """The direct path's rays answered first (:func:`direct_first`), then the initial
+        walk state of every ray (the answered ones inactive, with their answer)."""
+        if not direct:
+            return initial(st)
+        taken, scan = direct_first(data, st, any_hit, counters)
+        s0 = initial(_after_direct(st, taken, scan))
+        if counters:
+            s0.counters = _select(taken, scan.counters, s0.counters)
+        return s0
+
     if lanes is None:
         st = start(data, o, d, tmax, any_hit)
-        (out,) = dr.while_loop((initial(st),), lambda s: s.active, make_body(st))
+        (out,) = dr.while_loop((walk_state(st),), lambda s: s.active, make_body(st))
         return _results(out, counters)
-    return _refill(data, o, d, tmax, any_hit, counters, int(lanes), initial, make_body)
+    if not direct:
+        return _refill(data, o, d, tmax, any_hit, counters, int(lanes), initial, make_body)
+    # The direct path over every ray (one per lane), then the walk of the others: with lane
+    # refill, or one per lane where too few are left (:data:`REFILL_MIN_RAYS`). Every ray
+    # gets the answer and the counters of the one-ray-per-lane form.
+    dr.eval(o, d, tmax)
+    st = start(data, o, d, tmax, any_hit)
+    s0 = walk_state(st)
+    first = _results(s0, counters)
+    walking = T.Bool(s0.active)
+    dr.eval(first, walking)
+    rest = dr.compress(walking)
+    if dr.width(rest):
+        o_r, d_r = dr.gather(T.Array3f, o, rest), dr.gather(T.Array3f, d, rest)
+        tm_r = dr.gather(T.Float, tmax, rest)
+        lanes_r = refill_lanes(dr.width(rest))
+        if lanes_r is None:
+            st_r = start(data, o_r, d_r, tm_r, any_hit)
+            (out_r,) = dr.while_loop((initial(st_r),), lambda s: s.active, make_body(st_r))
+            sub = _results(out_r, counters)
+        else:
+            sub = _refill(data, o_r, d_r, tm_r, any_hit, counters, min(int(lanes), lanes_r),
+                          initial, make_body)
+        for k, v in sub.items():
+            dr.scatter(first[k], v, rest)
+    dr.eval(first)
+    return first
+
+
+@dataclass
+class ScanState:
+    """The direct path's loop state (:func:`direct_first`), one lane per ray: the fine
+    pixel's list being scanned ``[fcur, fend)`` (list B where ``use_b``), the candidate
+    ``cand`` and the best hit ``best_*``."""
+    active: object
+    fcur: object
+    fend: object
+    cand: object
+    best_t: object
+    best_prim: object
+    best_u: object
+    best_v: object
+    counters: FastCounters | None = None
+
+
+def direct_first(data, st: Start, any_hit: bool, counters: bool):
+    """The direct path before any walk (issue 15's centre rays): each ray of ``st`` whose
+    whole remaining stretch lies inside one pixel of the direct grid (a ray from the centre,
+    or aimed at it: checked by that pixel's planes at the stretch's start and its exit, as
+    in the walk) scans that pixel's depth-sorted list in a loop of its own, whose every
+    iteration reads one fragment and tests it: no tile, tree or pixel steps. Returns
+    ``(taken, scan)``: the rays answered here (their answer is final) and the loop's final
+    :class:`ScanState`. The other rays are untouched; the walk traces them."""
+    pl = data.pixel_lists
+    nd = pl.resolution
+    width = dr.width(st.best_t)
+    f = dominant_face(st.q_start)
+    x0, y0, z0 = to_face(st.q0, f)
+    xd, yd, zd = to_face(st.d, f)
+    t_in = T.Float(st.t_start)
+    xs, ys, zs = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0), dr.fma(t_in, zd, z0)
+    inv_s = dr.rcp(zs)
+    fi = pixel_index_1d(xs * inv_s, nd)
+    fj = pixel_index_1d(ys * inv_s, nd)
+    u0, u1 = pixel_bounds(fi, nd)
+    v0, v1 = pixel_bounds(fj, nd)
+    inside = zs > 0
+    for value in pixel_planes(xs, ys, zs, u0, u1, v0, v1):
+        inside = inside & (value >= 0)
+    t_fine, _ = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
+    reach = (t_fine >= st.best_t) | (st.pending_jump & (t_fine >= st.tb0) & (st.tb1 >= st.best_t))
+    taken = st.active & inside & reach
+    fine = (f * nd + fj) * nd + fi
+    off = dr.gather(T.UInt32, pl.offset, fine, taken)
+    cnt = dr.gather(T.UInt32, pl.count, fine, taken)
+    lo, hi = depth_interval(data, t_in, t_fine, st.best_t, z0, zd)
+    if any_hit:
+        # The list whose stop rule leaves fewer fragments (A examines wmin <= hi, B wmax >=
+        # lo), from the pixel's depth range: the first entries of A and of B.
+        has = taken & (cnt > 0)
+        plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, has)
+        phi = dr.gather(T.Float, data.frags.wmax, pl.b + off, has)
+        use_b = (phi - lo) < (hi - plo)
+    else:
+        use_b = zd < 0
+    b0 = dr.select(use_b, pl.b, pl.a) + off
+    cnt_c = FastCounters.zero(width) if counters else None
+    s0 = ScanState(taken, b0, b0 + cnt, dr.full(T.UInt32, NONE, width), T.Float(st.best_t),
+                   T.UInt32(st.best_prim), T.Float(st.best_u), T.Float(st.best_v), cnt_c)
+
+    def body(s: ScanState):
+        if counters:
+            s.counters.iterations = s.counters.iterations + dr.select(s.active, 1, 0)
+        lo, hi = depth_interval(data, t_in, t_fine, s.best_t, z0, zd)
+        has = s.active & (s.fcur < s.fend)
+        wlo = dr.gather(T.Float, data.frags.wmin, s.fcur, has)
+        whi = dr.gather(T.Float, data.frags.wmax, s.fcur, has)
+        stop = has & dr.select(use_b, whi < lo, wlo > hi)
+        overlap = has & ~stop & (wlo <= hi) & (whi >= lo)
+        s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frags.tri, s.fcur, overlap), s.cand)
+        s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
+        if counters:
+            s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)
+            s.counters.tests = s.counters.tests + dr.select(overlap, 1, 0)
+        s = examine_candidate(data, st.rs, s, any_hit)
+        s.active = s.active & (s.fcur < s.fend)
+        return (s,)
+
+    (scan,) = dr.while_loop((s0,), lambda s: s.active, body, label="apit fast direct path")
+    return taken, scan
+
+
+def _after_direct(st: Start, taken, scan: ScanState) -> Start:
+    """``st`` with the rays the direct path answered finished (inactive, their answer as
+    the best hit), for the walk of the others."""
+    return Start(st.q0, st.d, st.valid, st.rs, st.active & ~taken,
+                 dr.select(taken, scan.best_t, st.best_t),
+                 dr.select(taken, scan.best_prim, st.best_prim),
+                 dr.select(taken, scan.best_u, st.best_u), dr.select(taken, scan.best_v, st.best_v),
+                 st.t_c, st.perp, st.tb0, st.tb1, st.pending_jump, st.q_start, st.t_start,
+                 st.settle_tol)
 
 
 def _results(out: FastState, counters: bool) -> dict:

@@ -343,7 +343,11 @@ class StructureBackend(IntersectionBackend):
         self._triangles = len(tris["faces"])
         self._instances = sum(p.instance is not None for p in parts)
         self._center_used = np.asarray(center, np.float64)
-        self._build_lights(scene, tris)
+        # The lights' structures do not depend on the observer: a camera that moved keeps them.
+        if self._key is None or self._key[:2] != key[:2] or self._key[3] != key[3]:
+            self._build_lights(scene, tris)
+        else:
+            self._lights = [(e, p, a, 0.0) for e, p, a, _ in self._lights]
         self._build_mirrors(tris, center)
         self._key = key
         self._kept = [(p.mesh.vertex_positions_buffer(), p.mesh.faces_buffer()) for p in parts]
