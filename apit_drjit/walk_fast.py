@@ -145,7 +145,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     opts = data.fast
     skip = opts.skip
     sorted_lists = opts.sorted_lists
-    direct = opts.direct
+    # The direct path needs its grid (a structure without fragments has none).
+    direct = opts.direct and data.pixel_lists is not None and data.pixel_lists.resolution > 0
     top = data.occupancy.top if skip else 0
     cap = 12 * n + 16
     half = data.lists.half

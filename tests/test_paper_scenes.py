@@ -141,7 +141,7 @@ def test_complexity_aov_sums_the_rays_of_each_path():
     dr.eval(img)
     accel = rec.inner._accel
     total = np.zeros(16 * 16)
-    for kind, ray, active in rec.calls:
+    for kind, ray, active, _light in rec.calls:
         a = np.array(active, bool)
         o = np.array(ray.o).T if np.array(ray.o).shape[0] == 3 else np.array(ray.o)
         dvec = np.array(ray.d).T if np.array(ray.d).shape[0] == 3 else np.array(ray.d)

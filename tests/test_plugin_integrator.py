@@ -103,7 +103,7 @@ def test_same_rays_same_hits_along_real_paths(scene_name):
     apit.prepare(scene)
     embree = backends.MitsubaBackend()
     rays = differ = 0
-    for kind, ray, active in recorder.calls:
+    for kind, ray, active, _light in recorder.calls:
         n = dr.width(ray.o)
         act = np.broadcast_to(np.array(active), (n,))
         if kind == "closest":

@@ -466,7 +466,9 @@ class StructureBackend(IntersectionBackend):
         # Inactive lanes get an empty interval: the walk stops before its first frustum.
         tmax = dr.select(active, ray.maxt, 0.0)
         kw = self._query_kw(coherent)
-        parts = self._routed(ray, tmax, lambda a, tm: a.intersect(ray.o, ray.d, tm, **kw))
+        # Coherent rays are the camera's: they pass through the observer, not an image.
+        parts = (self._routed(ray, tmax, lambda a, tm: a.intersect(ray.o, ray.d, tm, **kw))
+                 if not coherent else [(None, self._accel.intersect(ray.o, ray.d, tmax, **kw))])
         return self._preliminary(scene, _merge_hits(parts), active)
 
     def intersect_cost(self, scene, ray, active, coherent=False):
