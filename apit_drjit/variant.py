@@ -5,11 +5,20 @@ CPU) or ``"cuda"`` (GPU, when present). All kernels in :mod:`apit_drjit` are wri
 once against the array types returned by :func:`types`, so the same code runs on both.
 The AD array flavour is used so that arrays pass to and from Mitsuba without copies
 (``mi.Float`` is ``drjit.llvm.ad.Float`` in ``llvm_ad_rgb``).
+
+``APIT_LLVM_VECTOR_WIDTH`` (environment, read once at import): the LLVM backend's packet width
+(4, 8 or 16 lanes), what Mitsuba's ``mitsuba -V`` sets; unset, Dr.Jit's own choice (the
+host's widest vector registers: 8 on AVX2, 16 on AVX-512). Dr.Jit 1.5 has no Python call for
+it, so it is set through Dr.Jit-core's ``jit_llvm_set_target`` (CPU and features kept as
+detected). :func:`packet_width` reports the width in use, read back from Dr.Jit.
 """
 from __future__ import annotations
 
+import ctypes
+import glob
 import os
 import types as _types
+import warnings
 
 from .llvm_select import ensure_libllvm
 
@@ -21,12 +30,24 @@ _BACKEND: str | None = None
 _MODULES = {"llvm": "drjit.llvm.ad", "cuda": "drjit.cuda.ad"}
 
 
-def cuda_available() -> bool:
-    """True when Dr.Jit can reach a CUDA device (False on machines without a GPU)."""
+def cuda_status() -> tuple[bool, str]:
+    """``(available, why)``: whether Dr.Jit can reach a CUDA device, and in words why not:
+    no CUDA backend here (no driver or no device: Dr.Jit says so itself), or the error Dr.Jit
+    raised while looking (a broken driver, say), which is not the same thing."""
     try:
-        return bool(dr.has_backend(dr.JitBackend.CUDA))
-    except Exception:
-        return False
+        ok = bool(dr.has_backend(dr.JitBackend.CUDA))
+    except Exception as e:  # noqa: BLE001  (reported, with its type, never swallowed)
+        return False, f"error while initialising Dr.Jit's CUDA backend: {type(e).__name__}: {e}"
+    return ok, "available" if ok else "no CUDA backend (Dr.Jit finds no CUDA driver or device)"
+
+
+def cuda_available() -> bool:
+    """True when Dr.Jit can reach a CUDA device (False on machines without a GPU). Where
+    looking raised an error (not merely found nothing), that error is given as a warning."""
+    ok, why = cuda_status()
+    if not ok and why.startswith("error"):
+        warnings.warn(why, RuntimeWarning, stacklevel=2)
+    return ok
 
 
 def set_backend(name: str) -> None:
@@ -34,8 +55,10 @@ def set_backend(name: str) -> None:
     global _BACKEND
     if name not in _MODULES:
         raise ValueError(f"apit backend {name!r}: expected one of {sorted(_MODULES)}")
-    if name == "cuda" and not cuda_available():
-        raise RuntimeError("APIT_VARIANT=cuda asked for, but Dr.Jit finds no CUDA device here")
+    if name == "cuda":
+        ok, why = cuda_status()
+        if not ok:
+            raise RuntimeError(f"APIT_VARIANT=cuda asked for, but {why}")
     _BACKEND = name
 
 
@@ -57,3 +80,60 @@ def types() -> _types.ModuleType:
     import importlib
 
     return importlib.import_module(_MODULES[backend()])
+
+
+# --- The LLVM backend's packet width ------------------------------------------------------
+
+#: Widths ``APIT_LLVM_VECTOR_WIDTH`` accepts: the ray packets Embree offers (rtcIntersect4/8/16),
+#: which Mitsuba's LLVM ray tracing calls at Dr.Jit's width.
+LLVM_VECTOR_WIDTHS = (4, 8, 16)
+
+
+def _drjit_core():
+    """Dr.Jit-core's shared library (already loaded by ``import drjit``), for the calls Dr.Jit
+    1.5 does not bind in Python. Its functions have C++ names (Itanium ABI: Linux, macOS)."""
+    here = os.path.dirname(dr.__file__)
+    found = sorted(glob.glob(os.path.join(here, "libdrjit-core.*")))
+    if not found:
+        raise RuntimeError(f"libdrjit-core not found beside drjit ({here})")
+    return ctypes.CDLL(found[0])
+
+
+def _llvm_fn(name, restype, argtypes=()):
+    f = getattr(_drjit_core(), name)
+    f.restype, f.argtypes = restype, list(argtypes)
+    return f
+
+
+def set_llvm_vector_width(width: int) -> None:
+    """Make the LLVM backend compile kernels for ``width``-lane packets (CPU and features as
+    detected); kernels compiled before keep theirs, so call it before any work."""
+    if int(width) not in LLVM_VECTOR_WIDTHS:
+        raise ValueError(f"APIT_LLVM_VECTOR_WIDTH={width!r}: expected one of {LLVM_VECTOR_WIDTHS}")
+    if not dr.has_backend(dr.JitBackend.LLVM):
+        raise RuntimeError("a vector width was asked for, but Dr.Jit's LLVM backend is not available")
+    cpu = _llvm_fn("_Z19jit_llvm_target_cpuv", ctypes.c_char_p)()
+    features = _llvm_fn("_Z24jit_llvm_target_featuresv", ctypes.c_char_p)()
+    _llvm_fn("_Z19jit_llvm_set_targetPKcS0_j", None,
+             (ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32))(cpu, features, int(width))
+    got = packet_width("llvm")
+    if got != int(width):
+        raise RuntimeError(f"asked Dr.Jit's LLVM backend for {width} lanes, it reports {got}")
+
+
+def packet_width(name: str | None = None) -> int:
+    """Lanes per SIMD packet that the backend ``name`` (default: the chosen one) runs kernels
+    with, as Dr.Jit reports it (LLVM: ``jit_llvm_vector_width``, set by
+    ``APIT_LLVM_VECTOR_WIDTH`` or detected from the CPU); CUDA: a warp, 32 threads."""
+    name = name or backend()
+    if name == "cuda":
+        return 32
+    dr.has_backend(dr.JitBackend.LLVM)          # initialises the backend (its width with it)
+    return int(_llvm_fn("_Z21jit_llvm_vector_widthv", ctypes.c_uint32)())
+
+
+#: ``APIT_LLVM_VECTOR_WIDTH`` as read at import (None: not set).
+LLVM_VECTOR_WIDTH = int(os.environ["APIT_LLVM_VECTOR_WIDTH"]) if os.environ.get(
+    "APIT_LLVM_VECTOR_WIDTH") else None
+if LLVM_VECTOR_WIDTH is not None:
+    set_llvm_vector_width(LLVM_VECTOR_WIDTH)

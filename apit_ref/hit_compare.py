@@ -23,6 +23,10 @@ are judged fairly), relative to the scene diagonal ``D`` (``info["diagonal"]``):
   barycentric terms of the triangle's boundary: such rays graze an edge, where float32 cannot
   tell. :meth:`Comparison.failures` allows ``1e-4 * n`` non-marginal mismatches and
   ``1e-3 * n`` marginal ones; leaks (below) are never allowed, marginal or not.
+- hit / miss at ``tmax``: a disagreement whose one hit lies within the ray's ``t`` tolerance
+  of ``tmax`` is *at_tmax*: which side of the segment's end it falls is float32 rounding
+  (Embree's depends on the CPU's instruction set), so either answer is right, as for a tie.
+  :func:`compare_occluded` classifies any-hit answers the same way.
 - Rays whose reference hit is closer than ``1e-6 * D`` start on the surface: whether they hit
   at ``t ~ 0`` is not well posed in float32, so they are counted as ``ambiguous`` and left out.
 
@@ -56,6 +60,7 @@ class Comparison:
     tol: float
     hit_mismatch: list = field(default_factory=list)   # hit/miss differs
     marginal: list = field(default_factory=list)        # ... at an edge, within float32 reach
+    at_tmax: list = field(default_factory=list)         # ... the hit at t ~ tmax (either is right)
     missed: list = field(default_factory=list)          # ref hits, ours misses
     extra: list = field(default_factory=list)           # ours hits, ref misses
     leaks: list = field(default_factory=list)           # missed, from inside a closed box
@@ -77,7 +82,7 @@ class Comparison:
         return int(np.floor(fraction * (self.n - len(self.ambiguous))))
 
     def summary(self) -> str:
-        keys = ["hit_mismatch", "marginal", "missed", "extra", "leaks", "t_off", "wrong_prim", "ties",
+        keys = ["hit_mismatch", "marginal", "at_tmax", "missed", "extra", "leaks", "t_off", "wrong_prim", "ties",
                 "bad_uv", "bad_range", "ambiguous"]
         return (f"{self.n} rays, agreement {self.agreement:.6f}, tol {self.tol:.3g}: "
                 + ", ".join(f"{k} {len(getattr(self, k))}" for k in keys))
@@ -108,7 +113,7 @@ class Comparison:
         at most ``fraction`` of the rays may disagree on hit / miss away from triangle edges,
         and ``marginal_fraction`` at them (1.0 where a ray set touches edges by design)."""
         out = []
-        hard = len(self.hit_mismatch) - len(self.marginal)
+        hard = len(set(self.hit_mismatch) - set(self.marginal) - set(self.at_tmax))
         if hard > self.allowed_mismatches(fraction):
             out.append(f"hit/miss agreement {self.agreement:.6f}: {hard} rays disagree away from "
                        f"triangle edges, {self.allowed_mismatches(fraction)} allowed")
@@ -197,6 +202,15 @@ def compare_hits(scene, origins, directions, got, ref: Hits, tmax=None,
 
     tol_ray = ray_tolerance(scene, o, d, ref, tol_rel)
 
+    # Hit/miss decided at the segment's end: the one hit lies within the ray's tolerance of
+    # tmax, where float32 rounding (the CPU's instruction set, for Embree) picks the side.
+    if len(mi):
+        t_hit = np.where(ref_hit[mi], ref.t[mi], got.t[mi])
+        with np.errstate(invalid="ignore"):
+            near_end = np.abs(t_hit - tm[mi]) * dlen[mi] <= tol_ray[mi]
+        c.at_tmax = mi[near_end].tolist()
+        c.leaks = sorted(set(c.leaks) - set(c.at_tmax))     # the segment ended: no leak
+
     both = ref_hit & got_hit & keep
     with np.errstate(invalid="ignore"):
         t_err = np.abs(got.t - ref.t) * dlen
@@ -226,3 +240,129 @@ def compare_hits(scene, origins, directions, got, ref: Hits, tmax=None,
     out_of_range = got_hit & keep & (got.prim >= len(faces))
     c.bad_range = sorted(set(c.bad_range) | set(np.nonzero(out_of_range)[0].tolist()))
     return c
+
+
+@dataclass
+class OccludedComparison:
+    """Outcome of :func:`compare_occluded`; every list holds ray indices."""
+
+    n: int
+    differ: list = field(default_factory=list)      # the any-hit answer differs
+    at_tmax: list = field(default_factory=list)     # ... decided by a crossing at t ~ tmax
+    marginal: list = field(default_factory=list)    # ... by a crossing at a triangle's edge
+    hard: list = field(default_factory=list)        # ... by neither: a wrong answer
+    ambiguous: list = field(default_factory=list)   # start on a surface: left out
+
+    def allowed(self, fraction: float) -> int:
+        return int(np.floor(fraction * (self.n - len(self.ambiguous))))
+
+    def failures(self, fraction: float = 1e-4, marginal_fraction: float = 1e-3) -> list[str]:
+        """As :meth:`Comparison.failures`: at most ``fraction`` of the rays may differ away
+        from edges and from ``tmax``, ``marginal_fraction`` at edges; a crossing at ``tmax``
+        is either answer (as a tie is), so those are not limited."""
+        out = []
+        if len(self.hard) > self.allowed(fraction):
+            out.append(f"occluded differs on {len(self.hard)} rays away from triangle edges "
+                       f"and from tmax, {self.allowed(fraction)} allowed (first: "
+                       f"{self.hard[:5]})")
+        if len(self.marginal) > self.allowed(marginal_fraction):
+            out.append(f"occluded differs on {len(self.marginal)} rays at triangle edges, "
+                       f"{self.allowed(marginal_fraction)} allowed")
+        return out
+
+    def summary(self) -> str:
+        return (f"{self.n} rays: occluded differs on {len(self.differ)} (at tmax "
+                f"{len(self.at_tmax)}, at edges {len(self.marginal)}, hard {len(self.hard)}), "
+                f"ambiguous {len(self.ambiguous)}")
+
+
+def compare_occluded(scene, origins, directions, got, ref, tmax=None, tol_rel: float = 1e-4,
+                     edge_eps: float = 1e-4) -> OccludedComparison:
+    """Compare any-hit answers ``got`` with the reference's ``ref`` (bool (R,)) and classify
+    each ray they answer differently from the geometry alone (float64, every triangle the
+    ray crosses or nearly crosses, barycentrics loosened by ``edge_eps``):
+
+    - ``at_tmax``: a crossing within the ray's tolerance (:func:`ray_tolerance`) of ``tmax``:
+      whether it counts (``t < tmax``) is float32 rounding, which depends on the CPU's
+      instruction set for Embree (SSE / AVX2 / AVX-512 kernels round differently);
+    - ``marginal``: a crossing before ``tmax`` within ``edge_eps`` (barycentric) of its
+      triangle's boundary: a ray grazing an edge;
+    - ``hard``: anything else.
+
+    Rays whose float64 closest hit is nearer than ``1e-6 D`` start on a surface and are left
+    out (``ambiguous``), as in :func:`compare_hits`."""
+    vertices, faces, info = scene
+    o = np.asarray(origins, np.float32).reshape(-1, 3)
+    d = np.asarray(directions, np.float32).reshape(-1, 3)
+    n = len(o)
+    tm = np.full(n, np.inf) if tmax is None else np.broadcast_to(
+        np.asarray(tmax, np.float64), (n,)).copy()
+    got = np.asarray(got, bool).reshape(-1)
+    ref = np.asarray(ref, bool).reshape(-1)
+    D = float(info["diagonal"])
+    c = OccludedComparison(n=n)
+    diff = np.nonzero(got != ref)[0]
+    if not len(diff):
+        return c
+    closest = brute.intersect(vertices, faces, o[diff], d[diff])
+    dlen = np.linalg.norm(d[diff].astype(np.float64), axis=1)
+    amb = np.isfinite(closest.t) & (closest.t * dlen <= 1e-6 * D)
+    c.ambiguous = diff[amb].tolist()
+    keep = diff[~amb]
+    c.differ = keep.tolist()
+    if not len(keep):
+        return c
+    tol = ray_tolerance(scene, o[keep], d[keep], brute.Hits(
+        closest.t[~amb], closest.prim[~amb], closest.u[~amb], closest.v[~amb]), tol_rel)
+    tol = tol / np.linalg.norm(d[keep].astype(np.float64), axis=1)   # in units of t
+    nf = len(faces)
+    for j, i in enumerate(keep):
+        prims = np.arange(nf)
+        t, u, v = brute.intersect_one_each(vertices, faces, prims, np.repeat(o[i:i + 1], nf, 0),
+                                           np.repeat(d[i:i + 1], nf, 0), edge_eps)
+        crossed = np.isfinite(t) & (t >= 0)
+        margin = np.minimum(np.minimum(u, v), 1 - u - v)
+        if (crossed & (np.abs(t - tm[i]) <= tol[j])).any():
+            c.at_tmax.append(int(i))
+        elif (crossed & (t < tm[i] + tol[j]) & (np.abs(margin) <= edge_eps)).any():
+            c.marginal.append(int(i))
+        else:
+            c.hard.append(int(i))
+    return c
+
+
+#: How far (in units of the coordinates' magnitude) float32 rounding of a ray and a triangle
+#: can move a crossing point: the 16 eps32 of :func:`ray_tolerance`'s grazing term.
+FLOAT32_REACH = 16 * 2.0 ** -23
+
+
+def boundary_distance(vertices, faces, prims, origins, directions):
+    """Per ray ``i``, the float64 crossing of its line with the plane of triangle
+    ``prims[i]``: ``(distance from it to the triangle's boundary (world units), smallest
+    altitude h of the triangle, L, scale S)``, S the largest coordinate magnitude of origin,
+    crossing and triangle, and the longest edge L. A crossing within ``FLOAT32_REACH * S``
+    of the boundary, or on a triangle thinner than that, is decided by the rounding of the
+    inputs (any float32 intersector, on any CPU), not by the structure; a float32 (u, v) on a
+    triangle of smallest altitude h is only known to about ``FLOAT32_REACH * S * L / h`` in
+    position."""
+    prims = np.asarray(prims, np.int64)
+    o = np.asarray(origins, np.float32).astype(np.float64).reshape(-1, 3)
+    d = np.asarray(directions, np.float32).astype(np.float64).reshape(-1, 3)
+    t, u, v = brute.intersect_one_each(vertices, faces, prims, o, d, np.inf)
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)[prims]]   # (n, 3, 3)
+    area2 = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    edges = np.stack([np.linalg.norm(tri[:, 2] - tri[:, 1], axis=1),     # opposite p0
+                      np.linalg.norm(tri[:, 2] - tri[:, 0], axis=1),     # opposite p1
+                      np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1)], 1)  # opposite p2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        heights = area2[:, None] / edges
+        w = np.stack([1 - u - v, u, v], 1)
+        # inside: to the nearest edge; outside: to the farthest violated edge's line (a
+        # lower bound of the distance to the triangle)
+        dist = np.where((w >= 0).all(1), np.min(w * heights, axis=1),
+                        np.max(np.where(w < 0, -w * heights, 0.0), axis=1))
+        p = o + t[:, None] * d
+        scale = np.maximum(np.maximum(np.abs(o).max(1), np.nan_to_num(np.abs(p).max(1))),
+                           np.abs(tri).max((1, 2)))
+    return (np.nan_to_num(dist, nan=0.0), np.nan_to_num(heights.min(1), nan=0.0),
+            edges.max(1), scale)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from apit_ref import brute, meshes, raysets
-from apit_ref.hit_compare import compare_hits
+from apit_ref.hit_compare import compare_hits, compare_occluded
 from apit_ref.embree import EmbreeReference
 
 N_RAYS = 1000
@@ -104,7 +104,10 @@ def test_brute_skips_degenerate_triangles():
 @pytest.mark.parametrize("family", list(raysets.FAMILIES))
 @pytest.mark.parametrize("scene_name", ["tetrahedron", "sphere", "soup", "bunny"])
 def test_embree_agrees_with_brute(scene_name, family):
-    """Embree (float32, robust) and brute force (float64) see the same hits on every family."""
+    """Embree (float32, robust) and brute force (float64) see the same hits on every family.
+    Any-hit answers too, except rays the geometry itself leaves to rounding (a crossing at an
+    edge or at t = tmax, :func:`apit_ref.hit_compare.compare_occluded`): Embree's kernels for
+    SSE, AVX2 and AVX-512 round those differently, so zero such rays would assert the CPU."""
     scene = _scene_or_skip(scene_name) if scene_name == "bunny" else _small_scene(scene_name)
     v, f, info = scene
     o, d, tmax = raysets.FAMILIES[family](scene, N_RAYS, 0, 7)
@@ -114,10 +117,23 @@ def test_embree_agrees_with_brute(scene_name, family):
     assert not c.failures(), c.report()
     occ = emb.occluded(o, d, tmax)
     occ_ref = brute.occluded(v, f, o, d, tmax)
-    keep = np.ones(len(o), bool)
-    keep[c.ambiguous] = False
-    bad = np.nonzero((occ != occ_ref) & keep)[0]
-    assert len(bad) <= c.allowed_mismatches(), f"occluded differs on {len(bad)} rays: {bad[:5]}"
+    oc = compare_occluded(scene, o, d, occ, occ_ref, tmax)
+    assert not oc.failures(), oc.summary()
+
+
+def test_occluded_classifier_tells_rounding_from_a_wrong_answer():
+    """The any-hit classifier can fail: a flipped answer on a ray through a triangle's middle,
+    far from tmax, is ``hard``; the same ray with tmax at its hit is ``at_tmax``; a ray
+    through an edge is ``marginal``."""
+    v, f = meshes.single_triangle()
+    scene = (v, f, meshes.open_scene_info(v, f, (0.3, 0.3, 0.5)))
+    o = np.array([[0.25, 0.25, 1.0], [0.25, 0.25, 1.0], [0.5, 0.0, 1.0]], np.float32)
+    d = np.array([[0, 0, -1.0]] * 3, np.float32)
+    tmax = np.array([5.0, 1.0, 5.0], np.float32)
+    ref = brute.occluded(v, f, o, d, tmax)
+    oc = compare_occluded(scene, o, d, ~ref, ref, tmax)
+    assert (oc.hard, oc.at_tmax, oc.marginal) == ([0], [1], [2]), oc.summary()
+    assert oc.failures() and not compare_occluded(scene, o, d, ref, ref, tmax).failures()
 
 
 def test_box_walls_are_closed_and_face_inward():

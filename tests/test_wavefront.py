@@ -2,9 +2,17 @@
 against the megakernel (``loop='symbolic'``), the independent reference here: both forms
 follow the same paths with the same random numbers, so with the same seed the frames and
 their hit signatures (every hit, shadow answer and branch choice of every path) must be
-equal bit for bit, for every backend. Measured equal bit for bit on every scene and backend
-of ``experiments/bench_wavefront.py`` (2026-12-16); a difference here means a path that took
-another branch, drew another random number, or lost a contribution.
+equal bit for bit for the project's own backends (their answer for a ray does not depend on
+which rays share its SIMD packet); a difference there means a path that took another branch,
+drew another random number, or lost a contribution.
+
+The ``mitsuba`` (Embree) backend is held to less, because Embree is not ours to pin down: its
+kernels are chosen at run time for the CPU's instruction set (SSE, AVX2, AVX-512), and its
+packet traversal switches to single-ray traversal when few lanes of a packet are active, which
+the wavefront's compaction changes. Measured equal bit for bit on one CPU (2026-12-16); on
+another, a ray at an edge or a tie may round the other way. So for ``mitsuba``: at most 1 %
+of the pixels (and at least one) may have paths that found other hits, and every pixel whose
+hits agree must agree to float rounding (a lost contribution is far larger).
 
 The scenes cover what the wavefront must keep: delta chains of different lengths (the
 built-in scene: glass and mirrors, point lights), rough / plastic / thin-dielectric
@@ -30,16 +38,32 @@ def _frames(scene, backend, spp=2, seed=5, **kw):
     return out
 
 
-def _assert_same(frames, what, spp=2):
+#: The ``mitsuba`` backend's allowance (module docstring): pixels whose paths found other hits
+#: in one form than in the other, and the difference allowed where every hit agrees.
+EMBREE_DIFFERING_PIXELS = 0.01
+EMBREE_ROUNDING = 1e-5
+
+
+def _assert_same(frames, what, spp=2, backend=None):
     (a, _), (b, integ) = frames["symbolic"], frames["wavefront"]
     assert a.shape == b.shape
     assert np.isfinite(b).all(), f"{what}: NaN or inf in the wavefront frame"
     assert float(a[..., :3].max()) > 0, f"{what}: black frame"
     sig_a, sig_b = a[..., 3], b[..., 3]
     differ = int(np.count_nonzero(sig_a != sig_b))
-    assert differ == 0, f"{what}: {differ} pixels whose paths found other hits"
-    assert np.array_equal(a, b), (f"{what}: frames differ, max |diff| "
-                                  f"{float(np.abs(a - b).max())}")
+    if backend == "mitsuba":
+        allowed = max(1, int(EMBREE_DIFFERING_PIXELS * sig_a.size))
+        assert differ <= allowed, (f"{what}: {differ} pixels whose paths found other hits, "
+                                   f"{allowed} allowed for Embree's rounding")
+        same = sig_a == sig_b
+        err = float(np.abs(a - b)[same].max())
+        scale = max(float(np.abs(a[..., :3]).max()), 1.0)
+        assert err <= EMBREE_ROUNDING * scale, (
+            f"{what}: frames differ by {err} where every hit agrees")
+    else:
+        assert differ == 0, f"{what}: {differ} pixels whose paths found other hits"
+        assert np.array_equal(a, b), (f"{what}: frames differ, max |diff| "
+                                      f"{float(np.abs(a - b).max())}")
     sizes = integ.wavefront_sizes
     pixels = a.shape[0] * a.shape[1]
     assert sizes[0] == pixels * spp, f"{what}: the first bounce traced {sizes[0]} paths"
@@ -50,7 +74,7 @@ def _assert_same(frames, what, spp=2):
 def test_wavefront_equals_megakernel_on_the_builtin_scene(backend):
     scene = scenes.load_scene("default", 24)
     frames = _frames(scene, backend)
-    _assert_same(frames, f"default / {backend}")
+    _assert_same(frames, f"default / {backend}", backend=backend)
     # Glass and mirrors: paths end at different depths, so the wavefront shrinks.
     assert len(frames["wavefront"][1].wavefront_sizes) >= 3
     # The wavefront's evaluated queries let the fast walk refill its lanes; the megakernel's
@@ -64,7 +88,7 @@ def test_wavefront_equals_megakernel_on_the_builtin_scene(backend):
 @pytest.mark.parametrize("backend", ["mitsuba", "apit_fast"])
 def test_wavefront_equals_megakernel_on_stock_scenes(name, backend):
     scene = scenes.load_scene(name, 20)
-    _assert_same(_frames(scene, backend), f"{name} / {backend}")
+    _assert_same(_frames(scene, backend), f"{name} / {backend}", backend=backend)
 
 
 def test_wavefront_with_russian_roulette_and_complexity():
@@ -91,7 +115,7 @@ def test_wavefront_equals_megakernel_with_other_samplers(sampler):
     d["sensor"] = dict(d["sensor"], sampler={"type": sampler, "sample_count": 4})
     scene = mi.load_dict(d)
     _assert_same(_frames(scene, "mitsuba", spp=4, max_depth=-1, rr_depth=2),
-                 f"env_materials / {sampler}", spp=4)
+                 f"env_materials / {sampler}", spp=4, backend="mitsuba")
 
 
 def test_cli_renders_with_the_wavefront_loop(tmp_path):

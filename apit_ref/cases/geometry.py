@@ -229,6 +229,35 @@ def _degenerate_scene(fast):
     return (vv, fff, info), pairs, needles.astype(np.float32), len(zero) + 2
 
 
+def _unexplained_needle_rays(scene, o, d, got, ref, c) -> int:
+    """Rays of comparison ``c`` (``got`` against the float64 ``ref``) that disagree although
+    the disputed crossing is farther than float32 reach from its triangle's boundary (the
+    nearer hit's triangle), or whose (u, v) misses the hit point by more than float32 can
+    resolve on that triangle (``FLOAT32_REACH * S * L / h``): rounding cannot explain them."""
+    v, f, _ = scene
+    idx = np.array(sorted(set(c.hit_mismatch) | set(c.t_off) | set(c.wrong_prim)), int)
+    bad = 0
+    if len(idx):
+        got_first = np.isfinite(got.t[idx]) & ~(got.t[idx] > ref.t[idx])
+        prim = np.where(got_first, got.prim[idx], ref.prim[idx])
+        dist, height, _, scale = hit_compare.boundary_distance(v, f, prim, o[idx], d[idx])
+        reach = hit_compare.FLOAT32_REACH * scale
+        bad += int(((dist > reach) & (height > reach)).sum())
+    uv = np.array(c.bad_uv, int)
+    if len(uv):
+        _, height, longest, scale = hit_compare.boundary_distance(v, f, got.prim[uv], o[uv],
+                                                                  d[uv])
+        tri = np.asarray(v, np.float64)[np.asarray(f, np.int64)[got.prim[uv]]]
+        uu, ww = got.u[uv, None], got.v[uv, None]
+        p_uv = (1 - uu - ww) * tri[:, 0] + uu * tri[:, 1] + ww * tri[:, 2]
+        p_t = o[uv].astype(np.float64) + got.t[uv, None] * d[uv].astype(np.float64)
+        err = np.linalg.norm(p_uv - p_t, axis=1)
+        with np.errstate(divide="ignore"):
+            reach = c.tol + hit_compare.FLOAT32_REACH * scale * longest / height
+        bad += int((err > reach).sum())
+    return bad
+
+
 def degenerate(method, fast):
     scene, pairs, needles, n_zero = _degenerate_scene(fast)
     v, f, info = scene
@@ -255,14 +284,18 @@ def degenerate(method, fast):
     for hh in (hit_compare.as_hits(acc.intersect(on, dn)), EmbreeReference(v, f).intersect(on, dn)):
         c = hit_compare.compare_hits(scene, on, dn, hh, ref)
         counts.append((len(c.leaks), len(c.hit_mismatch) + len(c.t_off) + len(c.wrong_prim),
-                       len(c.bad_uv)))
+                       len(c.bad_uv), _unexplained_needle_rays(scene, on, dn, hh, ref, c)))
     out.append(record(
         "degenerate/at_needles", method,
-        "needles (0.6 long, 1e-6 wide) vs the float64 brute force: 0 leaks, and no more "
-        "disagreements (hit/miss, t beyond the suite tolerance, prim) than Embree on the same rays",
+        "needles (0.6 long, 1e-6 wide) vs the float64 brute force: 0 leaks, and every "
+        "disagreement (hit/miss, t beyond the suite tolerance, prim, (u, v)) decided by float32 "
+        "rounding: the disputed crossing within float32 reach (16 eps32 x the coordinates) of "
+        "its triangle's boundary, or on a triangle thinner than that; Embree's counts beside, "
+        "for scale (its rounding depends on the CPU's instruction set, so it is no criterion)",
         f"{n} rays: ours leaks {counts[0][0]}, disagreements {counts[0][1]}, bad (u,v) "
-        f"{counts[0][2]}; Embree: leaks {counts[1][0]}, disagreements {counts[1][1]}, bad (u,v) "
-        f"{counts[1][2]}", counts[0][0] == 0 and counts[0][1] <= counts[1][1],
+        f"{counts[0][2]}, not explained by rounding {counts[0][3]}; Embree: leaks "
+        f"{counts[1][0]}, disagreements {counts[1][1]}, bad (u,v) {counts[1][2]}, not "
+        f"explained {counts[1][3]}", counts[0][0] == 0 and counts[0][3] == 0,
         "LIMIT of float32 (both intersectors): across a needle the barycentrics are "
         "ill-conditioned, so t along its 0.6 length is only known to ~0.6 x their relative "
         "error; the ray still hits something there (no leak)"))
