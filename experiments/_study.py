@@ -30,9 +30,13 @@ def machine(variant: str) -> dict:
     import drjit as dr
     import mitsuba as mi
 
+    from apit_drjit.variant import packet_width
+
     info = {"cpu": cpu_model(), "threads": os.cpu_count(),
             "os": f"{platform.system()} {platform.release()}",
             "variant": variant, "drjit": dr.__version__, "mitsuba": mi.__version__,
+            # the SIMD width the kernels ran at, as Dr.Jit reports it (not assumed)
+            "packet_width": packet_width("cuda" if variant.startswith("cuda") else "llvm"),
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     if variant.startswith("cuda"):
         try:
@@ -48,8 +52,19 @@ def machine(variant: str) -> dict:
 
 def machine_line(m: dict) -> str:
     gpu = f"; GPU {m['gpu']}" if m.get("gpu") else ""
+    width = f", {m['packet_width']}-lane packets" if m.get("packet_width") else ""
     return (f"{m['cpu']}, {m['threads']} threads, {m['os']}{gpu}; Mitsuba {m['mitsuba']} "
-            f"variant `{m['variant']}`, Dr.Jit {m['drjit']}; measured {m['date']}")
+            f"variant `{m['variant']}`, Dr.Jit {m['drjit']}{width}; measured {m['date']}")
+
+
+def study_backends() -> tuple:
+    """Every backend of the registry (``apit_mitsuba.intersection.backends.BACKENDS``) that a
+    study renders with, in its order: all but ``bruteforce`` (every ray against every
+    triangle, the tests' structure-free backend; far too slow for study scenes). A backend
+    added to the registry appears in every study that uses this."""
+    from apit_mitsuba.intersection import backends
+
+    return tuple(b for b in backends.BACKENDS if b != "bruteforce")
 
 
 class Records:

@@ -2,10 +2,12 @@
 
 For each gallery scene (Mitsuba's Cornell box, an environment map lighting rough / plastic /
 glass / thin-dielectric materials, the same map on diffuse surfaces, 25 instances of a shape
-group) and backend (``mitsuba``, ``abuffer``, ``apit``), one progressive render of ``--spp``
+group) and backend (every one of the registry but the brute force,
+:func:`_study.study_backends`), one progressive render of ``--spp``
 frames of 1 spp with the same seed, ``apit_whitted`` at ``--max-depth`` with Mitsuba's exact
 Fresnel and per-sample hit signatures. Against the ``mitsuba`` image it reports the pixels
-that differ beyond ``1e-4 + 1e-3 |ref|`` in a channel, the pixels where some hit differs
+that differ (:func:`apit_mitsuba.comparison.image_metrics.differing_mask`, the one image
+comparison: beyond ``1e-4 + 1e-3 |ref|`` in a channel), the pixels where some hit differs
 (signatures), the differing pixels whose hits all agreed (rounding), the time per frame
 (mean of the frames after the first), the build and compile times, capped rays, what the
 kernel left out, and every ray of one frame replayed through both backends with each
@@ -34,18 +36,16 @@ import numpy as np
 import mitsuba as mi  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _study import REPORTS, Records, machine, machine_line  # noqa: E402
-from apit_mitsuba.comparison import agreement, images
+from _study import REPORTS, Records, machine, machine_line, study_backends  # noqa: E402
+from apit_mitsuba.comparison import agreement, image_metrics, images
 from apit_mitsuba.intersection import backends
 from apit_mitsuba.scenes import stock as gallery  # noqa: E402
 from apit_mitsuba.integrator.render import make_integrator, render_progressive  # noqa: E402
 from apit_mitsuba.scenes import load_scene  # noqa: E402
 
-BACKENDS = ("mitsuba", "abuffer", "apit")
-
-
-def differing(img, ref):
-    return np.any(np.abs(img - ref) > 1e-4 + 1e-3 * np.abs(ref), axis=-1)
+BACKENDS = study_backends()
+#: The backends compared with the ``mitsuba`` (Embree) reference: every other one.
+COMPARED = tuple(b for b in BACKENDS if b != "mitsuba")
 
 
 def main(argv=None):
@@ -108,13 +108,12 @@ def main(argv=None):
             images.write_png(img_dir / f"{name}_{backend}.png", img)
             rec.update({"scene": name, "backend": backend, "film": list(img.shape[1::-1]),
                         "spp": args.spp, "max_depth": args.max_depth, "seed": args.seed,
-                        "resolution": args.resolution if backend in ("abuffer", "apit")
-                        else None, "mean": float(img.mean()),
+                        "resolution": args.resolution if backend in COMPARED else None, "mean": float(img.mean()),
                         "nan": int(np.isnan(img).sum()),
                         "wall_s": time.perf_counter() - t0, "machine": m})
-            if ref is not None and backend in ("abuffer", "apit"):
+            if ref is not None and backend in COMPARED:
                 sig = np.load(raw / f"{name}_{backend}_sig.npy")
-                diff = differing(img, ref)
+                diff = image_metrics.differing_mask(img, ref)
                 hits = sig != sig_ref
                 rec.update({"differing_pixels": int(diff.sum()),
                             "hits_differ_pixels": int(hits.sum()),
@@ -126,7 +125,7 @@ def main(argv=None):
                   f"{rec['ms_per_frame'] or 0:.1f} ms/frame", flush=True)
         # --- Every ray of one frame replayed through both backends, differences classified ---
         rays = None
-        for backend in ("abuffer", "apit"):
+        for backend in COMPARED:
             rec = recs.done(scene=name, backend=backend)
             if rec is None or "replay" in rec:
                 continue
@@ -151,20 +150,21 @@ def write_markdown(items, out: Path, m: dict, args) -> None:
         "",
         f"Measured on {machine_line(m)}; `experiments/gallery.py --spp {args.spp} --film "
         f"{args.film} --resolution {args.resolution} --max-depth {args.max_depth}`. Each "
-        f"scene (built in code, `apit_mitsuba/gallery.py`) is rendered by `apit_whitted` "
+        f"scene (built in code, `apit_mitsuba/scenes/stock.py`) is rendered by `apit_whitted` "
         f"(Mitsuba's exact Fresnel, {args.spp} frames of 1 spp, seed {args.seed}, the same "
         f"samples for every backend) and, for reference, by Mitsuba's own `path` integrator "
         f"(same max_depth, {args.spp} spp: full global illumination, so brighter where "
         f"diffuse surfaces light each other; Whitted's rule ends a path at a diffuse or "
         f"glossy surface after its direct light). *differing* = pixels whose value differs "
-        f"from the `mitsuba` backend's beyond 1e-4 + 1e-3 |ref| in a channel; *hits differ* "
+        f"from the `mitsuba` backend's beyond {image_metrics.TOLERANCE:g} + "
+        f"{image_metrics.RTOL:g} |ref| in a channel (`image_metrics.differing_mask`); *hits differ* "
         f"= pixels where some sample's hit signature differs; *rounding* = differing pixels "
         f"whose hits all agreed. ms/frame is the mean wall time of the frames after the first "
-        f"(2-core CPU, LLVM); *capped* counts rays that reached the A-PIT walk's step cap.",
+        f"(on the machine above); *capped* counts rays that reached the A-PIT walk's step cap.",
         "",
         "*replayed*: the rays of one frame (camera, bounce, shadow and MIS rays of the "
         "`mitsuba` render, 1 spp) replayed through the backend and Embree: how many answer "
-        "differently, by class (`apit_mitsuba/agreement.py`: a tie on a shared edge, a graze "
+        "differently, by class (`apit_mitsuba/comparison/agreement.py`: a tie on a shared edge, a graze "
         "of an edge, ...; *unexplained* would be a bug).",
         "",
         "| scene | backend | ms/frame | build ms | compile ms | differing | hits differ | "
@@ -191,8 +191,8 @@ def write_markdown(items, out: Path, m: dict, args) -> None:
                 f"{r.get('hits_differ_pixels', '-')} | {r.get('rounding_pixels', '-')} | "
                 f"{replay} | {r['capped']} | {r['mean']:.4f} | {r['nan']} | "
                 f"{'; '.join(r['left_out']) or ('nothing' if b != 'path' else '-')} |")
-    lines += ["", "Images (left to right: `mitsuba`, `abuffer`, `apit` backends, Mitsuba's "
-              "`path`):", ""]
+    lines += ["", "Images (left to right: " + ", ".join(f"`{b}`" for b in BACKENDS)
+              + " backends, Mitsuba's `path`):", ""]
     for name in gallery.GALLERY:
         doc = (gallery.GALLERY[name].__doc__ or "").strip().splitlines()[0]
         cells = " ".join(f"![{name} {b}](gallery/{name}_{b}.png)" for b in BACKENDS + ("path",)

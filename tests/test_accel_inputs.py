@@ -10,7 +10,7 @@ import pytest
 
 import apit_drjit
 from apit_drjit import llvm_select
-from apit_ref import brute, meshes
+from apit_ref import brute, hit_compare, meshes
 
 
 def test_budget_refusal_names_figure_and_limit():
@@ -44,10 +44,14 @@ def test_nonfinite_vertices_error_or_counted_exclusion():
     rng = np.random.default_rng(3)
     o = np.tile(np.float32([0.1, 0.05, 0.0]), (500, 1))
     d = rng.normal(size=(500, 3)).astype(np.float32)
-    h = acc.intersect(o, d)
-    t = np.asarray(h.t)
-    assert np.isfinite(t).all(), "every ray from inside the closed sphere hits"
-    assert (np.asarray(h.prim) < len(f)).all()
+    h = hit_compare.as_hits(acc.intersect(o, d))
+    assert np.isfinite(h.t).all(), "every ray from inside the closed sphere hits"
+    assert (h.prim < len(f)).all()
+    # The other triangles as the float64 brute force sees them on the mesh without the bad one.
+    ref = brute.intersect(v[:n - 3], f, o, d)
+    scene = (v[:n - 3], f, meshes.open_scene_info(v[:n - 3], f, (0.1, 0.05, 0.0)))
+    c = hit_compare.compare_hits(scene, o, d, h, ref)
+    assert not c.failures(fraction=0.0, marginal_fraction=0.0), c.report()
 
 
 @pytest.mark.parametrize("kwargs, match", [

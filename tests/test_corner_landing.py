@@ -24,7 +24,7 @@ near another triangle's edge on the way are left out (none are, here).
 
 What it detects (checked by hand in a copy, 2026-12-18): ``fast``'s landing column shifted by
 0.3 pixel (``+ 0.6 / n`` in the exit point's face coordinate) misses 6 rays; a shift of
-0.1 pixel is not seen (the walk then re-enters the true pixel from its neighbour).
+0.1 pixel is not seen (why was not examined).
 """
 from __future__ import annotations
 

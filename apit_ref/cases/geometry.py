@@ -328,7 +328,7 @@ def nonfinite(method, fast):
     n = len(v)
     v = np.concatenate([v, [[np.nan, 0, 0], [0, np.inf, 0], [1, 1, -np.inf]]]).astype(np.float32)
     f2 = np.concatenate([f, [[n, 1, 2], [3, n + 1, 4], [5, 6, n + 2]]])
-    c = np.float32([0.1, 0.05, 0.0])
+    c = c_center = np.float32([0.1, 0.05, 0.0])
     try:
         ad.build(v, f2, c, 8, method)
         msg, ok1 = "no error", False
@@ -344,13 +344,19 @@ def nonfinite(method, fast):
     h = hit_compare.as_hits(acc.intersect(o, d))
     ref = brute.intersect(v[: n], f, o, d)
     cnt = acc.stats["nonfinite_triangles"]
-    bad = int((h.prim != ref.prim).sum() - 0)
-    t_ok = np.allclose(h.t, ref.t, rtol=1e-5, atol=0)
+    # Judged as the suite judges (hit_compare): a differing prim is allowed only as a tie (the
+    # ray through an edge both triangles share, at the same t).
+    c = hit_compare.compare_hits((v[:n], f, meshes.open_scene_info(v[:n], f, c_center)), o, d,
+                                 h, ref)
+    fails = c.failures(fraction=0.0, marginal_fraction=0.0)
+    differ = int((h.prim != ref.prim).sum())
     out.append(record("degenerate/nonfinite_exclude", method,
                       "nonfinite='exclude': the 3 bad triangles counted in stats; every other "
-                      "hit equals the brute force on the mesh without them",
-                      f"nonfinite_triangles = {cnt}; {bad} prims differ (ties included), "
-                      f"t within 1e-5 rel: {t_ok}", cnt == 3 and t_ok))
+                      "hit equals the brute force on the mesh without them (a differing prim "
+                      "only as a tie at a shared edge)",
+                      f"nonfinite_triangles = {cnt}; {differ} prims differ, {len(c.ties)} of "
+                      f"them ties; {'; '.join(fails) or 'no failures'}",
+                      cnt == 3 and not fails))
     return out
 
 

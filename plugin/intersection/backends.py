@@ -25,6 +25,7 @@ Conventions: a ray is ``o + t d`` with ``t`` in units of ``d`` (Mitsuba's ``spaw
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import time
 from typing import Callable
@@ -380,7 +381,9 @@ class StructureBackend(IntersectionBackend):
 
 
 def _plain(value):
-    """``value`` with NumPy / Dr.Jit scalars and arrays turned into JSON-friendly Python."""
+    """``value`` with NumPy / Dr.Jit scalars and arrays (and dataclasses) turned into
+    JSON-friendly Python. Anything else is a ``TypeError`` naming its type (a statistic that
+    cannot be written is a bug to see, not a ``repr`` to find in a report later)."""
     if isinstance(value, dict):
         return {str(k): _plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -389,11 +392,17 @@ def _plain(value):
         return value
     if isinstance(value, np.generic):
         return value.item()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _plain(dataclasses.asdict(value))
     try:
         arr = np.asarray(value)
-        return arr.item() if arr.ndim == 0 else arr.tolist()
-    except Exception:
-        return repr(value)
+    except Exception as e:
+        raise TypeError(f"statistic of type {type(value).__name__} is not JSON-friendly: "
+                        f"NumPy cannot convert it ({e})") from e
+    if arr.dtype == object:
+        raise TypeError(f"statistic of type {type(value).__name__} is not JSON-friendly "
+                        f"(not a number, string, array or dataclass)")
+    return arr.item() if arr.ndim == 0 else arr.tolist()
 
 
 # --------------------------------------------------------------------------------------
