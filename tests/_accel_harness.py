@@ -94,7 +94,7 @@ def cut_hits(ref, tmax):
                 np.where(keep, ref.u, 0.0), np.where(keep, ref.v, 0.0))
 
 
-def check_occluded(label, accel, scene, rays, touching=frozenset(), core_hits=None):
+def check_occluded(label, accel, scene, rays, touching=None, core_hits=None):
     """``rays``: list of (family, o, d, tmax, ref_hits), ``ref_hits`` the reference's closest
     hits for that tmax (None: unbounded); the first :data:`N_RAYS_OCCLUDED` rays of each are
     used. ``core_hits``: family -> the core's hits for the same rays and tmax, when already
@@ -104,8 +104,9 @@ def check_occluded(label, accel, scene, rays, touching=frozenset(), core_hits=No
     - ``occluded(o, d, tmax) == (t < tmax)`` with ``t`` from the core's ``intersect(o, d)``;
     - ``intersect(o, d, tmax)`` is exactly ``intersect(o, d)`` cut at ``tmax``;
     - that cut closest hit passes :func:`check_intersect`'s criteria against the reference
-      cut at ``tmax`` (so ``occluded`` agrees with the reference too); families named in
-      ``touching`` touch triangle edges by design, so marginal disagreements are not counted.
+      cut at ``tmax`` (so ``occluded`` agrees with the reference too); ``touching`` maps the
+      families that touch triangle edges by design to the fraction of their rays allowed to
+      disagree at an edge (others: 1e-3).
     """
     problems = []
     core_hits = core_hits or {}
@@ -145,7 +146,7 @@ def check_occluded(label, accel, scene, rays, touching=frozenset(), core_hits=No
                 f"direction={tuple(d[i])!r} tmax={tm[i]!r}: cut t={cut.t[i]!r} "
                 f"prim={cut.prim[i]}, full t={full.t[i]!r} prim={full.prim[i]}")
         c = hit_compare.compare_hits(scene, o, d, cut, cut_hits(ref, tm), tm)
-        fails = c.failures(marginal_fraction=1.0 if family in touching else 1e-3)
+        fails = c.failures(marginal_fraction=(touching or {}).get(family, 1e-3))
         if fails:
             problems.append(f"[{family}] with tmax: {'; '.join(fails)}\n{c.report()}")
     assert not problems, f"{label}:\n" + "\n".join(problems)

@@ -105,11 +105,16 @@ CASES = ["triangle", "triangle_edge_on", "tetrahedron_inside", "tetrahedron_outs
          "sphere_inside", "sphere_outside", "soup", "big_triangles", "center_on_triangle",
          "center_on_edge", "center_on_vertex", "center_near_triangle"]
 
-#: (case, family) pairs whose rays touch a triangle edge or vertex by design: rays through a
-#: centre that lies on an edge / vertex graze the fold there (perturbing such a ray by 1e-4
-#: hits about half the time), so hit or miss are both right and only marginal disagreements
-#: are expected. Everything else (t, prim, leaks, non-marginal disagreements) is still checked.
-TOUCHING = {("center_on_edge", "through_center"), ("center_on_vertex", "through_center")}
+#: (case, family) pairs whose rays touch a triangle edge or vertex by design, and the fraction
+#: of their rays allowed to disagree at an edge: rays through a centre that lies on an edge /
+#: vertex graze the fold there (perturbing such a ray by 1e-4 hits about half the time), so
+#: hit or miss are both right there. Measured 2026-12-18: 170 of 2,000 (center_on_edge) and
+#: 443 of 2,000 (center_on_vertex) for every method and resolution alike, i.e. the float32
+#: triangle test's own share, none the structure's; the bounds leave 20 % above that, so a
+#: structure that loses the touching rays wholesale fails (an unlimited allowance, 1.0, let
+#: any number through). Everything else (t, prim, leaks, non-marginal disagreements) is
+#: checked as for every family.
+TOUCHING = {("center_on_edge", "through_center"): 0.10, ("center_on_vertex", "through_center"): 0.27}
 
 _SCENES: dict = {}
 _REFS: dict = {}
@@ -156,7 +161,7 @@ def test_intersect_matches_brute(built, family):
     o, d, tmax, ref = rays_and_reference(name, family, resolution)
     _BUILDS.hits[family] = check_intersect(
         f"{name} {method} N={resolution} {family}", accel, scene, o, d, tmax, ref,
-        marginal_fraction=1.0 if (name, family) in TOUCHING else 1e-3)
+        marginal_fraction=TOUCHING.get((name, family), 1e-3))
 
 
 def test_occluded_agrees_with_intersect(built):
@@ -165,7 +170,7 @@ def test_occluded_agrees_with_intersect(built):
     name, method, resolution, scene, accel = built
     rays = [(fam, *rays_and_reference(name, fam, resolution)) for fam in raysets.FAMILIES]
     check_occluded(f"{name} {method} N={resolution}", accel, scene, rays,
-                   touching={fam for (case, fam) in TOUCHING if case == name},
+                   touching={fam: x for (case, fam), x in TOUCHING.items() if case == name},
                    core_hits=_BUILDS.hits)
 
 
@@ -244,3 +249,50 @@ def test_refill_traces_the_same_walk():
                                   np.asarray(accel.occluded(o, d, tm)))
     ref = brute.intersect(v, f, o, d)
     np.testing.assert_array_equal(np.asarray(b.prim) >= 0, ref.hit)
+
+
+def _float32_cancelling_edges(k=6, seed=0):
+    """Float32 (b, c) pairs near (1, 1) with fl(c.y b.x) == fl(c.x b.y) although the exact
+    products differ: a ray through the origin crosses the line of edge (b, -c) on one side,
+    but the float32 edge function there is exactly 0."""
+    rng = np.random.default_rng(seed)
+    f32, out = np.float32, []
+    while len(out) < k:
+        b1, b2, c1, c2 = (f32(1) + f32(rng.integers(-2 ** 10, 2 ** 10)) * f32(2 ** -23)
+                          for _ in range(4))
+        if f32(c2 * b1) - f32(c1 * b2) == 0 and float(c2) * float(b1) != float(c1) * float(b2):
+            out.append((b1, b2, c1, c2))
+    return out
+
+
+@pytest.mark.parametrize("method", ["pit", "abuffer", "fast"])
+def test_watertight_fallback_decides_exact_float32_zeros(method):
+    """The watertight test's float64 fallback (Woop et al. 2013, section 4): where a float32
+    edge function is exactly 0, it is recomputed in float64, so a ray that passes just outside
+    an edge misses, and one just inside hits. Rays along -z through the origin, triangles
+    (p0, b, -c) whose edge (b, -c) passes the origin by less than float32 can tell: for each,
+    the third vertex on one side and then the other, so that the float64 brute force hits in
+    one and misses in the other. Hit / miss must be the brute force's exactly (no marginal
+    allowance: the fallback decides these, not rounding); without the fallback every one of
+    them hits."""
+    rays_o, rays_d, tris = [], [], []
+    for b1, b2, c1, c2 in _float32_cancelling_edges():
+        pb = np.array([b1, b2, 0], np.float32)
+        pc = -np.array([c1, c2, 0], np.float32)
+        off = np.array([-(b2 + c2), b1 + c1, 0], np.float32)     # normal to the edge
+        for side in (1, -1):
+            tris.append([side * off, pb, pc])
+            rays_o.append([0, 0, 1])
+            rays_d.append([0, 0, -1])
+    hits = []
+    for tri, o, d in zip(tris, rays_o, rays_d):
+        v = np.asarray(tri, np.float32)
+        f = np.array([[0, 1, 2]], np.int32)
+        o, d = np.float32([o]), np.float32([d])
+        ref = brute.intersect(v, f, o, d)
+        accel = apit_drjit.build(v, f, (0.3, -0.2, 0.5), resolution=8, method=method)
+        got = np.asarray(accel.intersect(o, d).prim)
+        hits.append((bool(ref.prim[0] >= 0), bool(got[0] >= 0)))
+    ref_hits = [r for r, _ in hits]
+    assert sum(ref_hits) == len(hits) // 2, "one side of each edge hits, the other misses"
+    assert [g for _, g in hits] == ref_hits, hits

@@ -174,3 +174,34 @@ def test_main_job_reports_the_classes_its_run_found(broken_backends, tmp_path):
                             **saved["runs"][b]["explanation"]["ray_classes"]}.items() if n}
     named = {c for c in agreement.PIXEL_CLASSES if f"- `{c}`:" in md}
     assert named == counted
+
+
+class LeaksShadowRays(backends.MitsubaBackend):
+    """Embree, but every shadow ray through a triangle of even index is let through,
+    and the closest hit there is a miss that leaves barycentrics (0.3, 0.3) behind, as a
+    backend may (ours write 0): a leak away from any edge."""
+    name = "leaks_shadow_rays"
+
+    def intersect(self, scene, ray, active, coherent=False):
+        pi = super().intersect(scene, ray, active, coherent)
+        drop = (pi.prim_index % 2) == 0
+        pi.valid &= ~drop
+        pi.t = dr.select(drop, dr.inf, pi.t)
+        pi.prim_uv = dr.select(drop, mi.Point2f(0.3, 0.3), pi.prim_uv)
+        return pi
+
+    def occluded(self, scene, ray, active):
+        pi = super().intersect(scene, ray, active)
+        return scene.ray_test(ray, active) & ~(pi.is_valid() & ((pi.prim_index % 2) == 0))
+
+
+def test_leaked_shadow_rays_are_unexplained_whatever_a_miss_carries():
+    """Shadow rays replayed through a backend that leaks them (with misses that carry
+    u = v = 0.3): every difference is ``unexplained``, none an edge graze. Guards the
+    classifier against reading a miss's barycentrics (it once called such leaks grazes)."""
+    scene = scenes.load_scene("cornell", 32)
+    rays = [b for b in agreement.record_rays(scene, "mitsuba", max_depth=3, seed=0)
+            if b.kind == "shadow"]
+    r = agreement.hit_agreement(scene, rays, LeaksShadowRays(), backends.MitsubaBackend())
+    assert r["differ_shadow"] > 10, r["classes"]
+    assert r["classes"]["unexplained"] == r["differ"], r["classes"]

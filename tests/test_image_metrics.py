@@ -231,3 +231,25 @@ def test_cli_json_pictures_and_markdown(tmp_path, capsys):
     text = md.read_text()
     assert "cmp/strip.png" in text and "cmp/error_map.png" in text and metrics.FORMULAS in text
     assert cli_main(["compare", str(tmp_path / "a.exr"), str(tmp_path / "none.exr")]) == 1
+
+
+def test_differing_mask_threshold_is_the_stated_one():
+    """The rule as documented, per pixel: a channel differs when |A - B| > 1e-4 + 1e-3 |B|,
+    with |B| that pixel's own reference value (not the image's largest). Pixels of values
+    from 0 to 50 in one image, each changed by 0.9x or 1.1x its own threshold: exactly the
+    1.1x ones differ. Guards the threshold's size (a 10x looser rule would hide a sample
+    that lost its hit at 32 spp) and its locality (a global rtol * max|B| hides dark pixels
+    next to a bright light)."""
+    rng = np.random.default_rng(5)
+    b = rng.choice([0.0, 0.003, 0.05, 0.4, 1.0, 7.0, 50.0], size=(12, 16, 3)).astype(np.float64)
+    threshold = 1e-4 + 1e-3 * np.abs(b)           # the documented rule, written out
+    above = rng.uniform(size=b.shape[:2]) < 0.5
+    channel = rng.integers(0, 3, b.shape[:2])
+    a = b.copy()
+    ii, jj = np.indices(b.shape[:2])
+    factor = np.where(above, 1.1, 0.9)
+    sign = rng.choice([-1.0, 1.0], b.shape[:2])
+    a[ii, jj, channel] += sign * factor * threshold[ii, jj, channel]
+    mask = metrics.differing_mask(a, b)
+    np.testing.assert_array_equal(mask, above)
+    assert metrics.compare_images(a, b, perceptual=False)["differing_pixels"] == int(above.sum())

@@ -119,7 +119,10 @@ def _closest(backend, scene, o, d, t):
             "instance": np.where(valid, instance, 0),
             "shape": np.where(valid, np.array(pi.shape_index, np.int64), -1),
             "prim": np.where(valid, np.array(pi.prim_index, np.int64), -1),
-            "u": np.array(pi.prim_uv.x, np.float64), "v": np.array(pi.prim_uv.y, np.float64)}
+            # A miss has no barycentrics: NaN, whatever the backend left there (0 from ours,
+            # anything from another), so that no miss can ever pass for an edge graze.
+            "u": np.where(valid, np.array(pi.prim_uv.x, np.float64), np.nan),
+            "v": np.where(valid, np.array(pi.prim_uv.y, np.float64), np.nan)}
 
 
 def _occluded(backend, scene, o, d, t):
@@ -140,7 +143,8 @@ def _shares_vertex(faces, sa, pa, sb, pb) -> bool:
 
 
 def _on_edge(u, v, eps) -> bool:
-    return min(u, v, 1.0 - u - v) <= eps
+    """The smallest barycentric coordinate is within ``eps`` of 0 (False for a miss's NaN)."""
+    return bool(min(u, v, 1.0 - u - v) <= eps) if np.isfinite(u) and np.isfinite(v) else False
 
 
 def hit_agreement(scene: mi.Scene, rays: list, a: backends.IntersectionBackend,

@@ -1,0 +1,285 @@
+"""The project's mutation check: named defects, each applied alone to a copy of the
+repository, and the tests meant to catch it run there.
+
+Each :class:`Mutation` names a defect that a real change could bring (a padding dropped, a
+fallback removed, a threshold loosened, a classifier fooled), the exact source it replaces and
+with what, and the small test selection that is meant to catch it. For each, the script puts
+the original back, applies the one mutation, runs that selection in the copy and records
+whether it failed (*caught*), passed (*survived*), or whether the snippet is no longer in the
+file (*not applied*: the code moved, so the list needs updating, which is also a finding).
+A first run of every selection without any mutation (``--no-baseline`` skips it) shows that
+the selections pass as they are, so that *caught* means the mutation's doing.
+
+Why a hand-written list and not a mutation tool (cosmic-ray, mutmut): those mutate operators
+and constants at random, one site at a time, and judge by the whole suite. Here the defects
+worth catching are specific and meaningful in Dr.Jit code (a padding of the depth intervals
+at build *and* query, the float64 fallback of the watertight test, a leaked shadow ray), many
+span two files at once, and most random operator flips in traced kernels either fail to trace
+at all or change nothing observable; and the project's suite takes 15+ minutes, so each
+defect is matched with the few tests meant for it. The list is the record of what the tests
+are claimed to guard.
+
+The copy: the tracked and untracked-but-not-ignored files (``git ls-files -co
+--exclude-standard``, without ``reports/``), with ``apit_mitsuba`` a symbolic link to
+``plugin/`` (what the editable install maps), and ``PYTHONPATH`` set to the copy, so that its
+packages shadow the editable install of the working tree. Dr.Jit's kernel cache is shared,
+harmlessly: a mutated kernel has another hash.
+
+    .venv/bin/python scripts/mutation_check.py [--only NAME ...] [--list] [--out FILE]
+
+Writes the table to stdout and, with ``--out``, a Markdown report (date, machine, commit).
+Not part of the test suite (minutes, not seconds); the README's release steps run it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Mutation:
+    """One named defect: ``edits`` are ``(file, exact snippet, replacement)``, all applied
+    together; ``tests`` a pytest selection (paths, node ids, ``-k`` expressions); ``guards``
+    says which test is meant to catch it and why."""
+
+    name: str
+    edits: list
+    tests: list
+    guards: str
+    result: dict = field(default_factory=dict)
+
+
+MUTATIONS = [
+    Mutation(
+        "depth padding zero at build and query",
+        [("apit_drjit/accel.py", "pad_w_rel: float = 1e-5, pad_w_abs_rel: float = 1e-6,",
+          "pad_w_rel: float = 0.0, pad_w_abs_rel: float = 0.0,")],
+        ["tests/test_stability.py", "-k", "depth"],
+        "test_stability::test_depth_padding_is_needed (cube_structure.depth_padding_slab): "
+        "rays whose depth range meets a fragment's only within float32 error"),
+    Mutation(
+        "unpadded upper end of the depth intervals",
+        [("apit_drjit/fragments.py", 'wmax = r["zmax"] + pad', 'wmax = r["zmax"]'),
+         ("apit_drjit/walk.py", "return lo - pad, hi + pad", "return lo - pad, hi")],
+        ["tests/test_stability.py", "-k", "depth"],
+        "test_stability::test_depth_padding_is_needed (both ends of the interval)"),
+    Mutation(
+        "watertight test without its float64 fallback",
+        [("apit_drjit/triangle.py", "zero = (uu == 0) | (vv == 0) | (ww == 0)",
+          "zero = uu != uu  # never")],
+        ["tests/test_stability.py", "-k", "watertight or fallback"],
+        "test_stability::test_watertight_fallback_on_exact_zeros: rays through edges whose "
+        "float32 edge function is exactly 0"),
+    Mutation(
+        "occupancy MARGIN = 0",
+        [("apit_drjit/occupancy.py", "MARGIN = 1.0 / 256", "MARGIN = 0.0")],
+        ["tests/test_stability.py", "-k", "occupancy or slice"],
+        "test_stability::test_occupancy_slices_need_their_margin"),
+    Mutation(
+        "backend leaks every 7th shadow ray",
+        [("plugin/intersection/backends.py",
+          "return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))",
+          "return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))"
+          " & (dr.arange(mi.UInt32, dr.width(tmax)) % 7 != 3)")],
+        ["tests/test_plugin_backends.py", "-k", "shadow"],
+        "test_plugin_backends::test_shadow_rays_match_embree (the classifier must call a "
+        "leaked shadow ray unexplained)"),
+    Mutation(
+        "10x looser differing-pixel threshold",
+        [("plugin/comparison/image_metrics.py", "TOLERANCE, RTOL = 1e-4, 1e-3",
+          "TOLERANCE, RTOL = 1e-3, 1e-2")],
+        ["tests/test_image_metrics.py"],
+        "test_image_metrics::test_differing_mask_threshold_is_the_stated_one"),
+    Mutation(
+        "global rtol * max|B| in differing_mask",
+        [("plugin/comparison/image_metrics.py",
+          "return np.any(np.abs(a - b) > tolerance + rtol * np.abs(b), axis=-1)",
+          "return np.any(np.abs(a - b) > tolerance + rtol * np.abs(b).max(), axis=-1)")],
+        ["tests/test_image_metrics.py"],
+        "test_image_metrics::test_differing_mask_threshold_is_the_stated_one (per pixel)"),
+    Mutation(
+        "_refill raises",
+        [("apit_drjit/walk_fast.py", "    dr.eval(o, d, tmax)\n    rays = dr.width(o)\n",
+          "    raise RuntimeError('refill broken on purpose')\n")],
+        ["tests/test_refill.py"],
+        "test_refill (above REFILL_MIN_RAYS, and lanes < rays)"),
+    Mutation(
+        "_refill drops every 7th ray's answer",
+        [("apit_drjit/walk_fast.py", "wrote = done & (ray != NONE)",
+          "wrote = done & (ray != NONE) & (ray % 7 != 3)")],
+        ["tests/test_refill.py"],
+        "test_refill against the brute force"),
+    Mutation(
+        "nonfinite='exclude' also drops the triangle after each excluded one",
+        [("apit_drjit/accel.py", "usable = finite & ~degenerate",
+          "usable = finite & ~degenerate & np.roll(finite, 1)")],
+        ["tests/test_accel_inputs.py", "-k", "nonfinite"],
+        "test_accel_inputs::test_nonfinite_vertices_error_or_counted_exclusion (now against "
+        "the brute force it names)"),
+    Mutation(
+        "intersect reports the neighbouring triangle's index",
+        [("apit_drjit/accel.py",
+          'prim = dr.select(r["prim"] == NONE, T.Int32(-1), T.Int32(r["prim"]))',
+          'prim = dr.select(r["prim"] == NONE, T.Int32(-1), T.Int32(r["prim"] ^ 1))')],
+        ["tests/test_stability.py", "-k", "nonfinite"],
+        "apit_ref/cases/geometry.py nonfinite_exclude (its differing prims now in passed)"),
+    Mutation(
+        "triangle test loses rays within 1e-5 of an edge",
+        [("apit_drjit/triangle.py", "hit = active & ~(neg & pos) & (det != 0)",
+          "hit = active & ~(neg & pos) & (dr.minimum(dr.minimum(dr.abs(uu), dr.abs(vv)), "
+          "dr.abs(ww)) > 1e-5 * dr.abs(det)) & (det != 0)")],
+        ["tests/test_accel_brute.py", "-k", "through_center and (center_on_edge or center_on_vertex) "
+         "and N7 and intersect and not abuffer and not fast"],
+        "test_accel_brute::test_intersect_matches_brute, touching families (their marginal "
+        "allowance now bounded, no longer 1.0)"),
+]
+
+
+def copy_repo(dst: Path) -> None:
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.splitlines()
+    for rel in files:
+        if rel.startswith("reports/"):
+            continue
+        src = ROOT / rel
+        if not src.is_file():
+            continue
+        out = dst / rel
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, out)
+    (dst / "apit_mitsuba").symlink_to("plugin", target_is_directory=True)
+
+
+def run_tests(copy: Path, tests: list, timeout: int) -> tuple[int, str, float]:
+    env = dict(os.environ, PYTHONPATH=str(copy))
+    env.setdefault("APIT_DATA_DIR", str(ROOT / "data" / "meshes"))
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
+                            *tests], cwd=copy, env=env, capture_output=True, text=True,
+                           timeout=timeout)
+        rc, out = p.returncode, p.stdout + p.stderr
+    except subprocess.TimeoutExpired as e:
+        rc, out = -1, f"timed out after {timeout} s\n{e.stdout or ''}"
+    lines = [ln for ln in out.strip().splitlines() if ln.strip()]
+    return rc, (lines[-1] if lines else ""), time.perf_counter() - t0
+
+
+def check_imports(copy: Path) -> None:
+    """The copy's packages, not the working tree's, must be the ones imported there."""
+    env = dict(os.environ, PYTHONPATH=str(copy))
+    out = subprocess.run([sys.executable, "-c", "import apit_drjit, apit_ref, apit_mitsuba; "
+                          "print(apit_drjit.__file__, apit_ref.__file__, apit_mitsuba.__file__)"],
+                         cwd=copy, env=env, capture_output=True, text=True, check=True).stdout
+    paths = out.split()
+    if not paths or not all(p.startswith(str(copy)) for p in paths):
+        raise RuntimeError(f"the copy does not import its own packages: {out}")
+
+
+def apply(copy: Path, m: Mutation) -> bool:
+    """Apply ``m``'s edits (all or none); False when a snippet is not found exactly once."""
+    texts = {}
+    for rel, old, new in m.edits:
+        s = texts.get(rel) or (copy / rel).read_text()
+        if s.count(old) != 1:
+            return False
+        texts[rel] = s.replace(old, new)
+    for rel, s in texts.items():
+        (copy / rel).write_text(s)
+    return True
+
+
+def restore(copy: Path, m: Mutation) -> None:
+    for rel, _, _ in m.edits:
+        shutil.copy2(ROOT / rel, copy / rel)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", nargs="+", help="names (substrings) of the mutations to run")
+    ap.add_argument("--list", action="store_true", help="list the mutations and stop")
+    ap.add_argument("--no-baseline", action="store_true",
+                    help="skip the unmutated run of each test selection")
+    ap.add_argument("--timeout", type=int, default=900, help="seconds per test run")
+    ap.add_argument("--out", help="write the Markdown report there")
+    args = ap.parse_args(argv)
+    todo = [m for m in MUTATIONS if not args.only or any(o in m.name for o in args.only)]
+    if args.list:
+        for m in todo:
+            print(f"{m.name}: {' '.join(m.tests)}  [{m.guards}]")
+        return 0
+    with tempfile.TemporaryDirectory(prefix="apit-mutation-") as tmp:
+        copy = Path(tmp) / "repo"
+        copy_repo(copy)
+        check_imports(copy)
+        if not args.no_baseline:
+            seen = set()
+            for m in todo:
+                key = tuple(m.tests)
+                if key in seen:
+                    continue
+                seen.add(key)
+                rc, last, secs = run_tests(copy, m.tests, args.timeout)
+                print(f"baseline {' '.join(m.tests)}: rc {rc} ({last}, {secs:.0f} s)", flush=True)
+                if rc == 5:
+                    print("  (no test selected: every mutation on it survives)", flush=True)
+                elif rc != 0:
+                    print("  the selection fails without any mutation: fix that first",
+                          flush=True)
+                    return 2
+        for m in todo:
+            if not apply(copy, m):
+                m.result = {"state": "not applied", "tests": " ".join(m.tests), "last": "",
+                            "secs": 0.0}
+            else:
+                rc, last, secs = run_tests(copy, m.tests, args.timeout)
+                restore(copy, m)
+                state = ("caught" if rc not in (0, 5) else
+                         "SURVIVED" if rc == 0 else "SURVIVED (no test selected)")
+                m.result = {"state": state,
+                            "tests": " ".join(m.tests), "last": last, "secs": secs, "rc": rc}
+            print(f"{m.name}: {m.result['state']} ({m.result['last']}, "
+                  f"{m.result['secs']:.0f} s)", flush=True)
+    table = ["| mutation | tests run | caught | pytest's last line | s |",
+             "|---|---|---|---|---:|"]
+    for m in todo:
+        r = m.result
+        table.append(f"| {m.name} | `{r['tests']}` | {r['state']} | {r['last']} | "
+                     f"{r['secs']:.0f} |")
+    print("\n".join(table))
+    if args.out:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                                capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+                    if ln.startswith("model name")), platform.processor())
+        head = [
+            "# Mutation check", "",
+            f"Run {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {cpu}, "
+            f"{os.cpu_count()} threads, {platform.system()} {platform.release()}, Python "
+            f"{platform.python_version()}; commit `{commit}`{' (with local changes)' if dirty else ''}. "
+            "`scripts/mutation_check.py` (its docstring says how and why): each named defect "
+            "applied alone to a copy of the repository and the tests meant to catch it run "
+            "there; *caught* = that selection failed, *SURVIVED* = it passed, *not applied* = "
+            "the snippet is no longer in the file. Every selection passed without mutation "
+            "first.", "",
+            "What each mutation's tests guard:", ""]
+        head += [f"- **{m.name}**: {m.guards}" for m in todo]
+        Path(args.out).write_text("\n".join(head + [""] + table) + "\n")
+        print(f"wrote {args.out}")
+    return 0 if all(m.result.get("state") == "caught" for m in todo) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
