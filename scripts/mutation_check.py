@@ -65,26 +65,30 @@ MUTATIONS = [
         [("apit_drjit/accel.py", "pad_w_rel: float = 1e-5, pad_w_abs_rel: float = 1e-6,",
           "pad_w_rel: float = 0.0, pad_w_abs_rel: float = 0.0,")],
         ["tests/test_stability.py", "-k", "depth"],
-        "test_stability::test_depth_padding_is_needed (cube_structure.depth_padding_slab): "
-        "rays whose depth range meets a fragment's only within float32 error"),
+        "the depth cases of test_stability (depth_boundary_plate: rays at constant depth meeting "
+        "a tilted plate at pixel boundaries). Survives: no input found where the padding "
+        "decides (the clipping is conservative, a ray's interval ends where the next pixel's "
+        "begins at the same float32 t, and the plate's hit moves to the neighbouring pixel "
+        "whose fragment holds it); the case fails only for padding shrunk by one ulp"),
     Mutation(
         "unpadded upper end of the depth intervals",
         [("apit_drjit/fragments.py", 'wmax = r["zmax"] + pad', 'wmax = r["zmax"]'),
          ("apit_drjit/walk.py", "return lo - pad, hi + pad", "return lo - pad, hi")],
         ["tests/test_stability.py", "-k", "depth"],
-        "test_stability::test_depth_padding_is_needed (both ends of the interval)"),
+        "as above (survives for the same reason)"),
     Mutation(
         "watertight test without its float64 fallback",
         [("apit_drjit/triangle.py", "zero = (uu == 0) | (vv == 0) | (ww == 0)",
           "zero = uu != uu  # never")],
-        ["tests/test_stability.py", "-k", "watertight or fallback"],
-        "test_stability::test_watertight_fallback_on_exact_zeros: rays through edges whose "
-        "float32 edge function is exactly 0"),
+        ["tests/test_accel_brute.py", "-k", "fallback"],
+        "test_accel_brute::test_watertight_fallback_decides_exact_float32_zeros: rays past "
+        "edges whose float32 edge function cancels to exactly 0, vs the brute force"),
     Mutation(
         "occupancy MARGIN = 0",
         [("apit_drjit/occupancy.py", "MARGIN = 1.0 / 256", "MARGIN = 0.0")],
-        ["tests/test_stability.py", "-k", "occupancy or slice"],
-        "test_stability::test_occupancy_slices_need_their_margin"),
+        ["tests/test_accel_brute.py", "-k", "fast and N64 and (soup or sphere_inside)"],
+        "the fast method's brute-force tests (the margin is slack: build and query compute the "
+        "slice coordinate by the same monotone float32 function)"),
     Mutation(
         "backend leaks every 7th shadow ray",
         [("plugin/intersection/backends.py",
@@ -98,15 +102,28 @@ MUTATIONS = [
         "10x looser differing-pixel threshold",
         [("plugin/comparison/image_metrics.py", "TOLERANCE, RTOL = 1e-4, 1e-3",
           "TOLERANCE, RTOL = 1e-3, 1e-2")],
-        ["tests/test_image_metrics.py"],
+        ["tests/test_image_metrics.py", "-k", "threshold or perturbed"],
         "test_image_metrics::test_differing_mask_threshold_is_the_stated_one"),
     Mutation(
         "global rtol * max|B| in differing_mask",
         [("plugin/comparison/image_metrics.py",
           "return np.any(np.abs(a - b) > tolerance + rtol * np.abs(b), axis=-1)",
           "return np.any(np.abs(a - b) > tolerance + rtol * np.abs(b).max(), axis=-1)")],
-        ["tests/test_image_metrics.py"],
+        ["tests/test_image_metrics.py", "-k", "threshold or perturbed"],
         "test_image_metrics::test_differing_mask_threshold_is_the_stated_one (per pixel)"),
+    Mutation(
+        "classifier reads a miss's barycentrics",
+        [("plugin/comparison/agreement.py",
+          '"u": np.where(valid, np.array(pi.prim_uv.x, np.float64), np.nan),',
+          '"u": np.array(pi.prim_uv.x, np.float64),'),
+         ("plugin/comparison/agreement.py",
+          '"v": np.where(valid, np.array(pi.prim_uv.y, np.float64), np.nan)}',
+          '"v": np.array(pi.prim_uv.y, np.float64)}'),
+         ("plugin/comparison/agreement.py",
+          'if h["valid"][j] and _on_edge(h["u"][j], h["v"][j], edge_eps):',
+          'if _on_edge(h["u"][j], h["v"][j], edge_eps):')],
+        ["tests/test_agreement.py", "-k", "leaked"],
+        "test_agreement::test_leaked_shadow_rays_are_unexplained_whatever_a_miss_carries"),
     Mutation(
         "_refill raises",
         [("apit_drjit/walk_fast.py", "    dr.eval(o, d, tmax)\n    rays = dr.width(o)\n",

@@ -178,8 +178,9 @@ def test_main_job_reports_the_classes_its_run_found(broken_backends, tmp_path):
 
 class LeaksShadowRays(backends.MitsubaBackend):
     """Embree, but every shadow ray through a triangle of even index is let through,
-    and the closest hit there is a miss that leaves barycentrics (0.3, 0.3) behind, as a
-    backend may (ours write 0): a leak away from any edge."""
+    and the closest hit there is a miss with barycentrics (0, 0), as the project's backends
+    write for a miss (a classifier that read them would see a hit on a vertex): a leak away
+    from any edge."""
     name = "leaks_shadow_rays"
 
     def intersect(self, scene, ray, active, coherent=False):
@@ -187,7 +188,7 @@ class LeaksShadowRays(backends.MitsubaBackend):
         drop = (pi.prim_index % 2) == 0
         pi.valid &= ~drop
         pi.t = dr.select(drop, dr.inf, pi.t)
-        pi.prim_uv = dr.select(drop, mi.Point2f(0.3, 0.3), pi.prim_uv)
+        pi.prim_uv = dr.select(drop, mi.Point2f(0.0, 0.0), pi.prim_uv)
         return pi
 
     def occluded(self, scene, ray, active):
@@ -196,9 +197,10 @@ class LeaksShadowRays(backends.MitsubaBackend):
 
 
 def test_leaked_shadow_rays_are_unexplained_whatever_a_miss_carries():
-    """Shadow rays replayed through a backend that leaks them (with misses that carry
-    u = v = 0.3): every difference is ``unexplained``, none an edge graze. Guards the
-    classifier against reading a miss's barycentrics (it once called such leaks grazes)."""
+    """Shadow rays replayed through a backend that leaks them, its misses carrying u = v = 0
+    as real misses do: every difference is ``unexplained``, none an edge graze. Guards the
+    classifier against reading a miss's barycentrics (a synthetic miss with u = v = 0.3, as
+    an earlier check used, hid that a real one would read as a graze on a vertex)."""
     scene = scenes.load_scene("cornell", 32)
     rays = [b for b in agreement.record_rays(scene, "mitsuba", max_depth=3, seed=0)
             if b.kind == "shadow"]
