@@ -6,17 +6,20 @@ Phases (``--phases``, all by default), on the paper's scenes at ``--film`` x ``-
 - ``reference``: the ``mitsuba`` backend (Embree) with ``apit_whitted`` at max_depth 8,
   ``--ref-spp`` samples per pixel, seed 999; rendered once and cached in
   ``reports/cache/`` (not committed).
-- ``curves``: each backend (``mitsuba``, ``abuffer``, ``apit`` at N = 128) renders frames of one
+- ``curves``: each backend (every one of the registry but the brute force,
+  :func:`_study.study_backends`: ``mitsuba``, ``apit``, ``abuffer``, ``apit_fast`` at N = 128) renders frames of one
   sample per pixel with the same seeds; at 1, 2, 4, ... spp it records wall time (structure
   build + frames, compile excluded and reported apart), relMSE and FLIP against the reference
   (:mod:`apit_mitsuba.comparison.image_metrics`), until ``--max-spp`` or ``--budget`` seconds. Plots:
   ``reports/accuracy/error_vs_time_<scene>.png`` (log-log, one curve per backend) and the
   equal-time crops ``reports/accuracy/equal_time_<scene>.png`` (each backend's image after the
   same wall time, the longest time that every backend reached).
-- ``knobs``: ``apit`` alone at ``--knob-spp`` spp, one knob varied at a time from the default
-  (N = 128, max_depth 8, split_depth 0, no cut-off): A-Buffer resolution, max depth, split
-  depth and the paper's cut-off distance (relative to the scene's bounding-box diagonal);
-  time per frame against error: ``reports/accuracy/knobs_<scene>.png``.
+- ``knobs``: every backend at ``--knob-spp`` spp, one knob varied at a time from the default
+  (N = 128, max_depth 8, split_depth 0, no cut-off): A-Buffer resolution (structures only),
+  max depth, split depth and the paper's cut-off distance (relative to the scene's
+  bounding-box diagonal); time per frame against error: ``reports/accuracy/knobs_<scene>.png``
+  (one row per backend) and their Pareto front over every backend and setting,
+  ``reports/accuracy/knobs_pareto_<scene>.png``.
 - ``agreement``: one frame's rays (camera, bounce, shadow; traced by ``mitsuba``) replayed
   through ``apit`` (:mod:`apit_mitsuba.comparison.agreement`): the fraction answered differently, each
   difference classified; ``reports/accuracy/hits_<scene>.png`` marks the pixels where some hit
@@ -46,15 +49,18 @@ import mitsuba as mi
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _study import REPORTS, Records, machine, machine_line  # noqa: E402
+from _study import REPORTS, Records, machine, machine_line, study_backends  # noqa: E402
 from apit_mitsuba.comparison import agreement, image_metrics, images
 from apit_mitsuba.intersection import backends  # noqa: E402
 from apit_mitsuba.integrator.render import make_integrator  # noqa: E402
 from apit_mitsuba.integrator.render import _History, _kernel_info, frame_seed, render_progressive  # noqa
 from apit_mitsuba.scenes import PAPER_SCENES, load_scene  # noqa: E402
 
-BACKENDS = ("mitsuba", "abuffer", "apit")
-COLORS = {"mitsuba": "tab:blue", "abuffer": "tab:orange", "apit": "tab:green"}
+BACKENDS = study_backends()
+_PALETTE = ("tab:blue", "tab:green", "tab:orange", "tab:red", "tab:purple", "tab:brown")
+COLORS = {b: _PALETTE[i % len(_PALETTE)] for i, b in enumerate(BACKENDS)}
+#: Knobs that only a structure has (the ``mitsuba`` backend has no A-Buffer).
+STRUCTURE_KNOBS = ("resolution",)
 PHASES = ("reference", "curves", "knobs", "agreement", "path")
 KNOBS = {
     "resolution": [32, 64, 128, 256],
@@ -219,27 +225,41 @@ def plot_curves(name, recs, args, cache):
 
 def knobs(scene, name, args, recs, ref, cache):
     diag = diagonal(scene)
-    for knob, values in KNOBS.items():
-        for v in values:
-            setting = f"{knob}={v}"
-            if recs.done(phase="knobs", scene=name, backend="apit", setting=setting):
+    for b in BACKENDS:
+        for knob, values in KNOBS.items():
+            if b == "mitsuba" and knob in STRUCTURE_KNOBS:
                 continue
-            s = dict(DEFAULT)
-            s[knob] = v
-            integ = make_integrator("apit", resolution=s["resolution"],
-                                    max_depth=s["max_depth"], split_depth=s["split_depth"],
-                                    cutoff=s["cutoff"] * diag)
-            res = render_progressive(scene, integ, args.knob_spp + 1, 1, seed=1)
-            # frame 0 compiles: the image uses all frames, the time the later ones.
-            ms = float(np.median(res.frame_ms[1:]))
-            e = errors(res.image, ref)
-            recs.add({"phase": "knobs", "scene": name, "backend": "apit", "setting": setting,
-                      "knob": knob, "value": v, "spp": args.knob_spp + 1,
-                      "ms_per_frame": ms, "build_ms": res.build_ms,
-                      "compile_ms": res.compile_ms, **e, "machine": recs_machine(recs)})
-            print(f"  {name} {setting}: {ms:.0f} ms/frame, relMSE {e['relmse']:.3e}, FLIP "
-                  f"{e['flip_mean']:.4f}", flush=True)
+            for v in values:
+                setting = f"{knob}={v}"
+                if recs.done(phase="knobs", scene=name, backend=b, setting=setting):
+                    continue
+                s = dict(DEFAULT)
+                s[knob] = v
+                integ = make_integrator(b, resolution=s["resolution"],
+                                        max_depth=s["max_depth"], split_depth=s["split_depth"],
+                                        cutoff=s["cutoff"] * diag)
+                res = render_progressive(scene, integ, args.knob_spp + 1, 1, seed=1)
+                # frame 0 compiles: the image uses all frames, the time the later ones.
+                ms = float(np.median(res.frame_ms[1:]))
+                e = errors(res.image, ref)
+                recs.add({"phase": "knobs", "scene": name, "backend": b, "setting": setting,
+                          "knob": knob, "value": v, "spp": args.knob_spp + 1,
+                          "ms_per_frame": ms, "build_ms": res.build_ms,
+                          "compile_ms": res.compile_ms, **e, "machine": recs_machine(recs)})
+                print(f"  {name} {b} {setting}: {ms:.0f} ms/frame, relMSE {e['relmse']:.3e}, "
+                      f"FLIP {e['flip_mean']:.4f}", flush=True)
     plot_knobs(name, recs, args)
+
+
+def pareto_front(rows, key="relmse"):
+    """The rows no other row beats on both time per frame and error (``key``), by time."""
+    rows = sorted(rows, key=lambda r: (r["ms_per_frame"], r[key]))
+    front, best = [], float("inf")
+    for r in rows:
+        if r[key] < best:
+            front.append(r)
+            best = r[key]
+    return front
 
 
 def plot_knobs(name, recs, args):
@@ -247,27 +267,58 @@ def plot_knobs(name, recs, args):
     rows = [r for r in recs.items if r["phase"] == "knobs" and r["scene"] == name]
     if not rows:
         return
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    present = [b for b in BACKENDS if any(r["backend"] == b for r in rows)]
+    fig, axes = plt.subplots(len(present), 2, figsize=(10, 3.6 * len(present)),
+                             constrained_layout=True, squeeze=False)
     marks = {"resolution": "o", "max_depth": "s", "split_depth": "^", "cutoff": "D"}
-    for ax, key, label in ((axes[0], "relmse", "relMSE"), (axes[1], "flip_mean", "mean FLIP")):
-        for knob in KNOBS:
-            rr = [r for r in rows if r["knob"] == knob]
-            ax.plot([r["ms_per_frame"] for r in rr], [r[key] for r in rr], marks[knob] + "-",
-                    label=knob, ms=4, alpha=0.8)
-            for r in rr:
-                ax.annotate(str(r["value"]), (r["ms_per_frame"], r[key]), fontsize=6,
-                            textcoords="offset points", xytext=(3, 2))
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("ms per frame (1 spp, median)")
-        ax.set_ylabel(f"{label} at {rows[0]['spp']} spp")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(f"{name}: apit knobs, one at a time from N=128, max_depth 8, split 0, no "
-                 f"cut-off (cut-off in bbox diagonals)", fontsize=9)
+    for row, b in zip(axes, present):
+        for ax, key, label in ((row[0], "relmse", "relMSE"), (row[1], "flip_mean", "mean FLIP")):
+            for knob in KNOBS:
+                rr = [r for r in rows if r["knob"] == knob and r["backend"] == b]
+                if not rr:
+                    continue
+                ax.plot([r["ms_per_frame"] for r in rr], [r[key] for r in rr],
+                        marks[knob] + "-", label=knob, ms=4, alpha=0.8)
+                for r in rr:
+                    ax.annotate(str(r["value"]), (r["ms_per_frame"], r[key]), fontsize=6,
+                                textcoords="offset points", xytext=(3, 2))
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_title(f"`{b}`", fontsize=8)
+            ax.set_xlabel("ms per frame (1 spp, median)")
+            ax.set_ylabel(f"{label} at {rows[0]['spp']} spp")
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.suptitle(f"{name}: knobs of every backend, one at a time from N=128, max_depth 8, "
+                 f"split 0, no cut-off (cut-off in bbox diagonals)", fontsize=9)
     m = rows[0]["machine"]
-    fig.supxlabel(f"{m['variant']} on {m['cpu']}, {m['threads']} threads", fontsize=7)
-    fig.savefig(OUT["dir"] / "accuracy" / f"knobs_{name}.png", dpi=90)
+    fig.supxlabel(machine_line(m), fontsize=7)
+    out = OUT["dir"] / "accuracy"
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / f"knobs_{name}.png", dpi=90)
+    plt.close(fig)
+
+    # The Pareto front over every backend and setting: the least error for the time.
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
+    for b in present:
+        rr = [r for r in rows if r["backend"] == b]
+        ax.scatter([r["ms_per_frame"] for r in rr], [r["relmse"] for r in rr], s=12,
+                   color=COLORS[b], label=b, alpha=0.7)
+    front = pareto_front(rows)
+    ax.plot([r["ms_per_frame"] for r in front], [r["relmse"] for r in front], "k--", lw=1,
+            label="Pareto front")
+    for r in front:
+        ax.annotate(f"{r['backend']} {r['setting']}", (r["ms_per_frame"], r["relmse"]),
+                    fontsize=6, textcoords="offset points", xytext=(3, 2))
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("ms per frame (1 spp, median)")
+    ax.set_ylabel(f"relMSE at {rows[0]['spp']} spp")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(f"{name}: every backend and knob setting", fontsize=9)
+    fig.supxlabel(machine_line(m), fontsize=6)
+    fig.savefig(out / f"knobs_pareto_{name}.png", dpi=90)
     plt.close(fig)
 
 
@@ -276,7 +327,7 @@ def plot_knobs(name, recs, args):
 # --------------------------------------------------------------------------------------
 
 #: Structures replayed against Embree in the agreement phase.
-AGREEMENT_BACKENDS = ("apit", "apit_fast")
+AGREEMENT_BACKENDS = tuple(b for b in BACKENDS if b != "mitsuba")
 
 
 def hits(scene, name, args, recs):
@@ -466,18 +517,26 @@ def write_markdown(items, args):
     # Knobs
     kn = [r for r in items if r["phase"] == "knobs"]
     if kn:
-        L += ["## Knobs: error against time, one knob at a time (`apit`)", "",
+        L += ["## Knobs: error against time, one knob at a time (every backend)", "",
               f"Each setting renders {kn[0]['spp']} frames of 1 spp (the first compiles; time "
               "is the median of the others). The reference is max_depth 8 without cut-off, "
-              "so lower depths and cut-offs show their bias as an error floor.", "",
-              "| scene | setting | ms per frame | relMSE | FLIP |", "|---|---|---:|---:|---:|"]
-        for r in kn:
-            L.append(f"| {r['scene']} | {r['setting']} | {r['ms_per_frame']:.0f} | "
-                     f"{r['relmse']:.3e} | {r['flip_mean']:.4f} |")
+              "so lower depths and cut-offs show their bias as an error floor. *Pareto*: no "
+              "other backend and setting of the scene is both faster and more accurate.", "",
+              "| scene | backend | setting | ms per frame | relMSE | FLIP | Pareto |",
+              "|---|---|---|---:|---:|---:|---|"]
+        for name in PAPER_SCENES:
+            rows = [r for r in kn if r["scene"] == name]
+            front = {id(r) for r in pareto_front(rows)} if rows else set()
+            for r in rows:
+                L.append(f"| {r['scene']} | `{r['backend']}` | {r['setting']} | "
+                         f"{r['ms_per_frame']:.0f} | {r['relmse']:.3e} | {r['flip_mean']:.4f} | "
+                         f"{'yes' if id(r) in front else ''} |")
         L.append("")
         for name in PAPER_SCENES:
             if (OUT["dir"] / "accuracy" / f"knobs_{name}.png").is_file():
                 L += [f"![knobs {name}](accuracy/knobs_{name}.png)", ""]
+            if (OUT["dir"] / "accuracy" / f"knobs_pareto_{name}.png").is_file():
+                L += [f"![knobs Pareto {name}](accuracy/knobs_pareto_{name}.png)", ""]
     # Agreement
     ag = [r for r in items if r["phase"] == "agreement"]
     if ag:
@@ -594,13 +653,13 @@ def discussion(items, m) -> str:
     # --- Knobs ---
     kn = [r for r in items if r["phase"] == "knobs"]
     if kn:
-        L += [f"**The knobs** (`{kn[0]['backend']}`, {kn[0]['spp']} frames of 1 spp, each "
-              "knob varied alone; ms per frame, relMSE against the max_depth-8 reference):", ""]
-        for n in scenes:
-            k = {(r["knob"], r["value"]): r for r in kn if r["scene"] == n}
+        L += [f"**The knobs** ({kn[0]['spp']} frames of 1 spp, each knob varied alone; ms "
+              "per frame, relMSE against the max_depth-8 reference):", ""]
+        for n, b in [(n, b) for n in scenes for b in BACKENDS]:
+            k = {(r["knob"], r["value"]): r for r in kn if r["scene"] == n and r["backend"] == b}
             if not k:
                 continue
-            short = n.replace("paper_", "")
+            short = f"{n.replace('paper_', '')} `{b}`"
             res = sorted((v, r) for (kk, v), r in k.items() if kk == "resolution")
             if res:
                 errs = {r["relmse"] for _, r in res}
@@ -647,6 +706,13 @@ def discussion(items, m) -> str:
                         f"{100 * (r['ms_per_frame'] / base['ms_per_frame'] - 1):+.0f} %)"
                         for v, r in worse)
                 L.append(txt + ".")
+        for n in scenes:
+            front = pareto_front([r for r in kn if r["scene"] == n])
+            if front:
+                L.append(f"- {n.replace('paper_', '')}, *Pareto front* over every backend and "
+                         "setting (faster to more accurate): " + ", ".join(
+                             f"`{r['backend']}` {r['setting']} ({r['ms_per_frame']:.0f} ms, "
+                             f"{r['relmse']:.2e})" for r in front) + ".")
         L.append("")
     return "\n".join(L)
 

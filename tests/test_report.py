@@ -215,3 +215,44 @@ def test_sections_carry_the_date_they_state_not_the_file_time(tmp_path):
     assert "`table1.md` (measured 2020-01-02 03:04 UTC)" in text
     assert "`figure6.md` (file written 2023-11-14" in text
     assert "*Source: [reports/table1.md](table1.md), measured 2020-01-02 03:04 UTC.*" in text
+
+
+def test_findings_open_the_report_computed_from_the_records(tmp_path):
+    """The report opens with findings computed from the gathered records (numbers worked out
+    here by hand): frame time as a multiple of Embree's from table1.json (300 / 50 = 6.00x,
+    100 / 50 = 2.00x), and the relMSE each backend reached at equal time from
+    accuracy.json's curves (T = max(min(last times), max(first times)) = max(min(9, 5),
+    max(1, 2)) = 5 s: mitsuba's last point within 5 s is 8 spp at 4.8 s, apit's 4 spp at
+    5 s), each linked to its section and dated as its record; without records, no
+    findings."""
+    import json
+
+    reports = tmp_path / "reports"
+    reports.mkdir()
+    (reports / "table1.md").write_text("# Table 1\n\nmeasured 2020-01-02\n")
+    (reports / "accuracy.md").write_text("# Accuracy\n\nmeasured 2020-01-03\n")
+    assert build_report(reports)["findings"] == []
+    m1, m2 = {"date": "2020-01-02 10:00 UTC"}, {"date": "2020-01-03 11:00 UTC"}
+    (reports / "table1.json").write_text(json.dumps([
+        {"scene": "s", "backend": "mitsuba", "ms_per_frame_median": 50.0, "machine": m1},
+        {"scene": "s", "backend": "apit", "ms_per_frame_median": 300.0, "machine": m1},
+        {"scene": "s", "backend": "apit_fast", "ms_per_frame_median": 100.0, "machine": m1}]))
+    pts = lambda spec: [{"spp": n, "time_s": t, "relmse": e} for n, t, e in spec]  # noqa: E731
+    (reports / "accuracy.json").write_text(json.dumps([
+        {"phase": "curves", "scene": "s", "backend": "mitsuba", "machine": m2,
+         "points": pts([(1, 1.0, 0.5), (2, 2.0, 0.25), (4, 4.0, 0.125), (8, 4.8, 0.0625),
+                        (16, 9.0, 0.03125)])},
+        {"phase": "curves", "scene": "s", "backend": "apit", "machine": m2,
+         "points": pts([(1, 2.0, 0.5), (2, 3.5, 0.25), (4, 5.0, 0.125)])}]))
+    r = build_report(reports)
+    text = "\n".join(r["findings"])
+    assert "`apit` [6.00x](#table1)" in text and "`apit_fast` [2.00x](#table1)" in text
+    assert "measured 2020-01-02 10:00 UTC" in text and "measured 2020-01-03 11:00 UTC" in text
+    assert "equal time (5.0 s" in text
+    assert "`mitsuba` relMSE [0.0625](#accuracy) at 8 spp" in text
+    assert "`apit` relMSE [0.125](#accuracy) at 4 spp" in text
+    md = Path(r["markdown"]).read_text()
+    assert md.index("## Findings") < md.index("*Source: [reports/table1.md]")
+    page = Path(r["html"]).read_text()
+    assert '<section id="findings">' in page and 'href="#table1"' in page
+    assert 'id="table1"' in page and 'id="accuracy"' in page

@@ -14,10 +14,16 @@ any other ``*.md``), and writes
 The header says when the report was assembled, which files it took (with their modification
 times) and which known sections are not measured yet; nothing is invented for those. Images
 that a section references but that do not exist are listed in the header as missing.
+
+The report opens with *Findings* (:func:`findings`): the study's answer in a few lines,
+computed from the JSON records the sections were written from (``table1.json``: frame time
+against Embree's per scene and backend; ``accuracy.json``: the error every backend reached at
+equal wall time), each figure linked to its section and dated as its record is.
 """
 from __future__ import annotations
 
 import html
+import json
 import re
 import time
 from html.parser import HTMLParser
@@ -177,6 +183,80 @@ def _stamp(path: Path, text: str | None = None) -> str:
 
 
 # --------------------------------------------------------------------------------------
+# Findings
+# --------------------------------------------------------------------------------------
+
+def _records(path: Path) -> list:
+    """The records of a study's JSON file (a list of dicts); [] when it is absent."""
+    if not path.is_file():
+        return []
+    data = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(data, list):
+        raise ValueError(f"{path}: expected a JSON list of records, found {type(data).__name__}")
+    return data
+
+
+def equal_time_errors(curves: dict) -> tuple[float, dict]:
+    """``(T, {backend: point})`` for one scene's error-against-time curves (``{backend:
+    [points with time_s, spp, relmse]}``): T is the longest time every backend reached (but
+    at least every backend's first point), and each backend's point is its last one within
+    T (its first where none is), as the equal-time crops of ``experiments/accuracy.py``."""
+    T = max(min(p[-1]["time_s"] for p in curves.values()),
+            max(p[0]["time_s"] for p in curves.values()))
+    return T, {b: ([q for q in p if q["time_s"] <= T + 1e-9] or p[:1])[-1]
+               for b, p in curves.items()}
+
+
+def findings(reports_dir) -> list[str]:
+    """Markdown lines of the report's opening *Findings*, or [] when no record gives any:
+    per scene and backend, the frame time against Embree's (the ``mitsuba`` backend;
+    ``table1.json``) and the relMSE reached at equal wall time (``accuracy.json``, curves),
+    each figure linked to its section (``#table1``, ``#accuracy``) with its record's date."""
+    d = Path(reports_dir)
+    lines = []
+    t1 = [r for r in _records(d / "table1.json") if "ms_per_frame_median" in r]
+    scenes = list(dict.fromkeys(r["scene"] for r in t1))
+    for scene in scenes:
+        rows = {r["backend"]: r for r in t1 if r["scene"] == scene}
+        ref = rows.get("mitsuba")
+        if not ref:
+            continue
+        parts = []
+        for b, r in rows.items():
+            if b == "mitsuba":
+                continue
+            x = r["ms_per_frame_median"] / ref["ms_per_frame_median"]
+            parts.append(f"`{b}` [{x:.2f}x]({_anchor('table1.md')}) "
+                         f"({r['ms_per_frame_median']:.0f} ms)")
+        date = ref.get("machine", {}).get("date", "undated")
+        lines.append(f"- **{scene}**, frame time as a multiple of Embree's "
+                     f"({ref['ms_per_frame_median']:.0f} ms; measured {date}): "
+                     + ", ".join(parts) + ".")
+    acc = [r for r in _records(d / "accuracy.json") if r.get("phase") == "curves"]
+    for scene in dict.fromkeys(r["scene"] for r in acc):
+        rows = {r["backend"]: r for r in acc if r["scene"] == scene and r.get("points")}
+        if len(rows) < 2:
+            continue
+        T, at = equal_time_errors({b: r["points"] for b, r in rows.items()})
+        date = next(iter(rows.values())).get("machine", {}).get("date", "undated")
+        lines.append(f"- **{scene}**, error at equal time ({T:.1f} s; measured {date}): "
+                     + ", ".join(f"`{b}` relMSE [{p['relmse']:.3g}]({_anchor('accuracy.md')}) "
+                                 f"at {p['spp']} spp" for b, p in at.items()) + ".")
+    if not lines:
+        return []
+    return ["## Findings", "",
+            "Computed from the records the sections below were written from (each figure "
+            "links to its section; the date is its run's): how the structures compare with "
+            "Embree in frame time, and the error each backend reaches in the same time.", "",
+            *lines, ""]
+
+
+def _anchor(name: str) -> str:
+    """The in-page anchor of the section written from ``name`` (as :func:`build_report`)."""
+    return "#" + re.sub(r"[^a-z0-9_-]", "-", Path(name).stem.lower())
+
+
+# --------------------------------------------------------------------------------------
 # Writing
 # --------------------------------------------------------------------------------------
 
@@ -205,7 +285,7 @@ def build_report(reports_dir="reports") -> dict:
         imgs, hrefs = local_targets(body)
         images += imgs
         links += hrefs
-        sid = re.sub(r"[^a-z0-9_-]", "-", p.stem.lower())
+        sid = _anchor(p.name)[1:]
         heading = _first_heading(text) or titles.get(p.name, p.stem)
         source = (f'<p class="source">Source: <a href="{html.escape(p.name)}">reports/'
                   f'{html.escape(p.name)}</a>, {_stamp(p, text)}.</p>')
@@ -217,6 +297,9 @@ def build_report(reports_dir="reports") -> dict:
     missing_links = sorted({u for u in links if not (d / u).exists()} - set(missing_images))
     missing_files = sorted(set(missing_images) | set(missing_links))
     taken = ", ".join(f"`{p.name}` ({_stamp(p)})" for p in files) or "none"
+    found = findings(d)
+    found_html = md_lib.markdown("\n".join(found), extensions=["sane_lists"],
+                                 output_format="html") if found else ""
     not_measured = [f"`{n}`: {t}; written by {w}" for n, t, w in missing]
 
     # --- HTML ---
@@ -237,6 +320,8 @@ def build_report(reports_dir="reports") -> dict:
                          'sections:</p><ul class="missing">' + "".join(
                              f"<li><code>{html.escape(u)}</code></li>" for u in missing_files)
                          + "</ul>")
+    if found_html:
+        head_html.append(f'<section id="findings">{found_html}</section>')
     head_html.append(f"<nav><ol>{nav}</ol></nav>" if bodies else
                      "<p>No section has been measured yet.</p>")
     page = "\n".join([
@@ -260,6 +345,8 @@ def build_report(reports_dir="reports") -> dict:
     if missing_files:
         lines += ["**Missing files** referenced by the sections:", ""]
         lines += [f"- `{u}`" for u in missing_files] + [""]
+    if found:
+        lines += ['<a id="findings"></a>', "", *found]
     lines += [f"{i}. [{h}](#{sid})" for i, (sid, h, _) in enumerate(bodies, 1)] + [""]
     md_path = d / "README.md"
     md_path.write_text("\n".join(lines) + "\n" + "\n---\n\n".join(md_parts), encoding="utf-8")
@@ -268,7 +355,7 @@ def build_report(reports_dir="reports") -> dict:
             "sections": [p.name for p in files], "not_measured": [n for n, _, _ in missing],
             "images": sorted(set(images)), "missing_images": missing_images,
             "missing_links": missing_links, "missing_files": missing_files,
-            "assembled": assembled}
+            "assembled": assembled, "findings": found}
 
 
 def _first_heading(text: str) -> str | None:

@@ -45,12 +45,16 @@ from .pieces import (LIGHT, MIRROR, box_walls, camera, checkerboard, diffuse,  #
                            glass, glass_ball, icosphere, mesh, textured)
 
 
+#: The repository (this file is plugin/scenes/__init__.py).
+_REPO = Path(__file__).resolve().parents[2]
+
+
 def data_dir() -> Path:
     """``$APIT_DATA_DIR`` if set, else ``../shared/data/meshes`` beside the repository."""
     env = os.environ.get(DATA_DIR_ENV)
     if env:
         return Path(env)
-    return Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "meshes"
+    return _REPO.parent / "shared" / "data" / "meshes"
 
 
 #: Where each of the paper's meshes comes from (the exact copies are listed, with commits and
@@ -205,7 +209,7 @@ PAPER_SCENES = {"paper_bunny": "bunny.xml", "paper_armadillo": "armadillo.xml",
 
 def scenes_folder() -> Path:
     """The repository's ``scenes/`` folder (the paper's scenes as XML)."""
-    return Path(__file__).resolve().parent.parent / "scenes"
+    return _REPO / "scenes"
 
 
 def scene_path(scene: str) -> Path | None:
