@@ -179,7 +179,8 @@ def copy_repo(dst: Path) -> None:
 
 def run_tests(copy: Path, tests: list, timeout: int) -> tuple[int, str, float]:
     env = dict(os.environ, PYTHONPATH=str(copy))
-    env.setdefault("APIT_DATA_DIR", str(ROOT / "data" / "meshes"))
+    # the copy's own default (../shared beside it) does not exist: the working tree's
+    env.setdefault("APIT_DATA_DIR", str(ROOT.parent / "shared" / "data" / "meshes"))
     t0 = time.perf_counter()
     try:
         p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
