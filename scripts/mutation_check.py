@@ -105,7 +105,7 @@ MUTATIONS = [
         ["tests/test_image_metrics.py", "-k", "threshold or perturbed"],
         "test_image_metrics::test_differing_mask_threshold_is_the_stated_one"),
     Mutation(
-        "global rtol * max|B| in differing_mask",
+        "global rtol * max abs(B) in differing_mask",
         [("plugin/comparison/image_metrics.py",
           "return np.any(np.abs(a - b) > tolerance + rtol * np.abs(b), axis=-1)",
           "return np.any(np.abs(a - b) > tolerance + rtol * np.abs(b).max(), axis=-1)")],
