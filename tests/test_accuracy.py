@@ -20,6 +20,11 @@ from apit_mitsuba.integrator.render import render_progressive
 
 
 def _hits(valid, t, shape, prim, u=0.3, v=0.3):
+    """One ray's answer as ``agreement._closest`` returns it. A miss carries what a real
+    miss carries: NaN barycentrics (``_closest`` writes them whatever the backend left; our
+    backends leave 0, which a classifier reading them would take for a vertex hit)."""
+    if not valid:
+        u = v = np.nan
     return {"valid": np.array([valid]), "t": np.array([t]), "shape": np.array([shape]),
             "prim": np.array([prim]), "u": np.array([u]), "v": np.array([v])}
 
