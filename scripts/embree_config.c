@@ -58,7 +58,14 @@ static void *with_extra_config(const char *symbol, void *self, const char *cfg) 
     snprintf(buf, sizeof buf, "%s%s%s", cfg && *cfg ? cfg : "", cfg && *cfg ? "," : "", extra);
     if (getenv("APIT_EMBREE_CONFIG_VERBOSE"))
         fprintf(stderr, "embree_config: %s(\"%s\")\n", symbol, buf);
-    return real(buf);
+    void *device = real(buf);
+    if (!device) {
+        /* embreex and Mitsuba do not check for a failed device (they crash on it) */
+        fprintf(stderr, "embree_config: Embree refused the configuration \"%s\" (an "
+                        "instruction set this CPU lacks?); stopping\n", buf);
+        exit(2);
+    }
+    return device;
 }
 
 /* embreex -> Embree 4 */
