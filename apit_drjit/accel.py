@@ -141,7 +141,6 @@ class Accel:
 
     ``method``, ``resolution`` (N), ``center`` (tuple) and ``center_o`` (opaque Array3f);
     ``pad_w_rel`` / ``pad_w_abs``: depth padding of ray intervals (as the fragments');
-    ``pad_uv``: the fragments' padding of pixel bounds (face coordinates);
     ``tris`` (:class:`TriangleArrays`), ``near`` (:class:`NearList`), ``frags``
     (:class:`FragmentArrays`), ``pixels`` (:class:`PixelArrays`); ``pit`` and ``fast``:
     ``trees`` (:class:`.trees.PitTrees`); ``fast``: ``fast`` (its :class:`FastOptions`),
@@ -458,7 +457,7 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
 
     acc.near = NearList(near_tris, near_count, dr.opaque(T.UInt32, near_count), near_o,
                         dr.opaque(T.Float, near_radius * BALL_FRACTION))
-    acc.pad_w_rel, acc.pad_w_abs, acc.pad_uv = pad_w_rel, pad_abs_o, float(pad_uv)
+    acc.pad_w_rel, acc.pad_w_abs = pad_w_rel, pad_abs_o
     acc.center_o = T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c))
     stats = dict(method=method, resolution=n, triangles=nt, candidates=candidates,
                  fragments=nfrag, near_triangles=near_count,

@@ -139,7 +139,6 @@ class Start:
     pending_jump: object
     q_start: object
     t_start: object
-    settle_tol: float = 0.0
 
 
 def start(data, o, d, tmax, any_hit: bool) -> Start:
@@ -193,7 +192,7 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
     t_start = dr.select(start_in_ball, tb1, 0.0)
     active = active & (t_start < best_t)
     return Start(q0, d, valid, rs, active, best_t, best_prim, best_u, best_v, t_c, perp,
-                 tb0, tb1, pending_jump, q_start, t_start, 0.5 * data.pad_uv)
+                 tb0, tb1, pending_jump, q_start, t_start)
 
 
 def frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd):
@@ -239,45 +238,7 @@ def next_face(st: Start, n: int, f, m, jump, t_exit):
     ci, cj = pixel_of_face(q_e, nf, n)
     x0, y0, z0 = to_face(q0, nf)
     xd, yd, zd = to_face(d, nf)
-    # After the ball jump both coordinates come from a division at the ball's exit point,
-    # where the rounding error relative to the pixel is largest: settle them. (A face
-    # crossing keeps its division: a ray running along a face seam would be moved across
-    # it and back.)
-    ci, cj = settle(ci, cj, st.tb1, x0, y0, z0, xd, yd, zd, n, jump, jump, st.settle_tol)
     return nf, ci, cj, x0, y0, z0, xd, yd, zd
-
-
-def settle(i, j, t, x0, y0, z0, xd, yd, zd, n: int, fix_u, fix_v, tol: float):
-    """The landing pixel ``(i, j)`` at ``t``, moved by one pixel along each axis where
-    ``fix_u`` / ``fix_v`` where the walk's own plane arithmetic puts the ray outside it.
-
-    A landing pixel found from a division (``pixel_of_face`` of the exit point, after a face
-    crossing, a tile leap's exit along its border, or the centre-ball jump) can disagree with
-    the plane tests that decide every later exit by a rounding error, which near the centre
-    is ``ulp(|q0|) / z`` and can exceed the fragments' padding. A ray landed beside its true
-    pixel and moving into the landed one would skip the true pixel's stretch. After this step
-    the ray is inside the landing pixel by the same plane values that :func:`frustum_exit`
-    uses, so the frusta it visits still partition its parameter range. The exit axis of an
-    in-face step is not corrected (its neighbour is exact; correcting it could step back).
-    ``t``, ``(x0, y0, z0) + t (xd, yd, zd)``: the landing parameter and the ray in the
-    landing face's local coordinates."""
-    x, y, z = dr.fma(t, xd, x0), dr.fma(t, yd, y0), dr.fma(t, zd, z0)
-    u0, u1 = pixel_bounds(i, n)
-    v0, v1 = pixel_bounds(j, n)
-    p = pixel_planes(x, y, z, u0, u1, v0, v1)
-    pd = pixel_planes(xd, yd, zd, u0, u1, v0, v1)
-    # Only a ray outside a plane and moving in across it would skip the neighbour's stretch;
-    # one outside and moving away leaves at once through the walk's own exit (a stretch of
-    # length 0) into the exact neighbour. A ray outside by less than ``tol`` (in face
-    # coordinates) skips a sliver that the landing pixel's fragments cover anyway (they are
-    # padded by ``pad_uv = 2 tol`` beyond its border): left alone, so that a ray through a
-    # pixel corner, outside two planes by rounding, is not moved around the corner forever.
-    back = [(p[m] < -tol * z) & (pd[m] > 0) for m in range(4)]
-    i = dr.select(fix_u & back[0] & (i > 0), i - 1,
-                  dr.select(fix_u & back[1] & (i < n - 1), i + 1, i))
-    j = dr.select(fix_v & back[2] & (j > 0), j - 1,
-                  dr.select(fix_v & back[3] & (j < n - 1), j + 1, j))
-    return i, j
 
 
 # No in-place operators (``a |= b``) inside branch functions: Dr.Jit arrays are

@@ -67,7 +67,7 @@ from .occupancy import wanted_bits
 from .variant import types
 from .triangle import ray_setup
 from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, Start, depth_interval,
-                   examine_candidate, frustum_exit, if_, next_face, settle, start)
+                   examine_candidate, frustum_exit, if_, next_face, start)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -202,13 +202,6 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             nj = dr.select(m == 2, a_j - 1, dr.select(m == 3, b_j, pv))
             i = dr.select(go & inner, ni, i)
             j = dr.select(go & inner, nj, j)
-            # The coordinate along the exit border of a tile wider than a pixel came from a
-            # division: settle it by the plane tests (a corner exit may land in the diagonal
-            # neighbour). Leaving a pixel, the neighbour across the plane is exact.
-            along_v = go & inner & (m < 2) & (b_j - a_j > 1)
-            along_u = go & inner & (m >= 2) & (b_i - a_i > 1)
-            i, j = settle(i, j, t_exit, x0, y0, z0, xd, yd, zd, n, along_u, along_v,
-                          st.settle_tol)
 
             def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
                 return next_face(st, n, f, m, jump, t_exit)
@@ -522,8 +515,7 @@ def _after_direct(st: Start, taken, scan: ScanState) -> Start:
                  dr.select(taken, scan.best_t, st.best_t),
                  dr.select(taken, scan.best_prim, st.best_prim),
                  dr.select(taken, scan.best_u, st.best_u), dr.select(taken, scan.best_v, st.best_v),
-                 st.t_c, st.perp, st.tb0, st.tb1, st.pending_jump, st.q_start, st.t_start,
-                 st.settle_tol)
+                 st.t_c, st.perp, st.tb0, st.tb1, st.pending_jump, st.q_start, st.t_start)
 
 
 def _results(out: FastState, counters: bool) -> dict:
@@ -602,7 +594,7 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
         return Start(q0=c.o - data.center_o, d=c.d, valid=None, rs=ray_setup(c.o, c.d),
                      active=None, best_t=None, best_prim=None, best_u=None, best_v=None,
                      t_c=c.t_c, perp=c.perp, tb0=c.tb0, tb1=c.tb1, pending_jump=None,
-                     q_start=None, t_start=None, settle_tol=0.5 * data.pad_uv)
+                     q_start=None, t_start=None)
 
     def body(s, c, ray, alive):
         done = alive & ~s.active

@@ -191,7 +191,7 @@ class LeaksShadowRays(backends.MitsubaBackend):
         pi.prim_uv = dr.select(drop, mi.Point2f(0.0, 0.0), pi.prim_uv)
         return pi
 
-    def occluded(self, scene, ray, active):
+    def occluded(self, scene, ray, active, light=None):
         pi = super().intersect(scene, ray, active)
         return scene.ray_test(ray, active) & ~(pi.is_valid() & ((pi.prim_index % 2) == 0))
 
