@@ -273,7 +273,7 @@ def _render_command(args) -> int:
         return 2
     xml = scenes.scene_path(args.scene)
     resizable = args.scene in scenes.SCENES or (
-        xml is not None and xml.is_file() and {"resx", "resy"} <= scenes.xml_parameters(xml))
+        xml is not None and xml.is_file() and scenes.accepts_parameters(xml, ["resx", "resy"]))
     if args.film is not None and not resizable:
         print("apit: --film applies to built-in scenes and to XML files that declare the "
               "parameters resx and resy (the paper's scenes do); this file has its own film",

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+import drjit as dr
 import mitsuba as mi
 
 from apit_mitsuba.intersection.shapes import SceneElementError, registry_id
@@ -109,8 +110,15 @@ def describe(bsdf, label: str, fresnel: str) -> Material:
         for attr, key in (("spec_r", "specular_reflectance"),
                           ("spec_t", "specular_transmittance")):
             sub = {k for k in keys if k.startswith(key + ".")}
-            if sub == {key + ".value"}:
+            if sub == {key + ".value"} and (
+                    mi.is_rgb or np.asarray(params[key + ".value"]).size == 1):
                 setattr(m, attr, _rgb(params[key + ".value"], f"{label}: {key}"))
+            elif sub and not mi.is_rgb:
+                raise SceneElementError(
+                    f"shape {label}: dielectric {bsdf.id()!r} has a coloured {key} in the "
+                    f"{mi.variant()} variant; the paper's Schlick Fresnel "
+                    f"(fresnel='schlick') takes a uniform weight there, use fresnel='exact' "
+                    f"(Mitsuba's own dielectric, any spectrum)")
             elif sub:
                 raise SceneElementError(
                     f"shape {label}: dielectric {bsdf.id()!r} has a textured {key}; the "
@@ -121,8 +129,9 @@ def describe(bsdf, label: str, fresnel: str) -> Material:
 
 def material_tables(materials: list) -> dict:
     """Dr.Jit tables indexed by BSDF registry id: ``schlick`` (Bool), ``eta`` (Float),
-    ``spec_r`` / ``spec_t`` (Color3f). At least two rows, so that Dr.Jit keeps each in
-    memory rather than as a literal baked into the kernel."""
+    ``spec_r`` / ``spec_t`` (Color3f in RGB variants; a Float, the uniform weight, in
+    spectral and mono ones: see :func:`gather_weight`). At least two rows, so that Dr.Jit
+    keeps each in memory rather than as a literal baked into the kernel."""
     n = max([m.row for m in materials] + [1]) + 1
     schlick = np.zeros(n, bool)
     eta = np.ones(n, np.float32)
@@ -133,6 +142,17 @@ def material_tables(materials: list) -> dict:
         eta[m.row] = m.eta
         spec_r[m.row] = m.spec_r
         spec_t[m.row] = m.spec_t
-    return {"schlick": mi.Bool(schlick), "eta": mi.Float(eta),
-            "spec_r": mi.Color3f(*[mi.Float(spec_r[:, c]) for c in range(3)]),
-            "spec_t": mi.Color3f(*[mi.Float(spec_t[:, c]) for c in range(3)])}
+    if mi.is_rgb:
+        weights = {k: mi.Color3f(*[mi.Float(a[:, c]) for c in range(3)])
+                   for k, a in (("spec_r", spec_r), ("spec_t", spec_t))}
+    else:
+        weights = {"spec_r": mi.Float(spec_r[:, 0]), "spec_t": mi.Float(spec_t[:, 0])}
+    return {"schlick": mi.Bool(schlick), "eta": mi.Float(eta), **weights}
+
+
+def gather_weight(table, row, active):
+    """One row of a ``spec_r`` / ``spec_t`` table as ``mi.Spectrum`` (RGB: the row's colour;
+    spectral and mono: its uniform weight at every wavelength)."""
+    if mi.is_rgb:
+        return dr.gather(mi.Color3f, table, row, active)
+    return mi.Spectrum(dr.gather(mi.Float, table, row, active))

@@ -90,7 +90,7 @@ class _History:
 @dataclass
 class RenderResult:
     """An accumulated image and how it was made."""
-    image: np.ndarray            # (H, W, 3) float32, linear RGB
+    image: np.ndarray            # (H, W, 3) float32, linear RGB (mono variants: grey)
     spp: int
     frames: int
     spp_per_frame: int
@@ -186,7 +186,11 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
     else:
         ms_per_frame = max(frame_ms[0] - kernel.compile_ms, 0.0)
     pixels = np.array(acc, dtype=np.float32)
-    image = pixels[:, :, :3] / frames
+    # The film's colour channels come first, the AOVs last; a mono variant's film has one
+    # (luminance) channel, shown as grey RGB.
+    colour = pixels[:, :, :pixels.shape[2] - len(names)]
+    image = (colour[:, :, :3] if colour.shape[2] >= 3
+             else np.repeat(colour[:, :, :1], 3, axis=2)) / frames
 
     def aov(name):
         if name not in names:

@@ -81,7 +81,7 @@ def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.
     """
     width = max(dr.width(ray.o), dr.width(ray.d), dr.width(active))
     act = dr.full(mi.Bool, True, width) & active
-    L_full = dr.zeros(mi.Color3f, width)
+    L_full = dr.zeros(mi.Spectrum, width)
     hit_full = dr.zeros(mi.Bool, width)
     sig_full = dr.full(mi.UInt32, SIGNATURE_START, width)
     cost_full = dr.zeros(mi.UInt32, width)
@@ -90,7 +90,7 @@ def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.
     ray = _widen(ray, width)
     lane = dr.compress(act)
     ray_c = dr.gather(mi.Ray3f, ray, lane)
-    beta = dr.full(mi.Color3f, 1.0, dr.width(lane))
+    beta = dr.full(mi.Spectrum, 1.0, dr.width(lane))
     sig = dr.full(mi.UInt32, SIGNATURE_START, dr.width(lane))
     cost = dr.zeros(mi.UInt32, dr.width(lane))
     depth = 0
@@ -131,7 +131,7 @@ def trace_paths(integrator, scene: mi.Scene, plan, sampler: mi.Sampler, ray: mi.
         keep = dr.compress(cont)
         lane = dr.gather(mi.UInt32, lane, keep)
         ray_c = dr.gather(mi.Ray3f, ray_n, keep)
-        beta = dr.gather(mi.Color3f, beta, keep)
+        beta = dr.gather(mi.Spectrum, beta, keep)
         sig = dr.gather(mi.UInt32, sig, keep)
         cost = dr.gather(mi.UInt32, cost, keep)
         depth += 1
@@ -148,6 +148,8 @@ def _widen(ray: mi.Ray3f, width: int) -> mi.Ray3f:
     out.d = ray.d + zero
     out.maxt = ray.maxt + zero
     out.time = ray.time + zero
+    if mi.is_spectral:
+        out.wavelengths = ray.wavelengths + zero   # one set of wavelengths per film sample
     return out
 
 

@@ -55,7 +55,7 @@ import drjit as dr
 import mitsuba as mi
 
 from apit_mitsuba.intersection.backends import BACKENDS, IntersectionBackend, make_backend
-from .materials import DELTA, DELTA_TRANSMISSION, has_any
+from .materials import DELTA, DELTA_TRANSMISSION, gather_weight, has_any
 from .fresnel import FRESNEL_MODES, fresnel_exact, fresnel_schlick  # noqa: F401
 from .wavefront import trace_paths
 from .plan import ScenePlan, UnsupportedSceneError, plan_scene  # noqa: F401
@@ -86,7 +86,14 @@ class _Vertex:
     cost: object = None  # UInt32 frusta + fragments of this vertex's rays (complexity)
 
 
-class WhittedIntegrator(mi.SamplingIntegrator):
+class _AnyVariant(type):
+    """``isinstance(x, WhittedIntegrator)`` holds for the integrator of every variant."""
+
+    def __instancecheck__(cls, obj):
+        return isinstance(obj, tuple(_CLASSES.values())) or type.__instancecheck__(cls, obj)
+
+
+class WhittedIntegrator(metaclass=_AnyVariant):
     r"""
     .. _integrator-apit_whitted:
 
@@ -184,7 +191,9 @@ class WhittedIntegrator(mi.SamplingIntegrator):
     """
 
     def __init__(self, props: mi.Properties):
-        super().__init__(props)
+        # The variant's base class (this body is copied into one class per variant; a
+        # zero-argument super() would name the body, not that class).
+        mi.SamplingIntegrator.__init__(self, props)
         self.backend_name = str(props.get("backend", DEFAULT_BACKEND))
         if self.backend_name not in BACKENDS:
             raise ValueError(f"apit_whitted: backend {self.backend_name!r} is not one of "
@@ -314,7 +323,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         whether its first ray hit anything, its hit signature and its cost."""
         # --- First vertex of this (sub)path ---
         v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=depth == 0)
-        L = mi.Color3f(v.L)
+        L = mi.Spectrum(v.L)
         sig = self._mix(mi.UInt32(2166136261), v.sig)
         cost = v.cost if self.complexity else mi.UInt32(0)
         if not plan.bounce or not self._continues(plan, depth):
@@ -332,7 +341,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
             return L, v.hit, sig, cost
 
         # --- One sampled branch per vertex from here on ---
-        ray_n, beta, cont, reflect = self._choose(plan, sampler, v, mi.Color3f(1.0))
+        ray_n, beta, cont, reflect = self._choose(plan, sampler, v, mi.Spectrum(1.0))
         beta, cont = self._roulette(sampler, beta, cont, depth)
         sig = self._mix(sig, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)))
         depth_n = mi.UInt32(depth + 1)
@@ -378,8 +387,8 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         F, cos_t, _, eta_ti = fresnel_schlick(mi.Frame3f.cos_theta(v.si.wi),
                                               dr.select(sch, eta, 1.5))
         wo_t = mi.refract(v.si.wi, cos_t, eta_ti)
-        spec_r = dr.gather(mi.Color3f, t["spec_r"], row, sch)
-        spec_t = dr.gather(mi.Color3f, t["spec_t"], row, sch)
+        spec_r = gather_weight(t["spec_r"], row, sch)
+        spec_t = gather_weight(t["spec_t"], row, sch)
         return sch, F, wo_t, spec_r, spec_t
 
     def _choose(self, plan, sampler, v: _Vertex, beta):
@@ -470,7 +479,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
             sig = dr.select(hit, pi.shape_index * 2654435761 + pi.prim_index + 1, mi.UInt32(0))
 
         # --- Emission seen directly or through delta bounces ---
-        L = mi.Color3f(0.0)
+        L = dr.zeros(mi.Spectrum)
         if plan.emission:
             L += self._emitted(scene, si, ray, active)
 
@@ -488,7 +497,7 @@ class WhittedIntegrator(mi.SamplingIntegrator):
         """Direct light through the smooth components of ``bsdf`` at ``si`` (lanes ``rough``)."""
         ctx = mi.BSDFContext()
         ctx.type_mask = BF.Smooth
-        L = mi.Color3f(0.0)
+        L = dr.zeros(mi.Spectrum)
 
         # --- Delta lights: one shadow ray each ---
         for light in plan.lights.delta:
@@ -542,6 +551,58 @@ class WhittedIntegrator(mi.SamplingIntegrator):
                 f"cutoff={self.cutoff}, tessellate={self.tessellate}]")
 
 
+def variant_problem(variant: str | None) -> str | None:
+    """Why ``apit_whitted`` cannot run in the Mitsuba variant ``variant``, or None if it can.
+
+    It runs in every JIT variant (``llvm_*``, ``cuda_*``: Dr.Jit arrays its kernels and the
+    A-PIT core share), RGB, spectral and mono alike: radiance is ``mi.Spectrum`` (3 RGB
+    channels, 4 sampled wavelengths carried by each ray, or 1 luminance channel).
+    Scalar variants (one ray at a time, no Dr.Jit kernels) and polarized ones (Mueller
+    matrices, which the Whitted sums do not rotate between frames) cannot.
+    """
+    if variant is None:
+        return "no Mitsuba variant is set"
+    if variant.startswith("scalar_"):
+        return (f"the Mitsuba variant {variant!r} is a scalar one; apit_whitted traces "
+                f"whole wavefronts as Dr.Jit kernels and needs a JIT variant (llvm_ad_rgb, "
+                f"llvm_ad_spectral, llvm_ad_mono, or their cuda_ forms)")
+    if "polarized" in variant:
+        return (f"the Mitsuba variant {variant!r} is polarized; apit_whitted sums "
+                f"unpolarized radiance (its delta chains do not rotate Stokes frames): use "
+                f"{variant.replace('_polarized', '')!r}")
+    return None
+
+
+_CLASSES: dict = {}
+
+
+def integrator_class(variant: str | None = None):
+    """The ``apit_whitted`` class of ``variant`` (default: the current one): this module's
+    :class:`WhittedIntegrator`'s methods on that variant's ``mi.SamplingIntegrator``
+    (Mitsuba's classes differ per variant and nanobind allows one base, so each variant
+    gets its own class, made once)."""
+    variant = variant or mi.variant()
+    if variant not in _CLASSES:
+        body = {k: v for k, v in vars(WhittedIntegrator).items()
+                if k not in ("__dict__", "__weakref__")}
+        _CLASSES[variant] = type("WhittedIntegrator", (mi.SamplingIntegrator,), body)
+    return _CLASSES[variant]
+
+
 def register() -> None:
-    """Register ``apit_whitted`` with Mitsuba for the current variant (idempotent)."""
-    mi.register_integrator("apit_whitted", lambda props: WhittedIntegrator(props))
+    """Register ``apit_whitted`` with Mitsuba for the current variant (idempotent).
+
+    In a variant it cannot run in (:func:`variant_problem`) the name is registered too, so
+    that loading it is that clear error rather than Mitsuba's "plugin not found".
+    """
+    variant = mi.variant()
+    problem = variant_problem(variant)
+    if problem is None:
+        cls = integrator_class(variant)
+        mi.register_integrator("apit_whitted", lambda props: cls(props))
+        return
+
+    def refuse(props):
+        raise RuntimeError(f"apit_whitted: {problem}")
+
+    mi.register_integrator("apit_whitted", refuse)

@@ -153,7 +153,10 @@ def scene_triangles(scene: mi.Scene, parts: list | None = None) -> dict:
         prim_local.append(np.arange(len(f), dtype=np.uint32))
         offset += len(v)
     if not faces or offset == 0:
-        raise BackendError("the scene has no shapes to build an intersection structure from")
+        # No triangle at all (an environment map alone): every ray misses, as in Mitsuba.
+        return {"vertices": np.zeros((0, 3), np.float32), "faces": np.zeros((0, 3), np.int32),
+                "prim_part": np.zeros(0, np.uint32), "prim_local": np.zeros(0, np.uint32),
+                "parts": parts}
     return {
         "vertices": np.concatenate(verts),
         "faces": np.concatenate(faces).astype(np.int32),
@@ -210,6 +213,35 @@ def _core_build(method: str, **options) -> Callable:
     return build
 
 
+#: The "structure" of a scene without triangles (an environment map alone): no build, every
+#: ray misses and no shadow ray is blocked, as with Mitsuba's own (empty) accelerator.
+_NO_GEOMETRY = object()
+
+
+def _rays(ray: mi.Ray3f, active):
+    """``(origins, directions, tmax, active)`` of ``ray``, all as wide as the widest.
+
+    Sensors may give one value for all rays (an orthographic camera's direction, a
+    perspective camera's ``maxt``: Dr.Jit width 1); the core wants one entry per ray. Widened
+    by ``dr.select``, which keeps the sign of a zero component (``x + 0`` would turn
+    ``-0`` into ``+0`` and flip ``1 / d``). Inactive lanes get ``tmax = 0``, an empty
+    interval: the walk stops before its first frustum.
+    """
+    active = mi.Bool(active)
+    width = max(dr.width(ray.o), dr.width(ray.d), dr.width(ray.maxt), dr.width(active))
+    full = dr.full(mi.Bool, True, width)
+    o = dr.select(full, ray.o, ray.o)
+    d = dr.select(full, ray.d, ray.d)
+    return o, d, dr.select(active & full, ray.maxt, 0.0), active
+
+
+def _misses(width: int) -> mi.PreliminaryIntersection3f:
+    """``width`` preliminary intersections that hit nothing."""
+    pi = dr.zeros(mi.PreliminaryIntersection3f, width)
+    pi.t = dr.full(mi.Float, dr.inf, width)
+    return pi
+
+
 class StructureBackend(IntersectionBackend):
     """A backend whose structure is built from the scene's world-space triangles.
 
@@ -250,13 +282,16 @@ class StructureBackend(IntersectionBackend):
         tris = scene_triangles(scene, parts)
         center = self.center if self.center is not None else sensor_position(scene)
         t0 = time.perf_counter()
-        accel = self._build_fn(tris["vertices"], tris["faces"], center, self.resolution)
+        if len(tris["faces"]):
+            accel = self._build_fn(tris["vertices"], tris["faces"], center, self.resolution)
+        else:
+            accel = _NO_GEOMETRY
         dr.eval()
         dr.sync_thread()
         self._build_ms = (time.perf_counter() - t0) * 1e3
         self._accel = accel
         self._counted = hasattr(accel, "occluded_counted")
-        parts = tris["parts"]
+        parts = tris["parts"] or []
         # Per part: the mesh that shades the hit, its instance (null for top-level meshes)
         # and its index inside the shape group, as an Embree hit reports them.
         self._part_shape = dr.reinterpret_array(mi.ShapePtr, mi.UInt32(
@@ -311,19 +346,20 @@ class StructureBackend(IntersectionBackend):
 
     def intersect(self, scene, ray, active, coherent=False):
         self._require()
-        active = mi.Bool(active)
-        # Inactive lanes get an empty interval: the walk stops before its first frustum.
-        tmax = dr.select(active, ray.maxt, 0.0)
-        hits = self._accel.intersect(ray.o, ray.d, tmax, **self._query_kw())
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return _misses(dr.width(tmax))
+        hits = self._accel.intersect(o, d, tmax, **self._query_kw())
         return self._preliminary(scene, hits, active)
 
     def intersect_cost(self, scene, ray, active, coherent=False):
         self._require()
         if not self._counted:
             return super().intersect_cost(scene, ray, active, coherent)
-        active = mi.Bool(active)
-        tmax = dr.select(active, ray.maxt, 0.0)
-        hits = self._accel.intersect(ray.o, ray.d, tmax, counters=True, **self._query_kw())
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return _misses(dr.width(tmax)), mi.UInt32(0)
+        hits = self._accel.intersect(o, d, tmax, counters=True, **self._query_kw())
         cost = mi.UInt32(hits.counters["frusta"]) + mi.UInt32(hits.counters["fragments"])
         return self._preliminary(scene, hits, active), dr.select(active, cost, 0)
 
@@ -348,17 +384,19 @@ class StructureBackend(IntersectionBackend):
 
     def occluded(self, scene, ray, active):
         self._require()
-        active = mi.Bool(active)
-        tmax = dr.select(active, ray.maxt, 0.0)
-        return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return mi.Bool(False)
+        return active & mi.Bool(self._accel.occluded(o, d, tmax, **self._query_kw()))
 
     def occluded_cost(self, scene, ray, active):
         self._require()
         if not self._counted:
             return super().occluded_cost(scene, ray, active)
-        active = mi.Bool(active)
-        tmax = dr.select(active, ray.maxt, 0.0)
-        occ, cnt = self._accel.occluded_counted(ray.o, ray.d, tmax, **self._query_kw())
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return mi.Bool(False), mi.UInt32(0)
+        occ, cnt = self._accel.occluded_counted(o, d, tmax, **self._query_kw())
         cost = mi.UInt32(cnt["frusta"]) + mi.UInt32(cnt["fragments"])
         return active & mi.Bool(occ), dr.select(active, cost, 0)
 
@@ -372,6 +410,9 @@ class StructureBackend(IntersectionBackend):
     def stats(self):
         if self._accel is None:
             return {}
+        if self._accel is _NO_GEOMETRY:
+            return {"triangles": 0, "instanced_meshes": 0, "resolution": self.resolution,
+                    "builds": self.builds}
         out = {"triangles": int(self._triangles), "instanced_meshes": int(self._instances),
                "resolution": self.resolution,
                "center": [float(c) for c in self._center_used], "builds": self.builds}

@@ -80,7 +80,7 @@ def shape_kind(shape) -> str:
         return shape.class_name()
 
 
-def _group_of(instance, groups: dict):
+def group_of(instance, groups: dict):
     """The shape group an instance refers to (Mitsuba names it in the instance's string)."""
     m = re.search(r'name\s*=\s*"([^"]*)"', str(instance))
     if m is None or m.group(1) not in groups:
@@ -134,7 +134,7 @@ def scene_parts(scene: mi.Scene) -> list:
             _check_shape(shape, repr(shape.id()))
             parts.append(Part(mesh=shape))
             continue
-        group = _group_of(shape, groups)
+        group = group_of(shape, groups)
         if id(group) not in members:
             inner = [obj for _, obj in children(group) if isinstance(obj, mi.Shape)]
             for s in inner:

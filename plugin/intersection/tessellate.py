@@ -5,8 +5,9 @@ with every backend, Embree's included, so that the images of different backends 
 same geometry. :func:`tessellate_scene` gives a scene in which each analytic shape is a
 mesh in its place, with its BSDF, its area emitter (a new ``area`` emitter with the same
 radiance texture) and smooth shading normals and texture coordinates of the analytic
-shape; everything else (meshes, instances, sensors, lights, the integrator) is carried over
-as it is.
+shape, wherever the shape is: at the top level or inside a ``shapegroup`` (whose instances
+are then made again over the tessellated group); everything else (meshes, sensors, lights,
+the scene's own integrator, ids) is carried over as it is, once.
 
 Accuracy ``eps`` is relative to the shape's radius: every circle of the shape is cut into
 ``n = ceil(pi / acos(1 - eps))`` (at least 3) straight segments, so that each segment lies
@@ -26,7 +27,7 @@ import numpy as np
 
 import mitsuba as mi
 
-from .shapes import ANALYTIC, SceneElementError, children, shape_kind
+from .shapes import ANALYTIC, SceneElementError, group_of, children, shape_kind
 
 
 def segments(eps: float) -> int:
@@ -118,19 +119,56 @@ def tessellate_shape(shape, eps: float) -> mi.Mesh:
     return mesh
 
 
+def _is_group(obj) -> bool:
+    return isinstance(obj, mi.Shape) and obj.class_name().startswith("ShapeGroup")
+
+
+def _has_analytic(obj) -> bool:
+    return isinstance(obj, mi.Shape) and shape_kind(obj) in ANALYTIC
+
+
+def _tessellated_group(group, eps: float):
+    """A new shape group holding ``group``'s shapes, the analytic ones as meshes."""
+    d = {"type": "shapegroup"}
+    for name, obj in children(group):
+        if isinstance(obj, mi.Shape):
+            d[obj.id() or name] = tessellate_shape(obj, eps) if _has_analytic(obj) else obj
+    return mi.load_dict(d)
+
+
 def tessellate_scene(scene: mi.Scene, eps: float) -> mi.Scene:
-    """``scene`` with every top-level analytic shape replaced by its mesh (the same scene
-    object when it has none)."""
+    """``scene`` with every analytic shape replaced by its mesh: top-level shapes, and shapes
+    inside shape groups (each instance of such a group is made again, with its id and
+    ``to_world``, over the new group). Returns the same scene object when it has none.
+
+    Everything else is carried over as the same object, once: the scene's integrator (a
+    file's own ``<integrator>`` included), sensors, emitters, meshes, and the ids of all.
+    """
     segments(eps)
     objs = children(scene)
-    if not any(isinstance(o, mi.Shape) and shape_kind(o) in ANALYTIC for _, o in objs):
+    groups = [o for _, o in objs if _is_group(o)]
+    changed = {id(g): g for g in groups
+               if any(_has_analytic(o) for _, o in children(g))}
+    if not changed and not any(_has_analytic(o) for _, o in objs):
         return scene
+    new_group = {k: _tessellated_group(g, eps) for k, g in changed.items()}
     d = {"type": "scene"}
     for name, obj in objs:
-        if isinstance(obj, mi.Shape) and shape_kind(obj) in ANALYTIC:
-            d[name] = tessellate_shape(obj, eps)
+        key = obj.id() or name
+        if _has_analytic(obj):
+            d[key] = tessellate_shape(obj, eps)
+        elif id(obj) in new_group:
+            d[key] = new_group[id(obj)]
+        elif isinstance(obj, mi.Shape) and shape_kind(obj) == "instance":
+            group = group_of(obj, {n: g for n, g in objs if _is_group(g)})
+            if id(group) in new_group:
+                to_world = mi.traverse(obj)["to_world"]
+                d[key] = mi.load_dict({"type": "instance", "group": new_group[id(group)],
+                                       "to_world": mi.ScalarTransform4f(
+                                           np.asarray(to_world.matrix, np.float64)
+                                           .reshape(4, 4))})
+            else:
+                d[key] = obj
         else:
-            d[name] = obj
-    if scene.integrator() is not None:
-        d["integrator"] = scene.integrator()
+            d[key] = obj
     return mi.load_dict(d)

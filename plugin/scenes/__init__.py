@@ -217,9 +217,80 @@ def scene_path(scene: str) -> Path | None:
     return Path(scene)
 
 
-def xml_parameters(path: Path) -> set:
-    """Names of the ``<default name=...>`` parameters that an XML scene declares."""
-    return set(re.findall(r'<default\s+name="([^"]+)"', path.read_text(errors="replace")))
+class SceneParameterError(ValueError):
+    """A ``-D`` / keyword parameter that the XML scene (and its includes) does not declare."""
+
+
+#: Kinds of XML element that get a name from their file position when they have no id
+#: (the ones errors talk about: shapes, their BSDFs and media, emitters, sensors).
+NAMED_KINDS = ("Shape", "BSDF", "Emitter", "Medium", "Sensor", "Texture")
+
+
+def _parse_xml(path: Path, values: dict):
+    """Mitsuba's own parser over ``path`` (and its includes) with ``values`` for its
+    ``<default>`` parameters: ``(config, state)``. A name no ``<default>`` or ``$name`` of the
+    file uses is a :class:`SceneParameterError` (Mitsuba's own check, not a regex)."""
+    cfg = mi.parser.ParserConfig(mi.variant())
+    try:
+        state = mi.parser.parse_file(cfg, str(path), **values)
+    except RuntimeError as e:
+        unused = re.findall(r"^\s*- \$([^=\s]+)=", str(e), flags=re.M)
+        if "unused parameters" in str(e) and unused:
+            raise SceneParameterError(
+                f"scene file {path} declares no parameter(s) {sorted(unused)} (Mitsuba's "
+                f"loader found no <default> or $name for them in the file or its "
+                f"includes)") from None
+        raise SceneFileError(f"scene file {path}: {_first_line(e)}") from None
+    return cfg, state
+
+
+class SceneFileError(ValueError):
+    """Mitsuba's loader refused the XML file (its message, which names file and line)."""
+
+
+def _first_line(e) -> str:
+    """The cause of a Mitsuba error in one line: its last non-empty line without the
+    ``[file.cpp:123]`` prefix (nested errors put the innermost cause last)."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    text = " ".join(lines) if len(lines) <= 2 else f"{lines[0]} ... {lines[-1]}"
+    return re.sub(r"\[[\w./]+\.cpp:\d+\]\s*", "", text)
+
+
+def element_label(plugin: str, location: str) -> str:
+    """Name of an XML element without an id: its plugin type and its place,
+    ``sphere (scene.xml:12:5)`` (file name, line, column; Mitsuba's own position)."""
+    m = re.match(r"(.*) \(line (\d+), col (\d+)\)$", location)
+    if m is None:
+        return f"{plugin} ({location})"
+    return f"{plugin} ({Path(m.group(1)).name}:{m.group(2)}:{m.group(3)})"
+
+
+def accepts_parameters(path: Path, names) -> bool:
+    """Whether Mitsuba's loader accepts ``names`` as parameters of the XML file ``path``
+    (declared by a ``<default>`` in it or in an included file)."""
+    try:
+        _parse_xml(path, {n: "1" for n in names})
+    except SceneParameterError:
+        return False
+    return True
+
+
+def load_xml(path: Path, values: dict) -> mi.Scene:
+    """Load an XML scene as ``mi.load_file(path, **values)`` does (Mitsuba's parser and its
+    transformations), then give every shape, BSDF, emitter, medium, sensor and texture that
+    has no id one from its place in the file (:func:`element_label`), so that errors about
+    it name it. Unknown parameters: :class:`SceneParameterError`."""
+    cfg, state = _parse_xml(path, values)
+    try:
+        mi.parser.transform_all(cfg, state)
+        for node in state.nodes:
+            props = node.props
+            if props is not None and not props.id() and node.type.name in NAMED_KINDS:
+                props.set_id(element_label(props.plugin_name(),
+                                           mi.parser.file_location(state, node)))
+        return mi.parser.instantiate(cfg, state)
+    except RuntimeError as e:
+        raise SceneFileError(f"scene file {path}: {_first_line(e)}") from None
 
 
 def check_xml_meshes(path: Path, folder: Path) -> None:
@@ -230,17 +301,21 @@ def check_xml_meshes(path: Path, folder: Path) -> None:
             raise SceneDataError(missing_mesh_message(name, folder, needed_by=str(path)))
 
 
-def load_scene(scene: str, width: int | None = None, height: int | None = None,
+def load_scene(scene: str, width: int | None = None, height: int | None = None, /,
                **params) -> mi.Scene:
     """Load a built-in scene by name, a paper scene by name (:data:`PAPER_SCENES`), or a
     Mitsuba XML file by path.
 
-    For XML files, ``width`` / ``height`` set the ``resx`` / ``resy`` parameters and
-    ``params`` any other ``<default>`` parameter the file declares (e.g. ``backend``,
-    ``resolution``, ``max_depth``, ``spp``); ``data_dir`` defaults to :func:`data_dir`, and a
-    mesh missing from it is a :class:`SceneDataError` that names the file, the folder and
-    where to get it. :mod:`apit_mitsuba.integrator.render` renders with its own ``apit_whitted`` instance, whatever
-    the file's integrator element says.
+    For XML files, ``width`` / ``height`` (positional) set the ``resx`` / ``resy`` parameters
+    and ``params`` any parameter the file or its includes declare (``width``, ``spp``,
+    ``max_depth`` included: the keywords are the file's, never this function's), as
+    ``mitsuba -D``; Mitsuba's own loader decides what is declared
+    (:class:`SceneParameterError` otherwise). ``data_dir`` defaults to :func:`data_dir`
+    where the file uses it, and a mesh missing from it is a :class:`SceneDataError` that
+    names the file, the folder and where to get it. Elements without an id are named by
+    their place in the file (:func:`load_xml`). :mod:`apit_mitsuba.integrator.render`
+    renders with its own ``apit_whitted`` instance, whatever the file's integrator element
+    says.
     """
     if scene in SCENES:
         if params:
@@ -251,19 +326,13 @@ def load_scene(scene: str, width: int | None = None, height: int | None = None,
     if path.suffix.lower() == ".xml" or path.is_file():
         if not path.is_file():
             raise FileNotFoundError(f"scene file {path} does not exist")
-        declared = xml_parameters(path)
         values = {k: str(v) for k, v in params.items()}
         if width is not None:
             values["resx"], values["resy"] = str(int(width)), str(int(height or width))
-        if "data_dir" in declared:
-            folder = Path(values.get("data_dir") or data_dir())
-            check_xml_meshes(path, folder)
-            values["data_dir"] = str(folder)
-        unknown = sorted(set(values) - declared - {"resx", "resy"})
-        if unknown:
-            raise ValueError(f"scene file {path} declares no parameter(s) {unknown}; it "
-                             f"declares {sorted(declared)}")
-        values = {k: v for k, v in values.items() if k in declared}
-        return mi.load_file(str(path), **values)
+        if "data_dir" not in values and accepts_parameters(path, ["data_dir"]):
+            values["data_dir"] = str(data_dir())
+        if "data_dir" in values:
+            check_xml_meshes(path, Path(values["data_dir"]))
+        return load_xml(path, values)
     raise ValueError(f"unknown scene {scene!r}: not a built-in ({sorted(SCENES)}), not a paper "
                      f"scene ({sorted(PAPER_SCENES)}) and not a file")
