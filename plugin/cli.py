@@ -1,11 +1,20 @@
 """The ``apit`` command.
 
 ``apit render SCENE [--backend {mitsuba,abuffer,apit,apit_fast}] [--resolution N] [--spp S]
-[--max-depth K] [--seed S] [--tessellate EPS] [-D key=value ...] [-o OUT.exr]`` renders SCENE (a built-in scene name, see ``apit scenes``, or a Mitsuba
-XML file, whose own integrator is replaced by ``apit_whitted``) and writes ``OUT.exr``,
-``OUT.png`` (sRGB preview) and ``OUT.json`` (settings, timings, kernel sizes, structure
-statistics). ``N`` is the A-Buffer's pixels per cube-face side (ignored by ``mitsuba``); the
-image size comes from the scene's film.
+[--max-depth K] [--seed S] [--tessellate EPS] [-D key=value ...] [-m VARIANT] [-t THREADS]
+[-s SENSOR] [-o OUT.exr]`` renders SCENE (a built-in scene name, see ``apit scenes``, or a
+Mitsuba XML file, whose own integrator is replaced by ``apit_whitted``: its ``max_depth``
+and ``rr_depth``, or every parameter of a file's own ``apit_whitted``, are kept where no
+option sets them, and ``spp`` is its sampler's unless ``--spp`` says) and writes
+``OUT.exr``, ``OUT.png`` (sRGB preview) and ``OUT.json`` (settings, timings, kernel sizes,
+structure statistics). ``N`` is the A-Buffer's pixels per cube-face side (ignored by
+``mitsuba``); the image size comes from the scene's film. ``-D``, ``-m``, ``-t``, ``-s`` and
+``-o`` mean what they mean to ``mitsuba``. An error is one or two lines naming the element
+and the cause (``APIT_TRACEBACK=1`` shows the traceback instead).
+
+``apit study SCENES... [--backends ...] [--out DIR] [--cluster ADDRESS]`` renders every
+scene of a corpus (XML files or folders of them) on every backend, compares each with
+``mitsuba`` and writes one corpus report (:mod:`apit_mitsuba.comparison.study`).
 
 ``apit main`` runs the main job (:mod:`apit_mitsuba.comparison.main_job`): the built-in default scene with every
 backend, and a comparison report in ``reports/``.
@@ -22,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -30,7 +40,6 @@ import apit_mitsuba  # noqa: F401  (libLLVM, variant, plugin registration)
 from apit_mitsuba import scenes  # noqa: E402
 from apit_mitsuba.intersection.backends import BACKENDS  # noqa: E402
 from apit_mitsuba.integrator.render import render_to_files  # noqa: E402
-from apit_mitsuba.intersection.shapes import SceneElementError  # noqa: E402
 from apit_mitsuba.integrator.whitted import DEFAULT_BACKEND, LOOP_MODES  # noqa: E402
 
 #: Backends offered on the command line: every registered one except ``bruteforce``
@@ -119,40 +128,56 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render a built-in scene or an XML file")
     r.add_argument("scene", help=f"built-in scene ({', '.join(scenes.SCENES)}), paper scene "
                    f"({', '.join(scenes.PAPER_SCENES)}) or XML file")
-    r.add_argument("--backend", choices=cli_backends(), default=DEFAULT_BACKEND)
-    r.add_argument("--resolution", type=_int_at_least(1), default=128,
-                   help="A-Buffer pixels per cube-face side, >= 1 (ignored by mitsuba)")
-    r.add_argument("--spp", type=_int_at_least(1), default=16,
-                   help="samples per pixel in all, >= 1")
+    r.add_argument("--backend", choices=cli_backends(), default=None,
+                   help=f"intersection backend (default: the file's apit_whitted's, else "
+                        f"{DEFAULT_BACKEND})")
+    r.add_argument("--resolution", type=_int_at_least(1), default=None,
+                   help="A-Buffer pixels per cube-face side, >= 1 (ignored by mitsuba; "
+                        "default 128)")
+    r.add_argument("--spp", type=_int_at_least(1), default=None,
+                   help="samples per pixel in all, >= 1 (default: an XML file's sampler's "
+                        "sample_count, as mitsuba renders it; 16 for built-in scenes)")
     r.add_argument("--spp-per-frame", type=_int_at_least(1), default=1,
                    help="samples per pixel of one frame, >= 1 (spp must be a multiple)")
-    r.add_argument("--max-depth", type=_max_depth, default=8,
+    r.add_argument("--max-depth", type=_max_depth, default=None,
                    help="path segments incl. the shadow segment (2 = direct light only; "
-                        "-1 = unbounded, with Russian roulette)")
-    r.add_argument("--rr-depth", type=_int_at_least(1), default=5,
-                   help="unbounded paths play Russian roulette from this depth, >= 1")
-    r.add_argument("--no-mis", action="store_true",
+                        "-1 = unbounded, with Russian roulette; default: the file's "
+                        "integrator's max_depth, -D max_depth=K included, else 8)")
+    r.add_argument("--rr-depth", type=_int_at_least(1), default=None,
+                   help="unbounded paths play Russian roulette from this depth, >= 1 "
+                        "(default: the file's integrator's, else 5)")
+    r.add_argument("--no-mis", dest="mis", action="store_false", default=None,
                    help="area / environment lights by light sampling only (no MIS)")
     r.add_argument("--seed", type=_int_at_least(0), default=0)
-    r.add_argument("--fresnel", choices=("schlick", "exact"), default="schlick")
-    r.add_argument("--split-depth", type=_int_at_least(0), default=0,
-                   help="take both branches at the first K vertices, >= 0")
+    r.add_argument("--fresnel", choices=("schlick", "exact"), default=None,
+                   help="Fresnel term of the smooth dielectric (default schlick)")
+    r.add_argument("--split-depth", type=_int_at_least(0), default=None,
+                   help="take both branches at the first K vertices, >= 0 (default 0)")
     r.add_argument("--tessellate", type=_accuracy, default=None, metavar="EPS",
                    help="turn analytic shapes (sphere, disk, cylinder) into meshes whose "
                         "circles lie within EPS x radius of the true ones, for every backend")
     r.add_argument("-D", dest="defines", type=_define, action="append", default=[],
                    metavar="KEY=VALUE",
-                   help="set a <default> parameter of an XML scene, as Mitsuba's -D")
+                   help="set a parameter the XML scene or its includes declare, as "
+                        "Mitsuba's -D (any name: width, spp, max_depth, ...); one the "
+                        "file's integrator uses reaches apit_whitted")
+    r.add_argument("-m", "--variant", default=None,
+                   help="Mitsuba variant, as mitsuba -m (a JIT one: llvm_ad_rgb (default), "
+                        "llvm_ad_spectral, llvm_ad_mono, cuda_...)")
+    r.add_argument("-t", "--threads", type=_int_at_least(1), default=None,
+                   help="CPU threads of Dr.Jit's LLVM backend, as mitsuba -t (default: all)")
+    r.add_argument("-s", "--sensor", type=_int_at_least(0), default=0,
+                   help="index of the scene's sensor to render, as mitsuba -s (default 0)")
     r.add_argument("--center", type=_center, default=None,
                    help="A-PIT cube centre x,y,z (default: the camera position)")
     r.add_argument("--film", type=_film, default=None,
                    help="film size WxH for built-in scenes and XML files with resx/resy "
                         "parameters (default: the scene's)")
-    r.add_argument("--loop", choices=LOOP_MODES, default="symbolic",
+    r.add_argument("--loop", choices=LOOP_MODES, default=None,
                    help="form of the bounce loop: symbolic (one kernel, default), evaluated, "
                         "or wavefront (one bounce at a time, finished paths compacted; the "
                         "same image)")
-    r.add_argument("--no-specialize", action="store_true",
+    r.add_argument("--no-specialize", dest="specialize", action="store_false", default=None,
                    help="trace the full kernel (nothing left out)")
     r.add_argument("--no-full-kernel", action="store_true",
                    help="skip measuring the full kernel's size for comparison")
@@ -266,11 +291,62 @@ def default_output(scene: str) -> Path:
     return Path(f"{scene}.exr") if xml is None else xml.with_suffix(".exr")
 
 
+def error_line(e: BaseException) -> str:
+    """One or two lines for an error: its own message and, where it wraps another (Mitsuba's
+    and Dr.Jit's "... (see above)" wrappers, ``raise ... from``), the innermost cause, which
+    names the element. Mitsuba's ``[file.cpp:123]`` prefixes are dropped."""
+    chain, seen = [], set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        chain.append(e)
+        e = e.__cause__ or (None if e.__suppress_context__ else e.__context__)
+    msgs = []
+    for err in chain:
+        text = " ".join(ln.strip() for ln in str(err).splitlines() if ln.strip())
+        text = re.sub(r"\[[\w./]+\.(cpp|h):\d+\]\s*", "", text)
+        text = re.sub(r"\s*\(see above\)\.?", "", text).strip()
+        if not text:
+            text = type(err).__name__
+        if text not in msgs:
+            msgs.append(text)
+    meaningful = [m for m in msgs if "custom differentiable operation" not in m] or msgs
+    if len(meaningful) == 1:
+        return meaningful[0]
+    return f"{meaningful[-1]}\n  (while: {meaningful[0][:300]})"
+
+
+def _set_variant(name: str) -> str | None:
+    """Switch Mitsuba to the variant ``name`` (the user's choice); the error text, if any."""
+    import mitsuba as mi
+    from apit_mitsuba.integrator.whitted import variant_problem
+
+    if name not in mi.variants():
+        return (f"variant {name!r} is not one this Mitsuba ships; it has "
+                f"{', '.join(mi.variants())}")
+    problem = variant_problem(name)
+    if problem:
+        return problem
+    try:
+        mi.set_variant(name)
+    except Exception as e:        # e.g. a cuda_ variant on a machine without a GPU
+        return f"variant {name!r} cannot be set here: {error_line(e)}"
+    return None
+
+
 def _render_command(args) -> int:
-    if args.spp % args.spp_per_frame:
+    if args.spp is not None and args.spp % args.spp_per_frame:
         print(f"apit: argument --spp: must be a multiple of --spp-per-frame "
               f"({args.spp_per_frame}), got {args.spp}", file=sys.stderr)
         return 2
+    if args.variant is not None:
+        problem = _set_variant(args.variant)
+        if problem:
+            print(f"apit: argument -m/--variant: {problem}", file=sys.stderr)
+            return 2
+    if args.threads is not None:
+        import drjit as dr
+
+        dr.set_thread_count(args.threads)
     xml = scenes.scene_path(args.scene)
     resizable = args.scene in scenes.SCENES or (
         xml is not None and xml.is_file() and scenes.accepts_parameters(xml, ["resx", "resy"]))
@@ -283,7 +359,7 @@ def _render_command(args) -> int:
         print(f"apit: -D sets parameters of XML scenes; the built-in scene {args.scene!r} has "
               f"none", file=sys.stderr)
         return 2
-    if args.loop == "wavefront" and args.split_depth > 0:
+    if args.loop == "wavefront" and (args.split_depth or 0) > 0:
         print(f"apit: --loop wavefront follows one branch per vertex; --split-depth must be 0 "
               f"with it, got {args.split_depth}", file=sys.stderr)
         return 2
@@ -293,13 +369,17 @@ def _render_command(args) -> int:
             args.scene, out, backend=args.backend, resolution=args.resolution,
             spp=args.spp, spp_per_frame=args.spp_per_frame, max_depth=args.max_depth,
             seed=args.seed, fresnel=args.fresnel, split_depth=args.split_depth,
-            center=args.center, film=args.film, specialize=not args.no_specialize,
+            center=args.center, film=args.film, specialize=args.specialize,
             compare_full_kernel=not args.no_full_kernel, progress=not args.quiet,
-            rr_depth=args.rr_depth, mis=not args.no_mis, tessellate=args.tessellate,
-            defines=dict(args.defines), loop=args.loop)
-    except (SceneElementError, ValueError, FileNotFoundError, RuntimeError) as e:
-        print(f"apit: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
-              file=sys.stderr)
+            rr_depth=args.rr_depth, mis=args.mis, tessellate=args.tessellate,
+            defines=dict(args.defines), loop=args.loop, sensor=args.sensor)
+    except KeyboardInterrupt:
+        print("apit: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:        # a user's command: one or two lines, never a traceback
+        if os.environ.get("APIT_TRACEBACK"):
+            raise
+        print(f"apit: {error_line(e)}", file=sys.stderr)
         return 1
     if not args.quiet:
         k = info["kernel"]

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import mitsuba as mi
 
-from apit_mitsuba.intersection.shapes import SceneElementError
+from apit_mitsuba.intersection.shapes import SceneElementError, name_of
 
 E = mi.EmitterFlags
 
@@ -49,7 +49,7 @@ def plan_lights(scene: mi.Scene) -> LightPlan:
         medium = e.get_medium() if hasattr(e, "get_medium") else None
         if medium is not None:
             raise SceneElementError(
-                f"emitter {e.id()!r} ({e.class_name()}) sits in the medium {medium.id()!r}; "
+                f"emitter {name_of(e)} ({e.class_name()}) sits in the medium {name_of(medium)}; "
                 f"apit_whitted renders surfaces in vacuum, without participating media")
         if mi.has_flag(flags, E.DeltaPosition) or mi.has_flag(flags, E.DeltaDirection):
             plan.delta.append(e)

@@ -30,7 +30,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from apit_mitsuba.intersection.shapes import SceneElementError, registry_id
+from apit_mitsuba.intersection.shapes import SceneElementError, name_of, registry_id
 
 F = mi.BSDFFlags
 
@@ -100,7 +100,7 @@ def describe(bsdf, label: str, fresnel: str) -> Material:
     m = Material(bsdf=bsdf, row=registry_id(bsdf, mi.BSDFPtr), shapes=[label], flags=flags)
     if flags == 0:
         raise SceneElementError(
-            f"shape {label}: BSDF {bsdf.id()!r} ({bsdf.class_name()}) has no component "
+            f"shape {label}: BSDF {name_of(bsdf)} ({bsdf.class_name()}) has no component "
             f"(mi.BSDFFlags is empty), so it has no meaning for apit_whitted")
     if fresnel == "schlick" and bsdf.class_name() == PAPER_DIELECTRIC:
         params = mi.traverse(bsdf)
@@ -115,13 +115,13 @@ def describe(bsdf, label: str, fresnel: str) -> Material:
                 setattr(m, attr, _rgb(params[key + ".value"], f"{label}: {key}"))
             elif sub and not mi.is_rgb:
                 raise SceneElementError(
-                    f"shape {label}: dielectric {bsdf.id()!r} has a coloured {key} in the "
+                    f"shape {label}: dielectric {name_of(bsdf)} has a coloured {key} in the "
                     f"{mi.variant()} variant; the paper's Schlick Fresnel "
                     f"(fresnel='schlick') takes a uniform weight there, use fresnel='exact' "
                     f"(Mitsuba's own dielectric, any spectrum)")
             elif sub:
                 raise SceneElementError(
-                    f"shape {label}: dielectric {bsdf.id()!r} has a textured {key}; the "
+                    f"shape {label}: dielectric {name_of(bsdf)} has a textured {key}; the "
                     f"paper's Schlick Fresnel (fresnel='schlick') is defined for constant "
                     f"weights, use fresnel='exact' (Mitsuba's own dielectric, any texture)")
     return m

@@ -17,7 +17,7 @@ import mitsuba as mi
 
 from . import materials as mat
 from .lights import LightPlan, plan_lights
-from apit_mitsuba.intersection.shapes import SceneElementError, scene_parts
+from apit_mitsuba.intersection.shapes import SceneElementError, name_of, scene_parts
 
 #: The error every unsupported scene element raises (a ``ValueError``).
 UnsupportedSceneError = SceneElementError
@@ -56,7 +56,7 @@ def _sensor_media(scene):
         medium = s.get_medium() if hasattr(s, "get_medium") else None
         if medium is not None:
             raise SceneElementError(
-                f"sensor {s.id()!r} sits in the medium {medium.id()!r} "
+                f"sensor {name_of(s)} sits in the medium {name_of(medium)} "
                 f"({medium.class_name()}); apit_whitted renders surfaces in vacuum, without "
                 f"participating media")
 

@@ -244,34 +244,103 @@ def make_integrator(backend: str = "apit", resolution: int = 128, max_depth: int
     return mi.load_dict(d)
 
 
-def render_to_files(scene: str, out: str | Path, backend: str = "apit",
-                    resolution: int = 128, spp: int = 16, spp_per_frame: int = 1,
-                    max_depth: int = 8, seed: int = 0, fresnel: str = "schlick",
-                    split_depth: int = 0, center=None, film=None, specialize: bool = True,
+#: What ``apit_whitted`` takes from a scene file's own ``<integrator>`` when the caller does
+#: not set it: the depth rules of any integrator (Mitsuba's ``path``, ``direct`` ...
+#: share them), and every parameter of a file's own ``apit_whitted``.
+FROM_ANY_INTEGRATOR = ("max_depth", "rr_depth")
+FROM_APIT_WHITTED = ("backend", "resolution", "max_depth", "rr_depth", "fresnel",
+                     "split_depth", "mis", "loop", "tessellate", "specialize")
+#: The values used where neither the caller nor the file says.
+RENDER_DEFAULTS = {"backend": "apit", "resolution": 128, "max_depth": 8, "rr_depth": 5,
+                   "fresnel": "schlick", "split_depth": 0, "mis": True, "loop": "symbolic",
+                   "tessellate": None, "specialize": True, "spp": 16}
+
+
+def resolve_settings(given: dict, file_integrator: dict | None, file_spp: int | None) -> dict:
+    """The render settings: ``given`` (the caller's, None = not given) first, then the scene
+    file's integrator (``{"type": ..., name: value}`` as Mitsuba's loader read it, after
+    ``-D``), then :data:`RENDER_DEFAULTS`. ``spp`` not given is the file's sampler's
+    ``sample_count`` (as ``mitsuba`` renders it), for XML scenes."""
+    out = {}
+    fi = dict(file_integrator or {})
+    keys = FROM_APIT_WHITTED if fi.get("type") == "apit_whitted" else FROM_ANY_INTEGRATOR
+    for name, default in RENDER_DEFAULTS.items():
+        if given.get(name) is not None:
+            out[name] = given[name]
+        elif name in keys and name in fi:
+            out[name] = fi[name]
+        elif name == "spp" and file_spp is not None:
+            out[name] = int(file_spp)
+        else:
+            out[name] = default
+    if out["tessellate"] in (0, 0.0):
+        out["tessellate"] = None
+    return out
+
+
+def render_to_files(scene: str, out: str | Path, backend: str | None = None,
+                    resolution: int | None = None, spp: int | None = None,
+                    spp_per_frame: int = 1, max_depth: int | None = None, seed: int = 0,
+                    fresnel: str | None = None, split_depth: int | None = None, center=None,
+                    film=None, specialize: bool | None = None,
                     compare_full_kernel: bool = True, progress: bool = True,
-                    loaded_scene: mi.Scene | None = None, rr_depth: int = 5,
-                    mis: bool = True, tessellate: float | None = None,
-                    defines: dict | None = None, loop: str = "symbolic") -> dict:
+                    loaded_scene: mi.Scene | None = None, rr_depth: int | None = None,
+                    mis: bool | None = None, tessellate: float | None = None,
+                    defines: dict | None = None, loop: str | None = None,
+                    sensor: int = 0) -> dict:
     """Render and write ``OUT.exr``, ``OUT.png`` and ``OUT.json``; returns the JSON dict
     (plus the image under the key ``"_image"``, not written to the JSON).
 
-    ``defines`` set ``<default>`` parameters of an XML scene (``apit render -D``);
-    ``tessellate`` turns analytic shapes into meshes first (:mod:`apit_mitsuba.intersection.tessellate`). The scene
-    is checked (:func:`.plan.plan_scene`) before anything renders, so an unsupported element
-    is one :class:`~.shapes.SceneElementError` naming it. Rays that reached the A-PIT walk's
-    step cap are counted (``capped_rays``) and warned about."""
+    ``defines`` set parameters an XML scene (or its includes) declares (``apit render -D``);
+    a setting left None comes from the XML file's own integrator where it has it (its
+    ``max_depth``, ``-D max_depth=3`` included) and ``spp`` from its sampler
+    (:func:`resolve_settings`), else from :data:`RENDER_DEFAULTS`. ``tessellate`` turns
+    analytic shapes into meshes first (:mod:`apit_mitsuba.intersection.tessellate`);
+    ``sensor`` is the index of the scene's sensor to render (``-s``). The scene is checked
+    (:func:`.plan.plan_scene`) before anything renders, so an unsupported element is one
+    :class:`~.shapes.SceneElementError` naming it. Rays that reached the A-PIT walk's step
+    cap are counted (``capped_rays``) and warned about."""
     out = Path(out)
     if out.suffix.lower() != ".exr":
         out = out.with_suffix(".exr")
     t_load = time.perf_counter()
     width, height = (film if film is not None else (None, None))
-    sc = loaded_scene if loaded_scene is not None else scenes.load_scene(
-        scene, width, height, **(defines or {}))
+    file_settings: dict = {}
+    if loaded_scene is not None:
+        sc = loaded_scene
+    elif scenes.scene_path(scene) is not None:
+        path = scenes.scene_path(scene)
+        sc = scenes.load_scene(scene, width, height, **(defines or {}))
+        file_settings = scenes.file_integrator(path, scenes.xml_values(
+            path, width, height, defines or {}))
+    else:
+        sc = scenes.load_scene(scene, width, height, **(defines or {}))
+    sensors = sc.sensors()
+    if not 0 <= int(sensor) < len(sensors):
+        raise ValueError(f"sensor index {sensor} is out of range: the scene has "
+                         f"{len(sensors)} sensor(s), indices 0 to {len(sensors) - 1}")
+    file_spp = (sensors[sensor].sampler().sample_count() if scenes.scene_path(scene)
+                is not None else None)
+    st = resolve_settings({"backend": backend, "resolution": resolution, "max_depth": max_depth,
+                           "rr_depth": rr_depth, "fresnel": fresnel,
+                           "split_depth": split_depth, "mis": mis, "loop": loop,
+                           "tessellate": tessellate, "specialize": specialize, "spp": spp},
+                          file_settings, file_spp)
+    backend, resolution, max_depth, rr_depth = (st["backend"], st["resolution"],
+                                                st["max_depth"], st["rr_depth"])
+    fresnel, split_depth, mis, loop = st["fresnel"], st["split_depth"], st["mis"], st["loop"]
+    tessellate, specialize, spp = st["tessellate"], st["specialize"], st["spp"]
+    if spp % spp_per_frame:
+        raise ValueError(f"spp={spp} is not a multiple of spp_per_frame={spp_per_frame}")
     if tessellate:
         from apit_mitsuba.intersection.tessellate import tessellate_scene
 
         sc = tessellate_scene(sc, tessellate)
     load_ms = (time.perf_counter() - t_load) * 1e3
+    if center is None and sensor != 0:
+        from apit_mitsuba.intersection.backends import sensor_position
+
+        center = sensor_position(sc, sensor)
     integ = make_integrator(backend, resolution, max_depth, fresnel, split_depth, center,
                             specialize, loop=loop, rr_depth=rr_depth, mis=mis)
     # Errors about the scene here, before any render; the structure is built here too, so
@@ -290,14 +359,14 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
             bar.update(1)
 
         res = render_progressive(sc, integ, spp, spp_per_frame, seed,
-                                 progress=step if bar else None)
+                                 progress=step if bar else None, sensor=sensor)
     finally:
         if bar is not None:
             bar.close()
 
     kernel = res.kernel.as_dict()
     if compare_full_kernel:
-        full = full_kernel_ops(sc, integ)
+        full = full_kernel_ops(sc, integ, sensor=sensor)
         kernel["ops_full"] = full.ops
         kernel["compile_ms_full"] = full.compile_ms
         kernel["ops_saved_fraction"] = (1.0 - res.kernel.ops / full.ops) if full.ops else None
@@ -318,6 +387,8 @@ def render_to_files(scene: str, out: str | Path, backend: str = "apit",
         "mis": bool(mis),
         "tessellate": tessellate,
         "defines": dict(defines or {}),
+        "sensor": int(sensor),
+        "from_file_integrator": {k: v for k, v in file_settings.items()},
         "capped_rays": res.capped,
         "fresnel": fresnel,
         "split_depth": int(split_depth),

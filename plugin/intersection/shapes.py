@@ -45,8 +45,8 @@ class Part:
     @property
     def label(self) -> str:
         if self.instance is None:
-            return repr(self.mesh.id())
-        return f"{self.mesh.id()!r} of instance {self.instance.id()!r}"
+            return name_of(self.mesh)
+        return f"{name_of(self.mesh)} of instance {name_of(self.instance)}"
 
 
 class _Collect(mi.TraversalCallback):
@@ -59,6 +59,27 @@ class _Collect(mi.TraversalCallback):
     def put(self, name, value, *rest):
         if isinstance(value, mi.Object):
             self.objects.append((str(name), value))
+
+
+def name_of(obj) -> str:
+    """How errors name a scene element: its id, quoted (XML elements without one get an id
+    from their type and file position when loaded by :func:`apit_mitsuba.scenes.load_scene`:
+    ``'sphere (scene_xml:12:5)'``); an element made without an id (Python dictionaries,
+    ``mi.load_dict`` of one object) is named by its type and, for a shape, its bounding
+    box."""
+    ident = obj.id() if hasattr(obj, "id") else ""
+    if ident:
+        return repr(ident)
+    what = f"an unnamed {obj.class_name()}"
+    if isinstance(obj, mi.Shape):
+        try:
+            box = obj.bbox()
+            lo = ", ".join(f"{float(x):.3g}" for x in box.min)
+            hi = ", ".join(f"{float(x):.3g}" for x in box.max)
+            what += f" with bounding box ({lo}) to ({hi})"
+        except Exception:
+            pass
+    return what
 
 
 def children(obj) -> list:
@@ -85,7 +106,7 @@ def group_of(instance, groups: dict):
     m = re.search(r'name\s*=\s*"([^"]*)"', str(instance))
     if m is None or m.group(1) not in groups:
         raise SceneElementError(
-            f"instance {instance.id()!r}: cannot find its shape group among "
+            f"instance {name_of(instance)}: cannot find its shape group among "
             f"{sorted(groups)}")
     return groups[m.group(1)]
 
@@ -95,7 +116,7 @@ def _check_media(shape, label: str):
         medium = getattr(shape, f"{side}_medium")()
         if medium is not None:
             raise SceneElementError(
-                f"shape {label} has an {side} medium {medium.id()!r} "
+                f"shape {label} has an {side} medium {name_of(medium)} "
                 f"({medium.class_name()}); apit_whitted renders surfaces in vacuum, without "
                 f"participating media")
 
@@ -113,7 +134,7 @@ def _check_shape(shape, label: str):
             f"that images compare like with like); tessellate it: the integrator's "
             f"tessellate=1e-3, `apit render ... --tessellate 1e-3`, or "
             f"apit_mitsuba.intersection.tessellate.tessellate_scene(scene, 1e-3)"
-            + (f" (its BSDF is {shape.bsdf().id()!r})" if shape.bsdf() is not None else ""))
+            + (f" (its BSDF is {name_of(shape.bsdf())})" if shape.bsdf() is not None else ""))
     raise SceneElementError(
         f"shape {label} is a {kind} ({shape.class_name()}); apit_whitted renders triangle "
         f"meshes (and instances of them) only, and has no tessellation for this type")
@@ -131,14 +152,14 @@ def scene_parts(scene: mi.Scene) -> list:
     for shape in scene.shapes():
         kind = shape_kind(shape)
         if kind != "instance":
-            _check_shape(shape, repr(shape.id()))
+            _check_shape(shape, name_of(shape))
             parts.append(Part(mesh=shape))
             continue
         group = group_of(shape, groups)
         if id(group) not in members:
             inner = [obj for _, obj in children(group) if isinstance(obj, mi.Shape)]
             for s in inner:
-                _check_shape(s, f"{s.id()!r} (in shape group {group.id()!r})")
+                _check_shape(s, f"{name_of(s)} (in shape group {name_of(group)})")
             members[id(group)] = inner
         m = np.asarray(mi.traverse(shape)["to_world"].matrix, np.float64).reshape(4, 4)
         for k, mesh in enumerate(members[id(group)]):

@@ -27,7 +27,7 @@ import numpy as np
 
 import mitsuba as mi
 
-from .shapes import ANALYTIC, SceneElementError, group_of, children, shape_kind
+from .shapes import ANALYTIC, SceneElementError, children, group_of, name_of, shape_kind
 
 
 def segments(eps: float) -> int:
@@ -88,7 +88,7 @@ def tessellate_shape(shape, eps: float) -> mi.Mesh:
     """One analytic shape as an ``mi.Mesh`` (see the module docstring)."""
     kind = shape_kind(shape)
     if kind not in ANALYTIC:
-        raise SceneElementError(f"shape {shape.id()!r} is a {kind}, not one of the analytic "
+        raise SceneElementError(f"shape {name_of(shape)} is a {kind}, not one of the analytic "
                                 f"shapes {ANALYTIC} that can be tessellated")
     v, n, uv, f = _BUILD[kind](segments(eps))
     m = np.asarray(mi.traverse(shape)["to_world"].matrix, np.float64).reshape(4, 4)
@@ -104,7 +104,7 @@ def tessellate_shape(shape, eps: float) -> mi.Mesh:
     if shape.emitter() is not None:
         radiance = dict(children(shape.emitter())).get("radiance")
         if radiance is None:
-            raise SceneElementError(f"shape {shape.id()!r}: its emitter "
+            raise SceneElementError(f"shape {name_of(shape)}: its emitter "
                                     f"{shape.emitter().class_name()} has no radiance to carry "
                                     f"over to the tessellated mesh")
         props["emitter"] = mi.load_dict({"type": "area", "radiance": radiance})

@@ -258,11 +258,13 @@ def _first_line(e) -> str:
 
 def element_label(plugin: str, location: str) -> str:
     """Name of an XML element without an id: its plugin type and its place,
-    ``sphere (scene.xml:12:5)`` (file name, line, column; Mitsuba's own position)."""
+    ``sphere (scene_xml:12:5)`` (file name, line, column: Mitsuba's own position)."""
     m = re.match(r"(.*) \(line (\d+), col (\d+)\)$", location)
+    # Mitsuba reserves "." in object names (a delimiter of parameter paths): scene.xml is
+    # written scene_xml.
     if m is None:
-        return f"{plugin} ({location})"
-    return f"{plugin} ({Path(m.group(1)).name}:{m.group(2)}:{m.group(3)})"
+        return f"{plugin} ({location})".replace(".", "_")
+    return f"{plugin} ({Path(m.group(1)).name.replace('.', '_')}:{m.group(2)}:{m.group(3)})"
 
 
 def accepts_parameters(path: Path, names) -> bool:
@@ -301,6 +303,43 @@ def check_xml_meshes(path: Path, folder: Path) -> None:
             raise SceneDataError(missing_mesh_message(name, folder, needed_by=str(path)))
 
 
+def xml_values(path: Path, width=None, height=None, params: dict | None = None) -> dict:
+    """The parameter values :func:`load_scene` hands Mitsuba's loader for the XML file
+    ``path``: ``params`` as strings, ``resx`` / ``resy`` from ``width`` / ``height``, and
+    ``data_dir`` (:func:`data_dir`) where the file uses it and none is given."""
+    values = {k: str(v) for k, v in (params or {}).items()}
+    if width is not None:
+        values["resx"], values["resy"] = str(int(width)), str(int(height or width))
+    if "data_dir" not in values and accepts_parameters(path, ["data_dir"]):
+        values["data_dir"] = str(data_dir())
+    return values
+
+
+def _plain(value):
+    if isinstance(value, (bool, int, float, str)):
+        return value
+    try:
+        return [float(x) for x in value]
+    except TypeError:
+        return str(value)
+
+
+def file_integrator(path: Path, values: dict) -> dict:
+    """The XML file's own top-level ``<integrator>`` as Mitsuba's loader reads it with
+    ``values`` (``-D`` substituted): ``{"type": plugin name, parameter: value, ...}``, or
+    ``{}`` when the file has none."""
+    cfg, state = _parse_xml(path, values)
+    mi.parser.transform_all(cfg, state)
+    for node in state.nodes:
+        if node.type.name == "Integrator" and node.props is not None:
+            props = node.props
+            out = {"type": props.plugin_name()}
+            out.update({str(k): _plain(props[k]) for k in props.keys()
+                        if not isinstance(props[k], mi.Object)})
+            return out
+    return {}
+
+
 def load_scene(scene: str, width: int | None = None, height: int | None = None, /,
                **params) -> mi.Scene:
     """Load a built-in scene by name, a paper scene by name (:data:`PAPER_SCENES`), or a
@@ -326,11 +365,7 @@ def load_scene(scene: str, width: int | None = None, height: int | None = None, 
     if path.suffix.lower() == ".xml" or path.is_file():
         if not path.is_file():
             raise FileNotFoundError(f"scene file {path} does not exist")
-        values = {k: str(v) for k, v in params.items()}
-        if width is not None:
-            values["resx"], values["resy"] = str(int(width)), str(int(height or width))
-        if "data_dir" not in values and accepts_parameters(path, ["data_dir"]):
-            values["data_dir"] = str(data_dir())
+        values = xml_values(path, width, height, params)
         if "data_dir" in values:
             check_xml_meshes(path, Path(values["data_dir"]))
         return load_xml(path, values)
