@@ -186,6 +186,28 @@ def parser() -> argparse.ArgumentParser:
                    help="OUT.exr (OUT.png, OUT.json beside); default: beside an XML scene, "
                         "with its name (as Mitsuba does), or NAME.exr here for a built-in")
 
+    st = sub.add_parser("study", help="many scenes: each on every backend against Embree, "
+                                      "one corpus report")
+    st.add_argument("scenes", nargs="+", help="Mitsuba XML files or folders of them")
+    st.add_argument("--backends", nargs="+", default=None, choices=cli_backends(),
+                    help="backends to study (default: all; mitsuba is always the reference)")
+    st.add_argument("--out", default="reports",
+                    help="folder of study.json / study.md (default: reports); a rerun with "
+                         "the same settings skips the scenes done")
+    st.add_argument("--spp", type=_int_at_least(1), default=4,
+                    help="samples per pixel, one per frame (default 4)")
+    st.add_argument("--max-depth", type=_max_depth, default=None,
+                    help="default: each file's integrator's, else 8")
+    st.add_argument("--resolution", type=_int_at_least(1), default=128)
+    st.add_argument("--tessellate", type=_accuracy, default=None, metavar="EPS",
+                    help="analytic shapes as meshes (else they are refused, named)")
+    st.add_argument("--fresnel", choices=("schlick", "exact"), default="exact")
+    st.add_argument("-m", "--variant", default=None, help="Mitsuba variant (a JIT one)")
+    st.add_argument("--cluster", default=None, metavar="ADDRESS",
+                    help="a Dask distributed scheduler (tcp://host:8786): each scene is a "
+                         "task there; default: one scene after another here")
+    st.add_argument("--quiet", action="store_true", help="no progress lines")
+
     m = sub.add_parser("main", help="the main job: default scene, every backend, report")
     m.add_argument("--out", default="reports", help="report folder (default: reports)")
     m.add_argument("--spp", type=_int_at_least(1), default=32)
@@ -275,6 +297,8 @@ def main(argv=None) -> int:
                   f"{', '.join(rep['missing_images'])}", file=sys.stderr)
             return 1
         return 0
+    if args.command == "study":
+        return _study_command(args)
     if args.command == "main":
         from apit_mitsuba.comparison.main_job import run
 
@@ -331,6 +355,34 @@ def _set_variant(name: str) -> str | None:
     except Exception as e:        # e.g. a cuda_ variant on a machine without a GPU
         return f"variant {name!r} cannot be set here: {error_line(e)}"
     return None
+
+
+def _study_command(args) -> int:
+    from apit_mitsuba.comparison.study import DEFAULT_BACKENDS, run_study
+
+    if args.variant is not None:
+        problem = _set_variant(args.variant)
+        if problem:
+            print(f"apit: argument -m/--variant: {problem}", file=sys.stderr)
+            return 2
+    try:
+        doc = run_study(args.scenes, out_dir=args.out,
+                        backends=tuple(args.backends or DEFAULT_BACKENDS), spp=args.spp,
+                        max_depth=args.max_depth, resolution=args.resolution,
+                        tessellate=args.tessellate, fresnel=args.fresnel,
+                        cluster=args.cluster, progress=None if args.quiet else print)
+    except KeyboardInterrupt:
+        print("apit: interrupted; the scenes done are in the study's json", file=sys.stderr)
+        return 130
+    except Exception as e:
+        if os.environ.get("APIT_TRACEBACK"):
+            raise
+        print(f"apit: {error_line(e)}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"apit study: {len(doc['records'])} record(s) in {Path(args.out) / 'study.json'}, "
+              f"report {Path(args.out) / 'study.md'}")
+    return 0
 
 
 def _render_command(args) -> int:

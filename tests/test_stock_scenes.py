@@ -338,11 +338,21 @@ def test_cli_prints_one_line_and_exits_non_zero(tmp_path, capsys, scene_extra, m
 
 
 def test_scalar_variant_is_a_clear_error_and_a_chosen_variant_is_kept():
-    """Importing apit_mitsuba after the user chose a scalar variant names the vectorised
-    variants it needs; a supported variant the user chose stays chosen."""
-    code = ("import mitsuba as mi; mi.set_variant('scalar_rgb'); import apit_mitsuba")
+    """With a scalar variant chosen before the import, apit_mitsuba imports, keeps the
+    variant, and loading apit_whitted names the JIT variants it needs (issue 16: the
+    variant is the user's, never silently changed); a JIT variant the user chose stays
+    chosen."""
+    code = ("import apit_drjit, mitsuba as mi; mi.set_variant('scalar_rgb'); import apit_mitsuba;"
+            " print(mi.variant()); mi.load_dict({'type': 'apit_whitted'})")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert r.returncode != 0 and "llvm_ad_rgb" in r.stderr and "scalar_rgb" in r.stderr
+    assert r.returncode != 0 and r.stdout.strip() == "scalar_rgb", (r.stdout, r.stderr)
+    assert "llvm_ad_rgb" in r.stderr and "scalar_rgb" in r.stderr
+    for variant in ("llvm_ad_spectral", "llvm_ad_mono"):
+        code = (f"import apit_drjit, mitsuba as mi; mi.set_variant('{variant}'); "
+                "import apit_mitsuba; mi.load_dict({'type': 'apit_whitted'}); "
+                "print(mi.variant())")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert r.returncode == 0 and r.stdout.strip().endswith(variant), r.stderr
     code = ("import apit_drjit, mitsuba as mi; mi.set_variant('llvm_ad_rgb'); "
             "import apit_mitsuba; print(mi.variant())")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -293,6 +293,7 @@ class WhittedIntegrator(metaclass=_AnyVariant):
         """Radiance along ``ray``: one accumulative Whitted path (see the module docstring)."""
         plan = self.prepare(scene)
         scene = self.traced_scene(scene)
+        ray = self._full_width(ray, sampler)
         if self.loop == "wavefront":
             L, valid, sig, cost = trace_paths(self, scene, plan, sampler, mi.Ray3f(ray),
                                               mi.Bool(active))
@@ -303,6 +304,23 @@ class WhittedIntegrator(metaclass=_AnyVariant):
         if self.complexity:
             aovs.append(mi.Float(cost))
         return L, valid, aovs
+
+    @staticmethod
+    def _full_width(ray, sampler):
+        """``ray`` with origin and direction one entry per film sample.
+
+        Sensors may give a value shared by all rays (an orthographic camera's direction, a
+        ``radiancemeter``'s whole ray: Dr.Jit width 1). The paths start from it as from any
+        ray, at the sampler's wavefront width, widened by ``dr.select`` (which keeps the
+        sign of a zero component, as ``x + 0`` would not)."""
+        width = max(dr.width(ray.o), dr.width(ray.d), sampler.wavefront_size())
+        if dr.width(ray.o) == width and dr.width(ray.d) == width:
+            return ray
+        full = dr.full(mi.Bool, True, width)
+        ray = mi.RayDifferential3f(ray)
+        ray.o = dr.select(full, ray.o, ray.o)
+        ray.d = dr.select(full, ray.d, ray.d)
+        return ray
 
     def aov_names(self):
         return (["hit_signature"] if self.hit_signature else []) + \

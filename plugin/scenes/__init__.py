@@ -205,7 +205,7 @@ PAPER_SCENES = {"paper_bunny": "bunny.xml", "paper_armadillo": "armadillo.xml",
 
 def scenes_folder() -> Path:
     """The repository's ``scenes/`` folder (the paper's scenes as XML)."""
-    return Path(__file__).resolve().parent.parent / "scenes"
+    return Path(__file__).resolve().parent.parent.parent / "scenes"
 
 
 def scene_path(scene: str) -> Path | None:
