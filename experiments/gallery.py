@@ -14,11 +14,17 @@ wrote, Mitsuba's ``path`` integrator
 with the same ``max_depth`` (full global illumination: brighter than Whitted's where
 diffuse surfaces light each other) beside them.
 
-Writes ``reports/gallery/<scene>_<backend>.png`` (the raw images and signatures, for a
-resumed run, in the git-ignored ``reports/gallery/raw/``), ``reports/gallery.json`` (saved after each
-render; a rerun resumes, ``--fresh`` starts over) and ``reports/gallery.md``.
+``--variant`` renders in another Mitsuba variant (``llvm_ad_spectral``, ``llvm_ad_mono``):
+its rows join the table beside the RGB ones (records are keyed by scene, backend and
+variant; each row states its own film, spp and date).
+
+Writes ``reports/gallery/<scene>_<backend>.png`` (``<scene>_<backend>_<variant>.png`` for
+a variant other than RGB; the raw images and signatures, for a resumed run, in the
+git-ignored ``reports/gallery/raw/``), ``reports/gallery.json`` (saved after each render;
+a rerun resumes, ``--fresh`` starts over) and ``reports/gallery.md``.
 
     .venv/bin/python experiments/gallery.py [--spp 16] [--film 128] [--resolution 128]
+    .venv/bin/python experiments/gallery.py --variant llvm_ad_spectral [--film 64 --spp 8]
 """
 from __future__ import annotations
 
@@ -42,6 +48,12 @@ from apit_mitsuba.integrator.render import make_integrator, render_progressive  
 from apit_mitsuba.scenes import load_scene  # noqa: E402
 
 BACKENDS = ("mitsuba", "abuffer", "apit")
+RGB = "llvm_ad_rgb"
+
+
+def suffix(variant: str) -> str:
+    """File name part of a variant's images: nothing for RGB (the older files' names)."""
+    return "" if variant == RGB else f"_{variant}"
 
 
 def differing(img, ref):
@@ -58,24 +70,30 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=11)
     p.add_argument("--out", default=None)
     p.add_argument("--fresh", action="store_true")
+    p.add_argument("--variant", default=RGB,
+                   help="Mitsuba variant of these rows (a JIT one; default llvm_ad_rgb)")
     args = p.parse_args(argv)
+    mi.set_variant(args.variant)
     out = Path(args.out) if args.out else REPORTS
     img_dir = out / "gallery"
     raw = img_dir / "raw"
     raw.mkdir(parents=True, exist_ok=True)
-    recs = Records(out / "gallery.json", ("scene", "backend"), fresh=args.fresh)
-    m = machine(apit_drjit.mitsuba_variant())
+    recs = Records(out / "gallery.json", ("scene", "backend", "variant"), fresh=args.fresh)
+    for r in recs.items:     # rows written before variants were recorded: RGB
+        r.setdefault("variant", r.get("machine", {}).get("variant", RGB))
+    m = machine(args.variant)
+    sfx = suffix(args.variant)
     print(machine_line(m), flush=True)
     for name in args.scenes:
         scene = load_scene(name, args.film)
         ref = sig_ref = None
         for backend in BACKENDS + ("path",):
-            rec = recs.done(scene=name, backend=backend)
-            npy = raw / f"{name}_{backend}.npy"
+            rec = recs.done(scene=name, backend=backend, variant=args.variant)
+            npy = raw / f"{name}_{backend}{sfx}.npy"
             if rec is not None and npy.is_file():
                 if backend == "mitsuba":
                     ref = np.load(npy)
-                    sig_ref = np.load(raw / f"{name}_{backend}_sig.npy")
+                    sig_ref = np.load(raw / f"{name}_{backend}{sfx}_sig.npy")
                 print(f"{name}/{backend}: done before", flush=True)
                 continue
             t0 = time.perf_counter()
@@ -101,19 +119,20 @@ def main(argv=None):
                        "left_out": res.left_out, "kernel_ops": res.kernel.ops,
                        "triangles": res.stats.get("triangles"),
                        "instanced_meshes": res.stats.get("instanced_meshes")}
-                np.save(raw / f"{name}_{backend}_sig.npy", res.signature)
+                np.save(raw / f"{name}_{backend}{sfx}_sig.npy", res.signature)
                 if backend == "mitsuba":
                     ref, sig_ref = img, res.signature
             np.save(npy, img)
-            images.write_png(img_dir / f"{name}_{backend}.png", img)
-            rec.update({"scene": name, "backend": backend, "film": list(img.shape[1::-1]),
+            images.write_png(img_dir / f"{name}_{backend}{sfx}.png", img)
+            rec.update({"scene": name, "backend": backend, "variant": args.variant,
+                        "film": list(img.shape[1::-1]),
                         "spp": args.spp, "max_depth": args.max_depth, "seed": args.seed,
                         "resolution": args.resolution if backend in ("abuffer", "apit")
                         else None, "mean": float(img.mean()),
                         "nan": int(np.isnan(img).sum()),
                         "wall_s": time.perf_counter() - t0, "machine": m})
             if ref is not None and backend in ("abuffer", "apit"):
-                sig = np.load(raw / f"{name}_{backend}_sig.npy")
+                sig = np.load(raw / f"{name}_{backend}{sfx}_sig.npy")
                 diff = differing(img, ref)
                 hits = sig != sig_ref
                 rec.update({"differing_pixels": int(diff.sum()),
@@ -127,7 +146,7 @@ def main(argv=None):
         # --- Every ray of one frame replayed through both backends, differences classified ---
         rays = None
         for backend in ("abuffer", "apit"):
-            rec = recs.done(scene=name, backend=backend)
+            rec = recs.done(scene=name, backend=backend, variant=args.variant)
             if rec is None or "replay" in rec:
                 continue
             if rays is None:
@@ -145,61 +164,107 @@ def main(argv=None):
 
 
 def write_markdown(items, out: Path, m: dict, args) -> None:
-    by = {(r["scene"], r["backend"]): r for r in items}
+    by = {(r["scene"], r["backend"], r["variant"]): r for r in items}
+    variants = [RGB] + sorted({r["variant"] for r in items} - {RGB})
+    runs = []
+    for v in variants:
+        rows = [r for r in items if r["variant"] == v]
+        if not rows:
+            continue
+        r0 = rows[0]
+        dates = sorted({r["machine"]["date"] for r in rows})
+        runs.append(f"`{v}`: film {r0['film'][0]}x{r0['film'][1]}, {r0['spp']} spp, "
+                    f"resolution {r0.get('resolution') or args.resolution}, max depth "
+                    f"{r0['max_depth']}, seed {r0['seed']}, measured {dates[0]}"
+                    + (f" to {dates[-1]}" if len(dates) > 1 else "")
+                    + ("" if v == RGB else " (a reduced run: a smaller film and fewer "
+                       "samples than the RGB rows, to fit the shared machine's time)"))
     lines = [
         "# Gallery: stock-style Mitsuba scenes, every backend",
         "",
-        f"Measured on {machine_line(m)}; `experiments/gallery.py --spp {args.spp} --film "
-        f"{args.film} --resolution {args.resolution} --max-depth {args.max_depth}`. Each "
-        f"scene (built in code, `apit_mitsuba/gallery.py`) is rendered by `apit_whitted` "
-        f"(Mitsuba's exact Fresnel, {args.spp} frames of 1 spp, seed {args.seed}, the same "
-        f"samples for every backend) and, for reference, by Mitsuba's own `path` integrator "
-        f"(same max_depth, {args.spp} spp: full global illumination, so brighter where "
+        f"Measured on {machine_line(m)} (the last run); the rows per Mitsuba variant: "
+        + "; ".join(runs) + ". `experiments/gallery.py [--variant V] --spp S --film F "
+        f"--resolution R --max-depth D`. Each "
+        f"scene (built in code, `apit_mitsuba/scenes/stock.py`) is rendered by `apit_whitted` "
+        f"(Mitsuba's exact Fresnel, frames of 1 spp, the same samples for every backend) "
+        f"and, for reference, by Mitsuba's own `path` integrator "
+        f"(same max_depth and spp: full global illumination, so brighter where "
         f"diffuse surfaces light each other; Whitted's rule ends a path at a diffuse or "
-        f"glossy surface after its direct light). *differing* = pixels whose value differs "
+        f"glossy surface after its direct light). Spectral rows: Mitsuba's spectral variant "
+        f"(4 wavelengths per ray, the film converts to RGB); the integrator is the same code, "
+        f"its radiance `mi.Spectrum`. *differing* = pixels whose value differs "
         f"from the `mitsuba` backend's beyond 1e-4 + 1e-3 |ref| in a channel; *hits differ* "
         f"= pixels where some sample's hit signature differs; *rounding* = differing pixels "
         f"whose hits all agreed. ms/frame is the mean wall time of the frames after the first "
-        f"(2-core CPU, LLVM); *capped* counts rays that reached the A-PIT walk's step cap.",
+        f"(2-core CPU shared with other work, LLVM); *capped* counts rays that reached the "
+        f"A-PIT walk's step cap.",
         "",
         "*replayed*: the rays of one frame (camera, bounce, shadow and MIS rays of the "
         "`mitsuba` render, 1 spp) replayed through the backend and Embree: how many answer "
-        "differently, by class (`apit_mitsuba/agreement.py`: a tie on a shared edge, a graze "
-        "of an edge, ...; *unexplained* would be a bug).",
+        "differently, by class (`apit_mitsuba/comparison/agreement.py`: a tie on a shared "
+        "edge, a graze of an edge, ...; *unexplained* would be a bug).",
         "",
-        "| scene | backend | ms/frame | build ms | compile ms | differing | hits differ | "
-        "rounding | replayed: differ / rays (classes) | capped | mean | NaN | left out of "
-        "the kernel |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|",
+        "| scene | variant | backend | ms/frame | build ms | compile ms | differing | "
+        "hits differ | rounding | replayed: differ / rays (classes) | capped | mean | NaN | "
+        "left out of the kernel |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---|",
     ]
     for name in gallery.GALLERY:
-        for b in BACKENDS + ("path",):
-            r = by.get((name, b))
-            if r is None:
-                continue
-            ms = "-" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.1f}"
-            comp = "-" if r.get("compile_ms") is None else f"{r['compile_ms']:.0f}"
-            diff = (f"{r['differing_pixels']} / {r['pixels']}" if "differing_pixels" in r
-                    else "ref." if b == "mitsuba" else "-")
-            rp = r.get("replay")
-            replay = "-" if rp is None else (
-                f"{rp['differ']} / {rp['rays']}"
-                + (f" ({', '.join(f'{k} {v}' for k, v in rp['classes'].items())})"
-                   if rp["classes"] else ""))
-            lines.append(
-                f"| `{name}` | `{b}` | {ms} | {r['build_ms']:.0f} | {comp} | {diff} | "
-                f"{r.get('hits_differ_pixels', '-')} | {r.get('rounding_pixels', '-')} | "
-                f"{replay} | {r['capped']} | {r['mean']:.4f} | {r['nan']} | "
-                f"{'; '.join(r['left_out']) or ('nothing' if b != 'path' else '-')} |")
+        for v in variants:
+            for b in BACKENDS + ("path",):
+                r = by.get((name, b, v))
+                if r is None:
+                    continue
+                ms = "-" if r["ms_per_frame"] is None else f"{r['ms_per_frame']:.1f}"
+                comp = "-" if r.get("compile_ms") is None else f"{r['compile_ms']:.0f}"
+                diff = (f"{r['differing_pixels']} / {r['pixels']}" if "differing_pixels" in r
+                        else "ref." if b == "mitsuba" else "-")
+                rp = r.get("replay")
+                replay = "-" if rp is None else (
+                    f"{rp['differ']} / {rp['rays']}"
+                    + (f" ({', '.join(f'{k} {v}' for k, v in rp['classes'].items())})"
+                       if rp["classes"] else ""))
+                lines.append(
+                    f"| `{name}` | `{v}` | `{b}` | {ms} | {r['build_ms']:.0f} | {comp} | "
+                    f"{diff} | {r.get('hits_differ_pixels', '-')} | "
+                    f"{r.get('rounding_pixels', '-')} | {replay} | {r['capped']} | "
+                    f"{r['mean']:.4f} | {r['nan']} | "
+                    f"{'; '.join(r['left_out']) or ('nothing' if b != 'path' else '-')} |")
     lines += ["", "Images (left to right: `mitsuba`, `abuffer`, `apit` backends, Mitsuba's "
-              "`path`):", ""]
+              "`path`; one line per variant):", ""]
     for name in gallery.GALLERY:
         doc = (gallery.GALLERY[name].__doc__ or "").strip().splitlines()[0]
-        cells = " ".join(f"![{name} {b}](gallery/{name}_{b}.png)" for b in BACKENDS + ("path",)
-                         if (name, b) in by)
-        lines += [f"**`{name}`**: {doc}", "", cells, ""]
+        lines += [f"**`{name}`**: {doc}", ""]
+        for v in variants:
+            cells = " ".join(f"![{name} {b} {v}](gallery/{name}_{b}{suffix(v)}.png)"
+                             for b in BACKENDS + ("path",) if (name, b, v) in by)
+            if cells:
+                lines += [(f"`{v}`: " if v != RGB else "") + cells, ""]
+    lines += ["## What of Mitsuba is supported", "", SUPPORT, ""]
     (out / "gallery.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'gallery.md'}")
+
+
+#: Which Mitsuba features apit_whitted renders, which it refuses (with an error naming the
+#: element) and why; the same list as the README's.
+SUPPORT = """\
+- **Rendered, on every backend**: triangle meshes (`obj`, `ply`, `serialized`, `rectangle`,
+  `cube`, in-memory `mi.Mesh`) and instances of shape groups of them; analytic shapes
+  (`sphere`, `disk`, `cylinder`) with `tessellate` (top level and inside shape groups); any
+  BSDF (asked through `bsdf.flags()`, nested ones included: `twosided`, `blendbsdf`, `mask`,
+  `bumpmap`, `normalmap`, ...), any emitter (point, spot, projector, directional, area,
+  constant, envmap); every sensor Mitsuba ships (`perspective`, `thinlens`, `orthographic`,
+  `radiancemeter`, `distant`, `irradiancemeter`, `batch`); any film and filter; scenes
+  without shapes (every ray misses); the JIT variants `llvm_ad_rgb`, `llvm_ad_spectral`,
+  `llvm_ad_mono` (and their `cuda_` forms where a GPU is present).
+- **Refused, with an error naming the element and why**: analytic shapes without
+  `tessellate` (the A-PIT intersects triangles; every backend renders the same geometry),
+  curves, SDF grids and ellipsoids (no triangles and no tessellation here), participating
+  media on shapes, sensors or emitters (Whitted traces surfaces in vacuum), a BSDF with no
+  component; the paper's Schlick Fresnel with a textured (or, outside RGB, coloured)
+  specular weight (use `fresnel='exact'`); scalar variants (no Dr.Jit kernels) and polarized
+  ones (the Whitted sums do not rotate Stokes frames).
+"""
 
 
 if __name__ == "__main__":
