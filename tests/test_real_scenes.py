@@ -308,6 +308,12 @@ def run_python(code: str, timeout=600):
     return r.stdout
 
 
+def result_of(stdout: str):
+    """The JSON a script printed after ``RESULT`` (Mitsuba may log to stdout too)."""
+    return json.loads(next(ln for ln in stdout.splitlines()
+                           if ln.startswith("RESULT "))[len("RESULT "):])
+
+
 SPECTRAL_CONVERGENCE = r"""
 import json
 import apit_mitsuba, mitsuba as mi, numpy as np
@@ -340,7 +346,7 @@ for name, scene in (("cornell", mi.load_dict(box)),
                   for spp in (16, 64)]
         rows[backend] = {{"ours": ours, "path": theirs}}
     out[name] = rows
-print(json.dumps(out))
+print("RESULT", json.dumps(out))
 """
 
 
@@ -351,24 +357,29 @@ def test_spectral_variant_converges_to_path_on_every_backend():
     relMSE against a 4096-spp ``path`` reference falls from 16 to 64 spp by at least 2.5x
     (1/spp would be 4x) and is within 1.5x of ``path``'s own at 64 spp. Pixels that see an
     emitter directly are left out, as in ``test_stock_scenes``."""
-    res = json.loads(run_python(SPECTRAL_CONVERGENCE.format(
-        variant="llvm_ad_spectral",
-        backends=("mitsuba", "apit", "abuffer", "apit_fast"))).strip().splitlines()[-1])
+    res = result_of(run_python(SPECTRAL_CONVERGENCE.format(
+        variant="llvm_ad_spectral", backends=("mitsuba", "apit", "abuffer", "apit_fast"))))
+    print("spectral", res)
     for name, rows in res.items():
         for backend, r in rows.items():
             (a16, a64), (_, b64) = r["ours"], r["path"]
             assert a16 / a64 >= 2.5, (name, backend, r)
             assert a64 <= 1.5 * b64, (name, backend, r)
+            # The same samples as Embree's render: the same error, to rounding.
+            assert np.allclose(r["ours"], rows["mitsuba"]["ours"], rtol=1e-3), (name, r)
 
 
 def test_mono_variant_renders_like_embree_and_path():
     """``llvm_ad_mono``: one luminance channel (returned as grey RGB); the structure backend
     equals Embree's image and converges to ``path`` like the spectral case (one backend)."""
-    res = json.loads(run_python(SPECTRAL_CONVERGENCE.format(
-        variant="llvm_ad_mono", backends=("apit",))).strip().splitlines()[-1])
+    res = result_of(run_python(SPECTRAL_CONVERGENCE.format(
+        variant="llvm_ad_mono", backends=("mitsuba", "apit"))))
+    print("mono", res)
     for name, rows in res.items():
         (a16, a64), (_, b64) = rows["apit"]["ours"], rows["apit"]["path"]
         assert a16 / a64 >= 2.5 and a64 <= 1.5 * b64, (name, rows)
+        # The same samples as Embree's render: the same error, to rounding.
+        assert np.allclose(rows["apit"]["ours"], rows["mitsuba"]["ours"], rtol=1e-3), rows
 
 
 def test_scalar_and_polarized_variants_are_clear_errors_and_never_switched():
