@@ -310,8 +310,8 @@ def run_python(code: str, timeout=600):
 
 def result_of(stdout: str):
     """The JSON a script printed after ``RESULT`` (Mitsuba may log to stdout too)."""
-    return json.loads(next(ln for ln in stdout.splitlines()
-                           if ln.startswith("RESULT "))[len("RESULT "):])
+    line = next(ln for ln in stdout.splitlines() if "RESULT " in ln)
+    return json.loads(line[line.index("RESULT ") + len("RESULT "):])
 
 
 SPECTRAL_CONVERGENCE = r"""

@@ -244,8 +244,9 @@ def _parse_xml(path: Path, values: dict):
     return cfg, state
 
 
-class SceneFileError(ValueError):
-    """Mitsuba's loader refused the XML file (its message, which names file and line)."""
+class SceneFileError(ValueError, RuntimeError):
+    """Mitsuba's loader refused the XML file (its message, which names file and line). A
+    ``RuntimeError`` too, the type ``mi.load_file`` raises, for callers that catch that."""
 
 
 def _first_line(e) -> str:
