@@ -155,6 +155,30 @@ def test_every_sensor_renders_on_the_structures_as_on_embree(tmp_path, sensor):
         assert np.allclose(render(scene, backend), ref, atol=1e-4, rtol=1e-3), backend
 
 
+@pytest.mark.parametrize("backend", STRUCTURES)
+def test_backend_widens_a_direction_shared_by_all_rays(backend):
+    """The backend on its own (as the ray replay of ``agreement`` calls it): 40 origins and
+    one direction of Dr.Jit width 1, with a negative zero component (whose sign must
+    survive the widening), give Embree's hits."""
+    import drjit as dr
+    from apit_mitsuba.intersection import backends
+
+    scene = mi.load_dict({"type": "scene", "cube": {"type": "cube"}})
+    xs = np.linspace(-1.5, 1.5, 40)
+    ray = mi.Ray3f(mi.Point3f(mi.Float(xs), mi.Float(0.3), mi.Float(4.0)),
+                   mi.Vector3f(-0.0, 0.0, -1.0))
+    be = backends.make_backend(backend, resolution=16, center=[0, 0, 4])
+    be.prepare(scene)
+    got = be.intersect(scene, ray, mi.Bool(True))
+    ref = scene.ray_intersect_preliminary(ray, coherent=False, active=True)
+    assert dr.width(got.t) == 40
+    assert np.array_equal(np.array(got.is_valid()), np.array(ref.is_valid()))
+    assert np.allclose(np.array(got.t)[np.array(ref.is_valid())],
+                       np.array(ref.t)[np.array(ref.is_valid())], atol=1e-5)
+    assert np.array(be.occluded(scene, ray, mi.Bool(True))).sum() == \
+        np.array(ref.is_valid()).sum()
+
+
 # --------------------------------------------------------------------------------------
 # A scene without shapes
 # --------------------------------------------------------------------------------------
