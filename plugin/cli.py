@@ -31,13 +31,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import sys
 from pathlib import Path
 
 import apit_mitsuba  # noqa: F401  (libLLVM, variant, plugin registration)
 
 from apit_mitsuba import scenes  # noqa: E402
+from apit_mitsuba.scenes.errors import error_line  # noqa: E402,F401  (also apit_mitsuba.cli's)
 from apit_mitsuba.intersection.backends import BACKENDS  # noqa: E402
 from apit_mitsuba.integrator.render import render_to_files  # noqa: E402
 from apit_mitsuba.integrator.whitted import DEFAULT_BACKEND, LOOP_MODES  # noqa: E402
@@ -313,30 +313,6 @@ def default_output(scene: str) -> Path:
     (as Mitsuba's ``mitsuba scene.xml`` writes ``scene.exr``), else ``NAME.exr`` here."""
     xml = scenes.scene_path(scene)
     return Path(f"{scene}.exr") if xml is None else xml.with_suffix(".exr")
-
-
-def error_line(e: BaseException) -> str:
-    """One or two lines for an error: its own message and, where it wraps another (Mitsuba's
-    and Dr.Jit's "... (see above)" wrappers, ``raise ... from``), the innermost cause, which
-    names the element. Mitsuba's ``[file.cpp:123]`` prefixes are dropped."""
-    chain, seen = [], set()
-    while e is not None and id(e) not in seen:
-        seen.add(id(e))
-        chain.append(e)
-        e = e.__cause__ or (None if e.__suppress_context__ else e.__context__)
-    msgs = []
-    for err in chain:
-        text = " ".join(ln.strip() for ln in str(err).splitlines() if ln.strip())
-        text = re.sub(r"\[[\w./]+\.(cpp|h):\d+\]\s*", "", text)
-        text = re.sub(r"\s*\(see above\)\.?", "", text).strip()
-        if not text:
-            text = type(err).__name__
-        if text not in msgs:
-            msgs.append(text)
-    meaningful = [m for m in msgs if "custom differentiable operation" not in m] or msgs
-    if len(meaningful) == 1:
-        return meaningful[0]
-    return f"{meaningful[-1]}\n  (while: {meaningful[0][:300]})"
 
 
 def _set_variant(name: str) -> str | None:

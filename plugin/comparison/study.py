@@ -177,7 +177,7 @@ def study_scene(path: str, backends=DEFAULT_BACKENDS, spp: int = 4, max_depth=No
     rendered is recorded with its one-line message.
     """
     from apit_mitsuba import scenes
-    from apit_mitsuba.cli import error_line
+    from apit_mitsuba.scenes.errors import error_line
     from apit_mitsuba.integrator.render import (make_integrator, render_progressive,
                                                 resolve_settings)
     from .image_metrics import compare_images, differing_mask
