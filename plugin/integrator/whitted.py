@@ -235,6 +235,14 @@ class WhittedIntegrator(metaclass=_AnyVariant):
         if not (self.tessellate == 0.0 or 0.0 < self.tessellate < 1.0):
             raise ValueError(f"apit_whitted: tessellate must be in (0, 1) (relative to the "
                              f"radius), or 0 for off; got {self.tessellate}")
+        core = _core_backend()
+        jit = (mi.variant() or "").split("_")[0]
+        if self.backend_name != "mitsuba" and core != jit:
+            raise ValueError(
+                f"apit_whitted: backend {self.backend_name!r} runs on the A-PIT core, whose "
+                f"Dr.Jit backend is {core!r} (APIT_VARIANT), but the Mitsuba variant is "
+                f"{mi.variant()!r}: set APIT_VARIANT={jit} before importing apit_mitsuba, "
+                f"or use backend 'mitsuba'")
         self._proxy = None      # (scene, tessellated copy) when tessellate > 0
         self.backend: IntersectionBackend = make_backend(
             self.backend_name, resolution=self.resolution, center=self.center)
@@ -567,6 +575,13 @@ class WhittedIntegrator(metaclass=_AnyVariant):
                 f"max_depth={self.max_depth}, fresnel={self.fresnel}, "
                 f"split_depth={self.split_depth}, specialize={self.specialize}, "
                 f"cutoff={self.cutoff}, tessellate={self.tessellate}]")
+
+
+def _core_backend() -> str:
+    """The Dr.Jit backend (``llvm`` / ``cuda``) the A-PIT core's arrays live on."""
+    import apit_drjit
+
+    return apit_drjit.backend()
 
 
 def variant_problem(variant: str | None) -> str | None:

@@ -288,7 +288,11 @@ def load_xml(path: Path, values: dict) -> mi.Scene:
         mi.parser.transform_all(cfg, state)
         for node in state.nodes:
             props = node.props
-            if props is not None and not props.id() and node.type.name in NAMED_KINDS:
+            # "merge" nodes are Mitsuba's own (meshes sharing a BSDF, merged into one
+            # mesh): such a mesh has no single place in the file and keeps Mitsuba's
+            # empty id (errors name it by its bounding box).
+            if props is not None and not props.id() and node.type.name in NAMED_KINDS \
+                    and props.plugin_name() != "merge":
                 props.set_id(element_label(props.plugin_name(),
                                            mi.parser.file_location(state, node)))
         return mi.parser.instantiate(cfg, state)
