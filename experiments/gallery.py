@@ -173,7 +173,8 @@ def write_markdown(items, out: Path, m: dict, args) -> None:
             continue
         r0 = rows[0]
         dates = sorted({r["machine"]["date"] for r in rows})
-        runs.append(f"`{v}`: film {r0['film'][0]}x{r0['film'][1]}, {r0['spp']} spp, "
+        runs.append(f"`{v}`: on {r0['machine']['cpu']} ({r0['machine']['threads']} "
+                    f"threads), film {r0['film'][0]}x{r0['film'][1]}, {r0['spp']} spp, "
                     f"resolution {r0.get('resolution') or args.resolution}, max depth "
                     f"{r0['max_depth']}, seed {r0['seed']}, measured {dates[0]}"
                     + (f" to {dates[-1]}" if len(dates) > 1 else "")
@@ -182,7 +183,8 @@ def write_markdown(items, out: Path, m: dict, args) -> None:
     lines = [
         "# Gallery: stock-style Mitsuba scenes, every backend",
         "",
-        f"Measured on {machine_line(m)} (the last run); the rows per Mitsuba variant: "
+        f"Last run on {machine_line(m)}. The rows per Mitsuba variant (frame times compare "
+        f"only within one variant's rows, measured on one machine): "
         + "; ".join(runs) + ". `experiments/gallery.py [--variant V] --spp S --film F "
         f"--resolution R --max-depth D`. Each "
         f"scene (built in code, `apit_mitsuba/scenes/stock.py`) is rendered by `apit_whitted` "

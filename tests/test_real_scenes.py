@@ -4,6 +4,13 @@ rendering (its ``path`` integrator, or the ``mitsuba`` / Embree backend on the s
 
 Variant tests (spectral, mono, scalar, ``apit render -m``) run in a subprocess: switching
 Mitsuba's variant in this process would change the ``mi.*`` types of every later test.
+
+Measured on this machine (2 shared cores) when written (2026-12-18), ``llvm_ad_spectral``,
+16x16, max depth 2, relMSE against a 4096-spp ``path`` reference at 16 / 64 spp (pixels
+that see an emitter left out): ``mi.cornell_box()`` 1.56e-3 / 2.96e-4 on every backend
+(``path`` 1.53e-3 / 3.56e-4), ``env_diffuse`` 4.03e-2 / 1.02e-2 (``path`` 3.50e-2 /
+9.84e-3); mitsuba, apit, abuffer and apit_fast equal to 1e-6 relative. Breaking the MIS
+weight (always 1) fails the spectral test.
 """
 import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
 

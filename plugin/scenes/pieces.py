@@ -19,8 +19,13 @@ def checkerboard(checks: int = 8, color0=(0.8, 0.8, 0.8), color1=(0.2, 0.2, 0.25
 
 
 def textured(bitmap: mi.Bitmap) -> dict:
-    """A diffuse BSDF whose reflectance is ``bitmap`` (bilinear, linear colour)."""
-    return {"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": bitmap, "raw": True}}
+    """A diffuse BSDF whose reflectance is ``bitmap`` (bilinear, linear colour).
+
+    In RGB variants the texels are used as they are (``raw``); spectral and mono variants
+    cannot take a raw texture as a spectrum, so there Mitsuba upsamples the (linear,
+    float32: no gamma) RGB texels to spectra, as it does for any RGB reflectance."""
+    return {"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": bitmap,
+                                               "raw": bool(mi.is_rgb)}}
 
 
 def diffuse(rgb) -> dict:
