@@ -455,3 +455,26 @@ def test_cli_variant_option(tmp_path):
                        cwd=ROOT, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     assert "scalar_rgb" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_error_inside_a_render_prints_its_cause(tmp_path):
+    """An error raised inside ``mi.render`` reaches the CLI wrapped by Dr.Jit ("error while
+    performing a custom differentiable operation. (see above)", nothing above): a raw
+    bitmap reflectance in a spectral render (Mitsuba refuses to turn it into a spectrum).
+    The CLI prints the cause, naming the texture, in at most two lines, no traceback."""
+    tex = tmp_path / "tex.exr"
+    mi.Bitmap(np.full((4, 4, 3), 0.5, np.float32)).write(str(tex))
+    xml = write(tmp_path, "raw.xml", camera(w=8, h=6) +
+                '<shape type="cube"><transform name="to_world"><translate z="-2"/></transform>'
+                '<bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
+                f'<string name="filename" value="{tex}"/><boolean name="raw" value="true"/>'
+                '</texture></bsdf></shape><emitter type="constant"/>')
+    r = subprocess.run([sys.executable, "-m", "apit_mitsuba.cli", "render", str(xml),
+                        "-m", "llvm_ad_spectral", "--backend", "apit", "--spp", "1",
+                        "--resolution", "8", "--quiet", "--no-full-kernel",
+                        "-o", str(tmp_path / "raw.exr")], capture_output=True, text=True,
+                       cwd=ROOT, timeout=300)
+    err = r.stderr.strip()
+    assert r.returncode == 1 and 1 <= len(err.splitlines()) <= 2, err
+    assert "raw" in err and "spectrum" in err and "see above" not in err, err
+    assert "Traceback" not in err
