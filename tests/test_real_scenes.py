@@ -277,6 +277,24 @@ def test_define_of_the_files_max_depth_reaches_the_integrator(tmp_path):
     assert imgs[8].mean() > 1.2 * imgs[2].mean()
 
 
+def test_defines_reach_a_files_own_apit_whitted(tmp_path):
+    """A file whose integrator is ``apit_whitted`` itself: its parameters, set by ``-D``,
+    are the render's where no option says otherwise (the backend here), and an option
+    still wins over the file (``--max-depth``)."""
+    xml = write(tmp_path, "w.xml", '<default name="b" value="apit"/>'
+                '<integrator type="apit_whitted"><string name="backend" value="$b"/>'
+                '<integer name="max_depth" value="5"/><integer name="resolution" value="8"/>'
+                '</integrator>' + camera(w=6, h=4) +
+                '<shape type="cube"><transform name="to_world"><translate z="-2"/></transform>'
+                '</shape><emitter type="constant"/>')
+    out = tmp_path / "w.exr"
+    assert cli_main(["render", str(xml), "-D", "b=mitsuba", "--max-depth", "2", "--spp", "1",
+                     "--quiet", "--no-full-kernel", "-o", str(out)]) == 0
+    info = json.loads(out.with_suffix(".json").read_text())
+    assert info["backend"] == "mitsuba" and info["max_depth"] == 2
+    assert info["from_file_integrator"]["backend"] == "mitsuba"
+
+
 # --------------------------------------------------------------------------------------
 # E. Errors name the element: type and file position, one or two lines
 # --------------------------------------------------------------------------------------
