@@ -8,7 +8,9 @@ so that Mitsuba's ``compute_surface_interaction`` (and so the shading) sees the 
 mesh, its BSDF and its instance, exactly as after an Embree hit.
 
 Anything a ray could hit that is not a triangle mesh is a :class:`SceneElementError` naming
-the element's id and type, raised before anything is rendered: analytic shapes (``sphere``,
+the element (:func:`name_of`: its id; an XML element without one has an id made of its type
+and file position, ``'sphere (scene_xml:12:5)'``, given by
+:func:`apit_mitsuba.scenes.load_scene`) and its type, raised before anything is rendered: analytic shapes (``sphere``,
 ``disk``, ``cylinder``) name the ``tessellate`` option that turns them into meshes
 (:mod:`.tessellate`); curves, SDF grids and ellipsoids have no meaning here. Participating
 media are an error too (the Whitted integrator traces surfaces in vacuum).

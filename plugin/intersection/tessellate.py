@@ -16,8 +16,9 @@ vertices lie on the surface. A sphere has ``n`` segments around and ``ceil(n / 2
 the diagonals of its quads are longer than the segments and lie within ``2 eps * radius``.
 ``eps = 1e-3`` gives 71 segments per circle (a sphere of 5,112 triangles).
 
-``apit render --tessellate EPS`` and ``apit_mitsuba.scenes.load_scene(..., tessellate=EPS)``
-apply it when loading.
+``apit render --tessellate EPS`` and ``render_to_files(..., tessellate=EPS)``
+(:mod:`apit_mitsuba.integrator.render`) apply it after loading, the integrator's
+``tessellate`` parameter before tracing.
 """
 from __future__ import annotations
 
