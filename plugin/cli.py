@@ -165,7 +165,8 @@ def parser() -> argparse.ArgumentParser:
                    help="Mitsuba variant, as mitsuba -m (a JIT one: llvm_ad_rgb (default), "
                         "llvm_ad_spectral, llvm_ad_mono, cuda_...)")
     r.add_argument("-t", "--threads", type=_int_at_least(1), default=None,
-                   help="CPU threads of Dr.Jit's LLVM backend, as mitsuba -t (default: all)")
+                   help="CPU threads of Dr.Jit's LLVM backend while rendering, as mitsuba "
+                        "-t (default: all)")
     r.add_argument("-s", "--sensor", type=_int_at_least(0), default=0,
                    help="index of the scene's sensor to render, as mitsuba -s (default 0)")
     r.add_argument("--center", type=_center, default=None,
@@ -371,10 +372,6 @@ def _render_command(args) -> int:
         if problem:
             print(f"apit: argument -m/--variant: {problem}", file=sys.stderr)
             return 2
-    if args.threads is not None:
-        import drjit as dr
-
-        dr.set_thread_count(args.threads)
     xml = scenes.scene_path(args.scene)
     resizable = args.scene in scenes.SCENES or (
         xml is not None and xml.is_file() and scenes.accepts_parameters(xml, ["resx", "resy"]))
@@ -400,7 +397,8 @@ def _render_command(args) -> int:
             center=args.center, film=args.film, specialize=args.specialize,
             compare_full_kernel=not args.no_full_kernel, progress=not args.quiet,
             rr_depth=args.rr_depth, mis=args.mis, tessellate=args.tessellate,
-            defines=dict(args.defines), loop=args.loop, sensor=args.sensor)
+            defines=dict(args.defines), loop=args.loop, sensor=args.sensor,
+            threads=args.threads)
     except KeyboardInterrupt:
         print("apit: interrupted", file=sys.stderr)
         return 130

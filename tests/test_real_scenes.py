@@ -329,14 +329,14 @@ def test_wrapped_errors_print_their_cause_not_see_above():
     assert line == "shape 'x': origins has 8 rays but directions has 1"
 
 
-def test_cli_sensor_threads_and_bad_sensor_index(tmp_path, capsys):
-    """``-s 1`` renders the second sensor (its own film size), ``-t 1`` is accepted, and a
-    sensor index past the last is one line naming the count."""
+def test_cli_sensor_and_bad_sensor_index(tmp_path, capsys):
+    """``-s 1`` renders the second sensor (its own film size), and a sensor index past the
+    last is one line naming the count."""
     xml = write(tmp_path, "s.xml", camera(w=6, h=4) + camera(w=5, h=3) +
                 '<shape type="cube"><transform name="to_world"><translate z="-2"/></transform>'
                 '</shape><emitter type="constant"/>')
     out = tmp_path / "s.exr"
-    assert cli_main(["render", str(xml), "-s", "1", "-t", "1", "--spp", "1", "--quiet",
+    assert cli_main(["render", str(xml), "-s", "1", "--spp", "1", "--quiet",
                      "--backend", "apit", "--resolution", "8", "--no-full-kernel",
                      "-o", str(out)]) == 0
     assert json.loads(out.with_suffix(".json").read_text())["film"] == [5, 3]
@@ -344,6 +344,34 @@ def test_cli_sensor_threads_and_bad_sensor_index(tmp_path, capsys):
     assert cli_main(["render", str(xml), "-s", "2", "--quiet", "-o", str(out)]) == 1
     err = capsys.readouterr().err
     assert "2 sensor(s)" in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_threads_one_with_a_bitmap_and_restored(tmp_path):
+    """``-t 1`` on a scene with an environment map (a bitmap Mitsuba reads): it renders
+    (a one-thread pool set before loading made Mitsuba's bitmap I/O wait forever) and
+    equals the render with every thread; in-process the thread count is restored."""
+    import drjit as dr
+
+    tex = tmp_path / "sky.exr"
+    mi.Bitmap(np.full((4, 8, 3), 0.4, np.float32)).write(str(tex))
+    xml = write(tmp_path, "t.xml", camera(w=6, h=4) +
+                '<shape type="cube"><transform name="to_world"><translate z="-2"/></transform>'
+                f'</shape><emitter type="envmap"><string name="filename" value="{tex}"/>'
+                '</emitter>')
+    imgs = []
+    for extra in (["-t", "1"], []):
+        out = tmp_path / f"t{len(extra)}.exr"
+        r = subprocess.run([sys.executable, "-m", "apit_mitsuba.cli", "render", str(xml),
+                            *extra, "--spp", "2", "--backend", "apit", "--resolution", "8",
+                            "--quiet", "--no-full-kernel", "-o", str(out)],
+                           capture_output=True, text=True, cwd=ROOT, timeout=180)
+        assert r.returncode == 0, r.stderr
+        imgs.append(read_image(out))
+    assert imgs[0].mean() > 0.05 and np.allclose(imgs[0], imgs[1], atol=1e-5)
+    before = dr.thread_count()
+    assert cli_main(["render", str(xml), "-t", "1", "--spp", "1", "--backend", "mitsuba",
+                     "--quiet", "--no-full-kernel", "-o", str(tmp_path / "in.exr")]) == 0
+    assert dr.thread_count() == before
 
 
 # --------------------------------------------------------------------------------------

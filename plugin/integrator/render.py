@@ -287,7 +287,7 @@ def render_to_files(scene: str, out: str | Path, backend: str | None = None,
                     loaded_scene: mi.Scene | None = None, rr_depth: int | None = None,
                     mis: bool | None = None, tessellate: float | None = None,
                     defines: dict | None = None, loop: str | None = None,
-                    sensor: int = 0) -> dict:
+                    sensor: int = 0, threads: int | None = None) -> dict:
     """Render and write ``OUT.exr``, ``OUT.png`` and ``OUT.json``; returns the JSON dict
     (plus the image under the key ``"_image"``, not written to the JSON).
 
@@ -296,7 +296,9 @@ def render_to_files(scene: str, out: str | Path, backend: str | None = None,
     ``max_depth``, ``-D max_depth=3`` included) and ``spp`` from its sampler
     (:func:`resolve_settings`), else from :data:`RENDER_DEFAULTS`. ``tessellate`` turns
     analytic shapes into meshes first (:mod:`apit_mitsuba.intersection.tessellate`);
-    ``sensor`` is the index of the scene's sensor to render (``-s``). The scene is checked
+    ``sensor`` is the index of the scene's sensor to render (``-s``); ``threads`` the
+    number of Dr.Jit CPU threads while the structure is built and the frames render
+    (``-t``; :func:`dr_threads`). The scene is checked
     (:func:`.plan.plan_scene`) before anything renders, so an unsupported element is one
     :class:`~.shapes.SceneElementError` naming it. Rays that reached the A-PIT walk's step
     cap are counted (``capped_rays``) and warned about."""
@@ -343,6 +345,41 @@ def render_to_files(scene: str, out: str | Path, backend: str | None = None,
         center = sensor_position(sc, sensor)
     integ = make_integrator(backend, resolution, max_depth, fresnel, split_depth, center,
                             specialize, loop=loop, rr_depth=rr_depth, mis=mis)
+    with dr_threads(threads):
+        return _render_files(sc, integ, scene, out, st, spp_per_frame, seed, sensor, progress,
+                             compare_full_kernel, load_ms, defines, file_settings)
+
+
+class dr_threads:
+    """Context: Dr.Jit's CPU thread pool has ``count`` threads inside, its old size after
+    (None: unchanged). Set after the scene is loaded, not before: with a pool of one
+    thread, Mitsuba 3.9.1's bitmap reading and writing (an envmap, a texture) waits
+    forever, while rendering works."""
+
+    def __init__(self, count: int | None):
+        self.count = count
+
+    def __enter__(self):
+        self.old = dr.thread_count()
+        if self.count is not None:
+            if int(self.count) < 1:
+                raise ValueError(f"threads must be >= 1, got {self.count}")
+            dr.set_thread_count(int(self.count))
+        return self
+
+    def __exit__(self, *exc):
+        if self.count is not None:
+            dr.set_thread_count(self.old)
+        return False
+
+
+def _render_files(sc, integ, scene, out, st, spp_per_frame, seed, sensor, progress,
+                  compare_full_kernel, load_ms, defines, file_settings) -> dict:
+    """:func:`render_to_files` after loading: render, write, report."""
+    backend, resolution, max_depth, rr_depth = (st["backend"], st["resolution"],
+                                                st["max_depth"], st["rr_depth"])
+    fresnel, split_depth, mis, loop = st["fresnel"], st["split_depth"], st["mis"], st["loop"]
+    tessellate, specialize, spp = st["tessellate"], st["specialize"], st["spp"]
     # Errors about the scene here, before any render; the structure is built here too, so
     # its time is this call's (render_progressive then reuses it).
     build_ms = prepare_timed(integ, sc)
