@@ -126,7 +126,7 @@ def counters_of(inner, query, ray, active, light) -> dict:
     if query == "closest":
         ray_np = mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T))
         t_np = mi.Float(t)
-        cnt = B._merge_hits(inner._routed(ray_np, t_np, lambda a, tm: a.intersect(
+        cnt = B._merge_hits(inner._routed(ray_np.o, ray_np.d, t_np, lambda a, tm: a.intersect(
             ray_np.o, ray_np.d, tm, counters=True))).counters
     else:
         cnt = accel.occluded_counted(o, d, t)[1]

@@ -159,7 +159,10 @@ def scene_triangles(scene: mi.Scene, parts: list | None = None) -> dict:
         prim_local.append(np.arange(len(f), dtype=np.uint32))
         offset += len(v)
     if not faces or offset == 0:
-        raise BackendError("the scene has no shapes to build an intersection structure from")
+        # No triangle at all (an environment map alone): every ray misses, as in Mitsuba.
+        return {"vertices": np.zeros((0, 3), np.float32), "faces": np.zeros((0, 3), np.int32),
+                "prim_part": np.zeros(0, np.uint32), "prim_local": np.zeros(0, np.uint32),
+                "parts": parts}
     return {
         "vertices": np.concatenate(verts),
         "faces": np.concatenate(faces).astype(np.int32),
@@ -269,6 +272,35 @@ def _core_build(method: str, **options) -> Callable:
     return build
 
 
+#: The "structure" of a scene without triangles (an environment map alone): no build, every
+#: ray misses and no shadow ray is blocked, as with Mitsuba's own (empty) accelerator.
+_NO_GEOMETRY = object()
+
+
+def _rays(ray: mi.Ray3f, active):
+    """``(origins, directions, tmax, active)`` of ``ray``, all as wide as the widest.
+
+    Sensors may give one value for all rays (an orthographic camera's direction, a
+    perspective camera's ``maxt``: Dr.Jit width 1); the core wants one entry per ray. Widened
+    by ``dr.select``, which keeps the sign of a zero component (``x + 0`` would turn
+    ``-0`` into ``+0`` and flip ``1 / d``). Inactive lanes get ``tmax = 0``, an empty
+    interval: the walk stops before its first frustum.
+    """
+    active = mi.Bool(active)
+    width = max(dr.width(ray.o), dr.width(ray.d), dr.width(ray.maxt), dr.width(active))
+    full = dr.full(mi.Bool, True, width)
+    o = dr.select(full, ray.o, ray.o)
+    d = dr.select(full, ray.d, ray.d)
+    return o, d, dr.select(active & full, ray.maxt, 0.0), active
+
+
+def _misses(width: int) -> mi.PreliminaryIntersection3f:
+    """``width`` preliminary intersections that hit nothing."""
+    pi = dr.zeros(mi.PreliminaryIntersection3f, width)
+    pi.t = dr.full(mi.Float, dr.inf, width)
+    return pi
+
+
 class StructureBackend(IntersectionBackend):
     """A backend whose structure is built from the scene's world-space triangles.
 
@@ -322,13 +354,16 @@ class StructureBackend(IntersectionBackend):
         tris = scene_triangles(scene, parts)
         center = self.center if self.center is not None else sensor_position(scene)
         t0 = time.perf_counter()
-        accel = self._build_fn(tris["vertices"], tris["faces"], center, self.resolution)
+        if len(tris["faces"]):
+            accel = self._build_fn(tris["vertices"], tris["faces"], center, self.resolution)
+        else:
+            accel = _NO_GEOMETRY
         dr.eval()
         dr.sync_thread()
         self._build_ms = (time.perf_counter() - t0) * 1e3
         self._accel = accel
         self._counted = hasattr(accel, "occluded_counted")
-        parts = tris["parts"]
+        parts = tris["parts"] or []
         # Per part: the mesh that shades the hit, its instance (null for top-level meshes)
         # and its index inside the shape group, as an Embree hit reports them.
         self._part_shape = dr.reinterpret_array(mi.ShapePtr, mi.UInt32(
@@ -345,11 +380,14 @@ class StructureBackend(IntersectionBackend):
         self._instances = sum(p.instance is not None for p in parts)
         self._center_used = np.asarray(center, np.float64)
         # The lights' structures do not depend on the observer: a camera that moved keeps them.
-        if self._key is None or self._key[:2] != key[:2] or self._key[3] != key[3]:
+        if accel is _NO_GEOMETRY:
+            self._lights, self._mirrors = [], []
+        elif self._key is None or self._key[:2] != key[:2] or self._key[3] != key[3]:
             self._build_lights(scene, tris)
         else:
             self._lights = [(e, p, a, 0.0) for e, p, a, _ in self._lights]
-        self._build_mirrors(tris, center)
+        if accel is not _NO_GEOMETRY:
+            self._build_mirrors(tris, center)
         self._key = key
         self._kept = [(p.mesh.vertex_positions_buffer(), p.mesh.faces_buffer()) for p in parts]
         self.builds += 1
@@ -393,7 +431,7 @@ class StructureBackend(IntersectionBackend):
             dr.sync_thread()
             self._mirrors.append((image, accel, (time.perf_counter() - t0) * 1e3))
 
-    def _routed(self, ray, tmax, query):
+    def _routed(self, o, d, tmax, query):
         """``query(accel, tmax)`` for every structure, each on the rays routed to it: rays whose
         line passes through a mirror image of the observer (within 1e-3 rad, leaving it) go to
         that image's structure, the others to the observer's. The answer does not depend on
@@ -403,10 +441,10 @@ class StructureBackend(IntersectionBackend):
         rest = dr.full(mi.Bool, True, dr.width(tmax))
         out = []
         for image, accel, _ in self._mirrors:
-            q = ray.o - mi.Point3f(*(float(x) for x in image))
-            along = dr.dot(q, ray.d)
-            perp2 = dr.squared_norm(q) * dr.squared_norm(ray.d) - dr.square(along)
-            mine = rest & (along > 0) & (perp2 <= ROUTE_SIN2 * dr.squared_norm(q) * dr.squared_norm(ray.d))
+            q = o - mi.Point3f(*(float(x) for x in image))
+            along = dr.dot(q, d)
+            perp2 = dr.squared_norm(q) * dr.squared_norm(d) - dr.square(along)
+            mine = rest & (along > 0) & (perp2 <= ROUTE_SIN2 * dr.squared_norm(q) * dr.squared_norm(d))
             rest &= ~mine
             out.append((mine, query(accel, dr.select(mine, tmax, 0.0))))
         out.append((rest, query(self._accel, dr.select(rest, tmax, 0.0))))
@@ -463,24 +501,25 @@ class StructureBackend(IntersectionBackend):
 
     def intersect(self, scene, ray, active, coherent=False):
         self._require()
-        active = mi.Bool(active)
-        # Inactive lanes get an empty interval: the walk stops before its first frustum.
-        tmax = dr.select(active, ray.maxt, 0.0)
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return _misses(dr.width(tmax))
         kw = self._query_kw(coherent)
         # Coherent rays are the camera's: they pass through the observer, not an image.
-        parts = (self._routed(ray, tmax, lambda a, tm: a.intersect(ray.o, ray.d, tm, **kw))
-                 if not coherent else [(None, self._accel.intersect(ray.o, ray.d, tmax, **kw))])
+        parts = (self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw))
+                 if not coherent else [(None, self._accel.intersect(o, d, tmax, **kw))])
         return self._preliminary(scene, _merge_hits(parts), active)
 
     def intersect_cost(self, scene, ray, active, coherent=False):
         self._require()
         if not self._counted:
             return super().intersect_cost(scene, ray, active, coherent)
-        active = mi.Bool(active)
-        tmax = dr.select(active, ray.maxt, 0.0)
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return _misses(dr.width(tmax)), mi.UInt32(0)
         kw = self._query_kw(coherent)
-        hits = _merge_hits(self._routed(ray, tmax, lambda a, tm: a.intersect(
-            ray.o, ray.d, tm, counters=True, **kw)))
+        hits = _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(
+            o, d, tm, counters=True, **kw)))
         cost = mi.UInt32(hits.counters["frusta"]) + mi.UInt32(hits.counters["fragments"])
         return self._preliminary(scene, hits, active), dr.select(active, cost, 0)
 
@@ -505,19 +544,21 @@ class StructureBackend(IntersectionBackend):
 
     def occluded(self, scene, ray, active, light=None):
         self._require()
-        active = mi.Bool(active)
-        tmax = dr.select(active, ray.maxt, 0.0)
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return mi.Bool(False)
         accel = self._for_light(light)
-        return active & mi.Bool(accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))
+        return active & mi.Bool(accel.occluded(o, d, tmax, **self._query_kw()))
 
     def occluded_cost(self, scene, ray, active, light=None):
         self._require()
         if not self._counted:
             return super().occluded_cost(scene, ray, active, light)
-        active = mi.Bool(active)
-        tmax = dr.select(active, ray.maxt, 0.0)
+        o, d, tmax, active = _rays(ray, active)
+        if self._accel is _NO_GEOMETRY:
+            return mi.Bool(False), mi.UInt32(0)
         accel = self._for_light(light)
-        occ, cnt = accel.occluded_counted(ray.o, ray.d, tmax, **self._query_kw())
+        occ, cnt = accel.occluded_counted(o, d, tmax, **self._query_kw())
         cost = mi.UInt32(cnt["frusta"]) + mi.UInt32(cnt["fragments"])
         return active & mi.Bool(occ), dr.select(active, cost, 0)
 
@@ -533,6 +574,9 @@ class StructureBackend(IntersectionBackend):
     def stats(self):
         if self._accel is None:
             return {}
+        if self._accel is _NO_GEOMETRY:
+            return {"triangles": 0, "instanced_meshes": 0, "resolution": self.resolution,
+                    "builds": self.builds}
         out = {"triangles": int(self._triangles), "instanced_meshes": int(self._instances),
                "resolution": self.resolution,
                "center": [float(c) for c in self._center_used], "builds": self.builds}
