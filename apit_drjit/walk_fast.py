@@ -268,20 +268,9 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                 # The pixel of the direct path's finer grid where the stretch starts, and
                 # whether the stretch stays inside it to the end (else: the tree).
                 pl = data.pixel_lists
-                nd = pl.resolution
-                xs, ys, zs = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0), dr.fma(t_in, zd, z0)
-                inv_s = dr.rcp(zs)
-                fi = pixel_index_1d(xs * inv_s, nd)
-                fj = pixel_index_1d(ys * inv_s, nd)
-                fu0, fu1 = pixel_bounds(fi, nd)
-                fv0, fv1 = pixel_bounds(fj, nd)
-                inside = T.Bool(True)
-                for value in pixel_planes(xs, ys, zs, fu0, fu1, fv0, fv1):
-                    inside = inside & (value >= 0)
-                t_fine, _ = frustum_exit(fu0, fu1, fv0, fv1, t_in, x0, y0, z0, xd, yd, zd)
+                fine, inside, t_fine = direct_pixel(pl.resolution, f, t_in, x0, y0, z0, xd, yd, zd)
                 straight = enter & reaches_end(t_exit) & inside & reaches_end(t_fine)
                 tree = enter & ~straight
-                fine = (f * nd + fj) * nd + fi
                 if any_hit:
                     # The list whose stop rule leaves fewer fragments to examine: A examines
                     # those with wmin <= hi, B those with wmax >= lo.
@@ -425,6 +414,24 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     return first
 
 
+def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
+    """The direct grid's pixel (``nd`` per side, global index) holding the ray at ``t_in``
+    (face ``f``, the ray in its local coordinates), whether the ray is inside it there by that
+    pixel's own planes (and in front of the centre), and the parameter where it leaves it
+    (:func:`.walk.frustum_exit`): the stretch ``[t_in, t_leave)`` lies in that pixel."""
+    xs, ys, zs = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0), dr.fma(t_in, zd, z0)
+    inv_s = dr.rcp(zs)
+    fi = pixel_index_1d(xs * inv_s, nd)
+    fj = pixel_index_1d(ys * inv_s, nd)
+    u0, u1 = pixel_bounds(fi, nd)
+    v0, v1 = pixel_bounds(fj, nd)
+    inside = zs > 0
+    for value in pixel_planes(xs, ys, zs, u0, u1, v0, v1):
+        inside = inside & (value >= 0)
+    t_leave, _ = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
+    return (f * nd + fj) * nd + fi, inside, t_leave
+
+
 @dataclass
 class ScanState:
     """The direct path's loop state (:func:`direct_first`), one lane per ray: the fine
@@ -456,19 +463,9 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     x0, y0, z0 = to_face(st.q0, f)
     xd, yd, zd = to_face(st.d, f)
     t_in = T.Float(st.t_start)
-    xs, ys, zs = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0), dr.fma(t_in, zd, z0)
-    inv_s = dr.rcp(zs)
-    fi = pixel_index_1d(xs * inv_s, nd)
-    fj = pixel_index_1d(ys * inv_s, nd)
-    u0, u1 = pixel_bounds(fi, nd)
-    v0, v1 = pixel_bounds(fj, nd)
-    inside = zs > 0
-    for value in pixel_planes(xs, ys, zs, u0, u1, v0, v1):
-        inside = inside & (value >= 0)
-    t_fine, _ = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
+    fine, inside, t_fine = direct_pixel(nd, f, t_in, x0, y0, z0, xd, yd, zd)
     reach = (t_fine >= st.best_t) | (st.pending_jump & (t_fine >= st.tb0) & (st.tb1 >= st.best_t))
     taken = st.active & inside & reach
-    fine = (f * nd + fj) * nd + fi
     off = dr.gather(T.UInt32, pl.offset, fine, taken)
     cnt = dr.gather(T.UInt32, pl.count, fine, taken)
     lo, hi = depth_interval(data, t_in, t_fine, st.best_t, z0, zd)

@@ -9,7 +9,7 @@ and 100,000 rays per set (the ray sets of ``bench_queries.py``), with and withou
 the packet's maximum, their ratio (the lane utilisation), and the wall time per
 iteration-lane. Writes ``reports/profile_fast.json`` / ``.md``.
 
-    .venv/bin/python experiments/profile_fast.py [--mesh bunny] [--width 16]
+    .venv/bin/python experiments/profile_fast.py [--mesh bunny] [--width W]
 """
 from __future__ import annotations
 
@@ -33,8 +33,13 @@ def main(argv=None):
     ap.add_argument("--mesh", default="bunny")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--rays", type=int, default=100_000)
-    ap.add_argument("--width", type=int, default=16, help="SIMD packet width assumed")
+    ap.add_argument("--width", type=int, default=None,
+                    help="SIMD packet width (default: the one Dr.Jit runs with, "
+                         "apit_drjit.variant.packet_width())")
     args = ap.parse_args(argv)
+    from apit_drjit.variant import packet_width
+    args.width_source = "as given" if args.width else "detected: Dr.Jit's LLVM vector width"
+    args.width = args.width or packet_width()
     mi.set_variant(ad.mitsuba_variant())
     V, F, info = meshes.mesh_in_box(args.mesh)
     acc = ad.build(V, F, info["center"], args.resolution, "fast")
@@ -66,7 +71,7 @@ def main(argv=None):
     (REPORTS / "profile_fast.json").write_text(json.dumps(dict(meta=meta, args=vars(args), rows=rows), indent=1))
     L = ["# Where the `fast` method's time goes", "",
          f"{machine_line(meta)}. `experiments/profile_fast.py`: {args.mesh} box, N = "
-         f"{args.resolution}, {args.rays:,} rays per set, packets of {args.width} lanes assumed. "
+         f"{args.resolution}, {args.rays:,} rays per set, packets of {args.width} lanes ({args.width_source}). "
          + " ".join(__doc__.split("\n\n")[1].split()), "",
          "| rays | order | iterations / ray | packet max (mean) | lane utilisation | ms | ns per packet-iteration and lane | Mrays/s |",
          "|---|---|---:|---:|---:|---:|---:|---:|"]
