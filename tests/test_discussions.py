@@ -98,7 +98,7 @@ def test_accuracy_discussion_follows_the_json(tmp_path):
 
     out = markdown_only("accuracy.py", ["accuracy.json"], tmp_path, edit)
     disc = (out / "accuracy_discussion.md").read_text()
-    line = next(x for x in disc.splitlines() if x.startswith("- armadillo, *A-Buffer resolution*"))
+    line = next(x for x in disc.splitlines() if x.startswith("- armadillo `apit`, *A-Buffer resolution*"))
     assert "fastest at N = 256" in line and " / 50 ms" in line
 
 
