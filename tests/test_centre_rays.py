@@ -174,7 +174,7 @@ def test_mirror_image_structure_answers_reflections_like_embree():
     ray = si.spawn_ray(si.to_world(wo))
     n = int(np.count_nonzero(np.array(mirror)))
     assert n > 200, "the test needs reflections"
-    image, _, _ = be._mirrors[0]
+    image = be._mirrors[0][0]
     routed = be._routed(ray.o, ray.d, dr.select(mirror, ray.maxt, 0.0), lambda a, tm: tm)
     assert int(np.count_nonzero(np.array(routed[0][0]) & np.array(mirror))) > 0.9 * n
     ref = scene.ray_intersect_preliminary(ray, active=mirror)

@@ -323,7 +323,7 @@ class StructureBackend(IntersectionBackend):
         #: reflection of a camera ray in it passes through that point, so it takes the direct
         #: path there. Closest-hit rays are routed to it by their line (see :meth:`intersect`).
         self.mirror_centres = bool(mirror_centres)
-        self._mirrors = []  # [(centre, accel, build_ms)]
+        self._mirrors = []  # [(centre, accel, build_ms, centre as opaque Point3f)]
         #: Pixels per cube-face side of the structures centred on the scene's delta-position
         #: lights (point, spot, projector); None: no light-centred structures, every shadow
         #: ray goes to the observer's.
@@ -429,7 +429,9 @@ class StructureBackend(IntersectionBackend):
             accel = self._build_fn(tris["vertices"], tris["faces"], image, self.resolution)
             dr.eval()
             dr.sync_thread()
-            self._mirrors.append((image, accel, (time.perf_counter() - t0) * 1e3))
+            # Opaque: a literal would compile a new render kernel for every camera position.
+            image_o = mi.Point3f(*(dr.opaque(mi.Float, float(x)) for x in image))
+            self._mirrors.append((image, accel, (time.perf_counter() - t0) * 1e3, image_o))
 
     def _routed(self, o, d, tmax, query):
         """``query(accel, tmax)`` for every structure, each on the rays routed to it: rays whose
@@ -440,8 +442,8 @@ class StructureBackend(IntersectionBackend):
             return [(None, query(self._accel, tmax))]
         rest = dr.full(mi.Bool, True, dr.width(tmax))
         out = []
-        for image, accel, _ in self._mirrors:
-            q = o - mi.Point3f(*(float(x) for x in image))
+        for _, accel, _, image_o in self._mirrors:
+            q = o - image_o
             along = dr.dot(q, d)
             perp2 = dr.squared_norm(q) * dr.squared_norm(d) - dr.square(along)
             mine = rest & (along > 0) & (perp2 <= ROUTE_SIN2 * dr.squared_norm(q) * dr.squared_norm(d))
@@ -568,7 +570,7 @@ class StructureBackend(IntersectionBackend):
     def build_ms(self):
         """The last build: the observer's structure, every light's and every mirror image's."""
         return (self._build_ms + sum(b for *_, b in self._lights)
-                + sum(b for *_, b in self._mirrors))
+                + sum(m[2] for m in self._mirrors))
 
     @property
     def stats(self):
@@ -591,7 +593,7 @@ class StructureBackend(IntersectionBackend):
         if self._mirrors:
             out["mirror_images"] = [{"position": [float(x) for x in c], "build_ms": float(b),
                                      "fragments": int(accel.stats.get("fragments", 0))}
-                                    for c, accel, b in self._mirrors]
+                                    for c, accel, b, _ in self._mirrors]
         return out
 
 
