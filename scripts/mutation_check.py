@@ -92,12 +92,28 @@ MUTATIONS = [
     Mutation(
         "backend leaks every 7th shadow ray",
         [("plugin/intersection/backends.py",
-          "return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))",
-          "return active & mi.Bool(self._accel.occluded(ray.o, ray.d, tmax, **self._query_kw()))"
+          "return active & mi.Bool(accel.occluded(o, d, tmax, **self._query_kw()))",
+          "return active & mi.Bool(accel.occluded(o, d, tmax, **self._query_kw()))"
           " & (dr.arange(mi.UInt32, dr.width(tmax)) % 7 != 3)")],
         ["tests/test_plugin_backends.py", "-k", "shadow"],
         "test_plugin_backends::test_shadow_rays_match_embree (the classifier must call a "
         "leaked shadow ray unexplained)"),
+    Mutation(
+        "direct path scans half of each fine pixel's list",
+        [("apit_drjit/walk_fast.py", "s0 = ScanState(taken, b0, b0 + cnt,",
+          "s0 = ScanState(taken, b0, b0 + cnt // 2,")],
+        ["tests/test_centre_rays.py", "-k", "direct"],
+        "test_centre_rays::test_direct_path_* (camera rays and rays aimed at the centre "
+        "against the float64 brute force)"),
+    Mutation(
+        "light-centred structures cut shadow rays 10 % short",
+        [("plugin/intersection/backends.py",
+          "return active & mi.Bool(accel.occluded(o, d, tmax, **self._query_kw()))",
+          "return active & mi.Bool(accel.occluded(o, d, tmax * (0.9 if accel is not self._accel"
+          " else 1.0), **self._query_kw()))")],
+        ["tests/test_centre_rays.py", "-k", "shadow"],
+        "test_centre_rays::test_shadow_rays_to_each_delta_light_match_embree (spawn_ray_to "
+        "rays against scene.ray_test, every difference classified)"),
     Mutation(
         "10x looser differing-pixel threshold",
         [("plugin/comparison/image_metrics.py", "TOLERANCE, RTOL = 1e-4, 1e-3",
