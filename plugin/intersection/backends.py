@@ -506,11 +506,16 @@ class StructureBackend(IntersectionBackend):
         o, d, tmax, active = _rays(ray, active)
         if self._accel is _NO_GEOMETRY:
             return _misses(dr.width(tmax))
-        kw = self._query_kw(coherent)
-        # Coherent rays are the camera's: they pass through the observer, not an image.
-        parts = (self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw))
-                 if not coherent else [(None, self._accel.intersect(o, d, tmax, **kw))])
-        return self._preliminary(scene, _merge_hits(parts), active)
+        return self._preliminary(scene, self._closest(o, d, tmax, coherent), active)
+
+    def _closest(self, o, d, tmax, coherent, **kw):
+        """The structures' closest hits of the rays, each routed (:meth:`_routed`) but
+        coherent ones: those are the camera's, which pass through the observer, not an
+        image. ``kw``: further arguments of ``Accel.intersect`` (``counters``)."""
+        kw.update(self._query_kw(coherent))
+        if coherent:
+            return self._accel.intersect(o, d, tmax, **kw)
+        return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw)))
 
     def intersect_cost(self, scene, ray, active, coherent=False):
         self._require()
@@ -519,9 +524,7 @@ class StructureBackend(IntersectionBackend):
         o, d, tmax, active = _rays(ray, active)
         if self._accel is _NO_GEOMETRY:
             return _misses(dr.width(tmax)), mi.UInt32(0)
-        kw = self._query_kw(coherent)
-        hits = _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(
-            o, d, tm, counters=True, **kw)))
+        hits = self._closest(o, d, tmax, coherent, counters=True)
         cost = mi.UInt32(hits.counters["frusta"]) + mi.UInt32(hits.counters["fragments"])
         return self._preliminary(scene, hits, active), dr.select(active, cost, 0)
 
