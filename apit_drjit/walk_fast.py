@@ -44,7 +44,10 @@ also stays inside one pixel of the structure's finer direct grid
 depth, with the node lists' stop rules: closest hit nearest-first along the ray (A when
 depth grows along it, B when it falls), any hit by the list whose stop rule leaves fewer.
 No later frustum can hold a hit, and every fragment overlapping the ray's depth range is
-examined, so the answer is the walk's.
+examined, so the answer is the walk's. A ray whose whole remaining stretch already lies in one
+fine pixel at its start (a camera ray; a shadow ray aimed at the centre) is answered this way
+before the walk, in a loop of its own (:func:`direct_first`); the walk scans a ray's last pixel
+the same way when it gets there.
 
 Lane refill (``query_fast(..., lanes=...)``, :func:`_refill`; ``Accel.intersect(...,
 refill=True)``) runs the same loop with lanes that take the next ray of a shared queue when
