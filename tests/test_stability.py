@@ -90,8 +90,9 @@ def test_depth_boundary_plate_detects_a_depth_filter_one_ulp_too_tight():
     """The case above can fail (pit; the A-Buffer has no depth filter): with the depth
     intervals shrunk by one float32 ulp
     (pad_w_rel = -1.2e-7, pad_w_abs_rel = 0) the tree's depth filter drops the hits. (Zero
-    padding still passes: the ray's and the fragment's depth are rounded consistently here;
-    the default margin, 1e-5 relative plus 1e-6 of the extent, is kept as headroom.)"""
+    padding still passes here: these rays cross pixel boundaries, and the neighbouring
+    pixel's fragment holds the hit. ``tests/test_depth_margins.py`` has the rays that no
+    neighbour rescues, where zero padding fails.)"""
     rows = sc.depth_boundary_plate("pit", True, pad_w_rel=-1.2e-7, pad_w_abs_rel=0.0)
     leaks = int(re.search(r": (\d+) leaks", rows[0]["measured"]).group(1))
     assert not rows[0]["passed"] and leaks > 100, rows[0]["measured"]
