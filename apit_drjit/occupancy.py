@@ -13,11 +13,21 @@ ray segment inside the gap skips the tile.
 Slice of depth ``w`` in a tile: ``x(w) = (w - lo) * 32 / max(hi - lo, tiny)``,
 ``b = clamp(floor(x), 0, 31)`` (depth: view-space z along the face's major axis, world
 units). Invariant (what makes skipping exact): a fragment ``[wmin, wmax]`` sets the bits
-``floor(x(wmin) - 1/256) .. floor(x(wmax) + 1/256)`` (clamped), a ray segment with depth
-range ``[wa, wb]`` asks for the bits ``b(wa) .. b(wb)``, and the tile is empty for it when
-``wb < lo`` or ``wa > hi`` or no asked bit is set. Since ``x`` is monotone in ``w`` and its
-rounding (float32, ~1e-6 slices) is far below the 1/256 margin, an overlap of intervals
-always shares a bit. Empty tiles have ``lo = inf, hi = -inf``.
+``b(wmin) .. b(wmax)``, a ray segment with depth range ``[wa, wb]`` asks for the bits
+``b(wa) .. b(wb)``, and the tile is empty for it when ``wb < lo`` or ``wa > hi`` or no asked
+bit is set. An overlap of the two intervals always shares a bit, exactly, with no margin: both
+sides compute ``b`` by the same function (:func:`_slice` of :func:`slice_coordinate`) of the
+same float32 ``(w, lo, hi)`` (the tile's own ``lo, hi``, gathered from the same arrays), and
+every step of it (``w - lo``, the product with the same positive factor ``32 / max(hi - lo,
+tiny)``, finite for any tile of finite range, ``floor``, the clamp; IEEE rounding is monotone)
+is non-decreasing in ``w``. So if
+the intervals overlap, ``w* = max(wa, wmin)`` lies in both, and ``b(w*)`` lies between
+``b(wa)`` and ``b(wb)`` and between ``b(wmin)`` and ``b(wmax)``. Infinite ray ends (a
+segment running to ``t = inf``) give ``x = +-inf``, clamped to slice 31 or 0, the same
+monotone order. (A margin of 1/256 slice on the build side used to widen the fragment's
+bits; it could not change an answer and was removed, issue 17. What does break skipping is
+build and query computing ``b`` differently: ``tests/test_depth_margins.py`` checks touching
+intervals against the exact overlap.) Empty tiles have ``lo = inf, hi = -inf``.
 
 Layout: per level ``l``, at ``level_offset[l]``, tile ``(f, tj, ti)`` at
 ``level_offset[l] + (f * m_l + tj) * m_l + ti`` with ``m_l = ceil(N / 2^l)`` tiles per face
@@ -34,8 +44,6 @@ from .variant import types
 
 T = types()
 BINS = 32
-#: Slices of margin on the build side (see the invariant in the module docstring).
-MARGIN = 1.0 / 256
 TINY = 1e-30
 
 
@@ -109,8 +117,10 @@ def build_occupancy(frag_pixel, wmin, wmax, n: int, top: int | None = None) -> O
         for tile in tiles:
             tlo = dr.gather(T.Float, lo, tile)
             thi = dr.gather(T.Float, hi, tile)
-            b0 = _slice(slice_coordinate(wmin, tlo, thi) - MARGIN)
-            b1 = _slice(slice_coordinate(wmax, tlo, thi) + MARGIN)
+            # The query's own function of the same (w, tlo, thi): exact, no margin (see the
+            # invariant in the module docstring).
+            b0 = _slice(slice_coordinate(wmin, tlo, thi))
+            b1 = _slice(slice_coordinate(wmax, tlo, thi))
             dr.scatter_reduce(dr.ReduceOp.Or, masks, _bits(b0, b1), tile)
         dr.eval(masks)
     return Occupancy(lo, hi, masks, T.UInt32(offs), L, total * 12)
