@@ -64,18 +64,22 @@ MUTATIONS = [
         "depth padding zero at build and query",
         [("apit_drjit/accel.py", "pad_w_rel: float = 1e-5, pad_w_abs_rel: float = 1e-6,",
           "pad_w_rel: float = 0.0, pad_w_abs_rel: float = 0.0,")],
-        ["tests/test_stability.py", "-k", "depth"],
-        "the depth cases of test_stability (depth_boundary_plate: rays at constant depth meeting "
-        "a tilted plate at pixel boundaries). Survives: no input found where the padding "
-        "decides (the clipping is conservative, a ray's interval ends where the next pixel's "
-        "begins at the same float32 t, and the plate's hit moves to the neighbouring pixel "
-        "whose fragment holds it); the case fails only for padding shrunk by one ulp"),
+        ["tests/test_depth_margins.py", "-k", "depth_padding"],
+        "test_depth_margins::test_depth_padding_keeps_a_plate_hit_at_the_pixels_depth_extreme "
+        "(pit and fast, closest and any hit, vs the float64 and the float32 watertight brute "
+        "force): constant-depth rays crossing a nearly face-parallel plate within 2 float32 "
+        "spacings of a pixel's deepest or shallowest edge, starting in that pixel and heading "
+        "away from the edge, so that no neighbouring pixel rescues them; the corner rays' "
+        "rounding puts the pixel's depth extreme up to ~2 spacings inside the exact one"),
     Mutation(
-        "unpadded upper end of the depth intervals",
+        "fragment's upper and ray's lower depth end unpadded (whi >= lo without margin)",
         [("apit_drjit/fragments.py", 'wmax = r["zmax"] + pad', 'wmax = r["zmax"]'),
-         ("apit_drjit/walk.py", "return lo - pad, hi + pad", "return lo - pad, hi")],
-        ["tests/test_stability.py", "-k", "depth"],
-        "as above (survives for the same reason)"),
+         ("apit_drjit/walk.py", "return lo - pad, hi + pad", "return lo, hi + pad")],
+        ["tests/test_depth_margins.py", "-k", "depth_padding"],
+        "as above (its deep-edge rays, N16 plate). This replaces 'unpadded upper end of the "
+        "depth intervals' (wmax and the ray's hi unpadded), which cannot be caught by rounding: "
+        "each overlap test (wmin - pad <= hi, wmax >= lo - pad) still had one padded side, a "
+        "margin of 1e-5 relative against errors of ~2 float32 spacings (~2.4e-7)"),
     Mutation(
         "watertight test without its float64 fallback",
         [("apit_drjit/triangle.py", "zero = (uu == 0) | (vv == 0) | (ww == 0)",
@@ -84,11 +88,18 @@ MUTATIONS = [
         "test_accel_brute::test_watertight_fallback_decides_exact_float32_zeros: rays past "
         "edges whose float32 edge function cancels to exactly 0, vs the brute force"),
     Mutation(
-        "occupancy MARGIN = 0",
-        [("apit_drjit/occupancy.py", "MARGIN = 1.0 / 256", "MARGIN = 0.0")],
-        ["tests/test_accel_brute.py", "-k", "fast and N64 and (soup or sphere_inside)"],
-        "the fast method's brute-force tests (the margin is slack: build and query compute the "
-        "slice coordinate by the same monotone float32 function)"),
+        "occupancy build rounds the slice coordinate differently from the query",
+        [("apit_drjit/occupancy.py", "b0 = _slice(slice_coordinate(wmin, tlo, thi))",
+          "b0 = _slice((wmin - tlo) / dr.maximum(thi - tlo, TINY) * BINS)"),
+         ("apit_drjit/occupancy.py", "b1 = _slice(slice_coordinate(wmax, tlo, thi))",
+          "b1 = _slice((wmax - tlo) / dr.maximum(thi - tlo, TINY) * BINS)")],
+        ["tests/test_depth_margins.py", "-k", "occupancy"],
+        "test_depth_margins::test_occupancy_slices_of_touching_depth_intervals_share_a_bit "
+        "(touching depth intervals vs the exact overlap, point fragments alone in a pixel near "
+        "slice boundaries). This replaces 'occupancy MARGIN = 0': build and query compute the "
+        "slice by the same monotone float32 function of the same (w, tlo, thi), so an overlap "
+        "always shares a bit and the 1/256-slice margin could not change an answer; it was "
+        "removed (issue 17, the argument in apit_drjit/occupancy.py)"),
     Mutation(
         "backend leaks every 7th shadow ray",
         [("plugin/intersection/backends.py",
