@@ -2,8 +2,8 @@
 
 One symbolic Dr.Jit loop per query. Each iteration a lane may (1) step to the next
 frustum when its current one is exhausted, (2) take one step of the pre-order walk of
-that pixel's tree (``pit``; parent links, no stack), and (3) examine one fragment and
-run the watertight triangle test on it. Invariants:
+that pixel's tree (``pit``; :func:`.tree_walk.tree_move`, parent links, no stack), and (3)
+examine one fragment and run the watertight triangle test on it. Invariants:
 
 * The frusta visited partition the ray's parameter range ``[0, tmax)``: each starts
   where the previous one ended (``t_in = t_out``), and the crossing parameter of a plane
@@ -22,22 +22,29 @@ run the watertight triangle test on it. Invariants:
 
 Counters (frusta, nodes, fragments examined, triangle tests) exist only when asked for:
 without them the loop state and the kernel do not contain them.
+
+The steps here that the ``fast`` walk (:mod:`.walk_fast`) shares: :func:`start` (ray
+validity, near list, centre ball), :func:`frustum_exit`, :func:`depth_interval`,
+:func:`leave` (finish / centre-ball jump / step cap when a lane leaves a frustum or tile),
+:func:`cross_face` / :func:`next_face`, :func:`examine_candidate`, :func:`results`, and
+:class:`Counters`; the tree move is :mod:`.tree_walk`'s.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import drjit as dr
 
 from .cube import (dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
                    to_face)
+from .tree_walk import FROM_LEFT, FROM_PARENT, FROM_RIGHT, tree_move  # noqa: F401 (re-export)
 from .triangle import RaySetup, intersect_triangle, ray_setup
 from .variant import types
 
 T = types()
 INF = float("inf")
 NONE = 0xFFFFFFFF
-FROM_PARENT, FROM_LEFT, FROM_RIGHT = 0, 1, 2
 #: The walk's loop form is flat: every iteration takes one find step and then tests the
 #: candidate triangle of the lanes that have one. (A nested form, an inner loop finding each
 #: lane's next candidate, measured 1.7-2.5x slower for ``pit`` on rays from surfaces and
@@ -59,10 +66,12 @@ class Counters:
     fragments: object
     tests: object
 
-    @staticmethod
-    def zero(width: int) -> "Counters":
-        return Counters(dr.full(T.UInt32, 1, width), dr.zeros(T.UInt32, width),
-                        dr.zeros(T.UInt32, width), dr.zeros(T.UInt32, width))
+    @classmethod
+    def zero(cls, width: int):
+        """Counters of rays that have not moved: ``frusta`` is 1 (the first frustum), the
+        others 0 (a subclass's added counters too)."""
+        return cls(dr.full(T.UInt32, 1, width),
+                   *(dr.zeros(T.UInt32, width) for _ in fields(cls)[1:]))
 
 
 @dataclass
@@ -241,6 +250,50 @@ def next_face(st: Start, n: int, f, m, jump, t_exit):
     return nf, ci, cj, x0, y0, z0, xd, yd, zd
 
 
+class Leave(NamedTuple):
+    """What :func:`leave` decides for lanes leaving a frustum or tile at ``t_exit``."""
+    jump: object     #: the ray crosses the centre ball next (and goes on at ``tb1``)
+    t_next: object   #: where it goes on: ``tb1`` where it jumps, else ``t_exit``
+    go: object       #: it goes on (not finished)
+    active: object   #: ``active`` without the finished lanes
+    capped: object   #: ``capped`` with the lanes that reached the step cap
+
+
+def leave(st: Start, t_exit, m, active, best_t, pending_jump, steps, capped, cap: int) -> Leave:
+    """The rule both walks apply when a lane leaves its frustum (``pit`` / ``abuffer``: a
+    pixel; ``fast``: a pixel or a tile) at ``t_exit`` across plane ``m`` (4 = never): it jumps
+    the centre ball when it reaches it (``pending_jump``); it is finished when its best hit
+    (``best_t``, which starts at ``tmax``) lies before where it would go on, when it never
+    leaves (``m == 4``), or at the step cap (``steps >= cap``; ``capped`` flags the lanes
+    stopped by the cap alone)."""
+    jump = pending_jump & (t_exit >= st.tb0)
+    t_next = dr.select(jump, st.tb1, t_exit)
+    finished = (best_t <= t_next) | (~jump & ((m == 4) | (steps >= cap)))
+    capped = capped | (~jump & (m != 4) & (steps >= cap) & (best_t > t_next))
+    return Leave(jump, t_next, ~finished, active & ~finished, capped)
+
+
+def cross_face(st: Start, n: int, cond, m, jump, t_exit, f, i, j, x0, y0, z0, xd, yd, zd):
+    """:func:`next_face` for the lanes of ``cond`` (a real branch), the others unchanged:
+    ``(f, i, j, x0, y0, z0, xd, yd, zd)``."""
+    def cross(f, i, j, x0, y0, z0, xd, yd, zd):
+        return next_face(st, n, f, m, jump, t_exit)
+
+    return if_(cond, cross, f, i, j, x0, y0, z0, xd, yd, zd)
+
+
+def results(out, counters: bool) -> dict:
+    """A walk's answers from its final state ``out`` (a :class:`WalkState` or
+    :class:`.walk_fast.FastState`): ``t`` (inf on a miss), ``prim`` (NONE on a miss), ``u``,
+    ``v``, ``capped``, and with ``counters`` every field of ``out.counters``."""
+    miss = out.best_prim == NONE
+    res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
+               v=out.best_v, capped=out.capped)
+    if counters:
+        res.update({f.name: getattr(out.counters, f.name) for f in fields(out.counters)})
+    return res
+
+
 # No in-place operators (``a |= b``) inside branch functions: Dr.Jit arrays are
 # mutated in place, which would leak into the masked-select form below.
 def if_(cond, fn, *args):
@@ -284,7 +337,6 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     st = start(data, o, d, tmax, any_hit)
     q0, rs, active = st.q0, st.rs, st.active
     best_t, best_prim, best_u, best_v = st.best_t, st.best_prim, st.best_u, st.best_v
-    tb0, tb1 = st.tb0, st.tb1
     pending_jump, q_start, t_start = st.pending_jump, st.q_start, st.t_start
 
     def pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd):
@@ -327,24 +379,16 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
     def next_frustum(active, f, i, j, t_in, t_out, m_out, z0, zd, node, from_, fcur, fend,
                      pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd):
         """Lanes whose frustum is exhausted: stop, or step to the next frustum."""
-        jump = pending_jump & (t_out >= tb0)
-        t_next = dr.select(jump, tb1, t_out)
-        # best_t starts at tmax, so this also stops at tmax.
-        finished = (best_t <= t_next) | (~jump & ((m_out == 4) | (steps >= cap)))
-        capped = capped | (~jump & (m_out != 4) & (steps >= cap) & (best_t > t_next))
-        active = active & (~finished)
-        step = ~finished
+        jump, t_next, step, active, capped = leave(st, t_out, m_out, active, best_t,
+                                                   pending_jump, steps, capped, cap)
         m = m_out
         inner = ~jump & dr.select(m == 0, i > 0, dr.select(m == 1, i < n - 1,
                                                         dr.select(m == 2, j > 0, j < n - 1)))
         i = dr.select(step & inner & (m == 0), i - 1, dr.select(step & inner & (m == 1), i + 1, i))
         j = dr.select(step & inner & (m == 2), j - 1, dr.select(step & inner & (m == 3), j + 1, j))
 
-        def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
-            return next_face(st, n, f, m, jump, t_out)
-
-        f, i, j, x0, y0, z0, xd, yd, zd = if_(step & ~inner, cross_face, f, i, j,
-                                              x0, y0, z0, xd, yd, zd)
+        f, i, j, x0, y0, z0, xd, yd, zd = cross_face(st, n, step & ~inner, m, jump, t_out,
+                                                     f, i, j, x0, y0, z0, xd, yd, zd)
         pending_jump = pending_jump & (~(step & jump))
         t_in = dr.select(step, t_next, t_in)
         n_t_out, n_m = pixel_exit(i, j, t_in, x0, y0, z0, xd, yd, zd)
@@ -369,27 +413,13 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
                 pending_jump, steps, capped, best_t, c0, x0, y0, xd, yd)
 
     def tree_step(node, from_, fcur, fend, lo, hi, c1):
-        """One move of the stackless pre-order walk (parent links) of a pixel's PIT."""
-        ok = node >= 0
-        nd = dr.gather(T.Float, data.trees.disc, node, ok)
-        L = dr.gather(T.Int32, data.trees.left, node, ok)
-        R = dr.gather(T.Int32, data.trees.right, node, ok)
-        P = dr.gather(T.Int32, data.trees.parent, node, ok)
-        go_l = (lo < nd) & (L >= 0)
-        go_r = (hi > nd) & (R >= 0)
-        arrive = ok & (from_ == FROM_PARENT)
-        b0 = dr.gather(T.UInt32, data.trees.frag_begin, node, arrive)
-        fcur = dr.select(arrive, b0, fcur)
-        fend = dr.select(arrive, b0 + dr.gather(T.UInt32, data.trees.frag_count, node, arrive), fend)
-        c1 = c1 + dr.select(arrive, 1, 0)
-        down_l = arrive & go_l
-        down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
-        up = ~down_l & ~down_r
-        pl = dr.gather(T.Int32, data.trees.left, P, up & (P >= 0))
-        new_node = dr.select(down_l, L, dr.select(down_r, R, P))
-        new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
-                             T.UInt32(FROM_PARENT))
-        return new_node, new_from, fcur, fend, lo, hi, c1
+        """One move of the pixel's tree walk (:func:`.tree_walk.tree_move`); on arrival at a
+        node, its fragments are the range to scan."""
+        mv = tree_move(data.trees, node, from_, lo, hi)
+        fcur = dr.select(mv.arrive, mv.begin, fcur)
+        fend = dr.select(mv.arrive, mv.begin + mv.count, fend)
+        c1 = c1 + dr.select(mv.arrive, 1, 0)
+        return mv.node, mv.from_, fcur, fend, lo, hi, c1
 
     def find_body(s: WalkState) -> WalkState:
         """One find step: next frustum, one tree move, one fragment through the depth filter
@@ -435,10 +465,4 @@ def query(data, o, d, tmax, any_hit: bool, counters: bool):
         return (examine_candidate(data, rs, s, any_hit),)
 
     (out,) = dr.while_loop((s0,), lambda s: s.active, body)
-    miss = out.best_prim == NONE
-    res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
-               v=out.best_v, capped=out.capped)
-    if counters:
-        res.update(frusta=out.counters.frusta, nodes=out.counters.nodes,
-                   fragments=out.counters.fragments, tests=out.counters.tests)
-    return res
+    return results(out, counters)

@@ -14,7 +14,8 @@ loop steps. One flat symbolic loop; each iteration a lane may:
    the pixel is entered: its tree root is loaded, and when the pixel is done the ray leaves
    it across its exit plane and climbs to level 1. (Hierarchical "Hi-Z" traversal, here on
    the cube's frusta.)
-2. **One move of the pixel's tree walk** (the PIT's stackless pre-order walk). On arriving
+2. **One move of the pixel's tree walk** (the PIT's stackless pre-order walk,
+   :func:`.tree_walk.tree_move`, the same move as ``pit``'s). On arriving
    at a node it picks that node's list (:mod:`.node_lists`): by ``wmin`` ascending when the
    ray's depth range lies below the node's discriminant, by ``wmax`` descending when above,
    and either when it straddles it.
@@ -28,7 +29,9 @@ has a fragment in some pixel of the tile whose interval holds the hit's depth. W
 ray leaves a tile at a corner, the neighbour is chosen from the exit point; rounding there
 puts the ray at most float32 error away from the pixel's border, inside its padding (the
 same argument as :mod:`.walk`'s face crossing). The near list and the centre ball are
-handled exactly as in :mod:`.walk` (:func:`.walk.start`).
+handled exactly as in :mod:`.walk` (:func:`.walk.start`); so are leaving a tile or pixel
+(:func:`.walk.leave`: finish, centre-ball jump, step cap), the face crossing, the candidate
+test and the results.
 
 Options (``Accel.fast``, a :class:`~apit_drjit.accel.FastOptions` given as
 ``build(..., method="fast", fast=FastOptions(...))``) switch each idea off for measurement:
@@ -69,8 +72,9 @@ from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
 from .occupancy import wanted_bits
 from .variant import types
 from .triangle import ray_setup
-from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, Start, depth_interval,
-                   examine_candidate, frustum_exit, if_, next_face, start)
+from .tree_walk import FROM_PARENT, tree_move
+from .walk import (INF, NONE, Counters, Start, cross_face, depth_interval, examine_candidate,
+                   frustum_exit, if_, leave, results, start)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -79,19 +83,10 @@ SCAN_ALL, SCAN_BELOW, SCAN_ABOVE = 0, 1, 2
 
 
 @dataclass
-class FastCounters:
-    frusta: object
-    nodes: object
-    fragments: object
-    tests: object
+class FastCounters(Counters):
+    """:class:`.walk.Counters` and ``iterations``, the loop iterations the ray was active in
+    (``FastCounters.zero``: ``frusta`` 1, the others 0)."""
     iterations: object
-
-    @staticmethod
-    def zero(width: int) -> "FastCounters":
-        """Counters of rays that have not moved: ``frusta`` is 1 (the first frustum, as
-        :class:`.walk.Counters` counts it), the others 0."""
-        return FastCounters(dr.full(T.UInt32, 1, width),
-                            *(dr.zeros(T.UInt32, width) for _ in fields(FastCounters)[1:]))
 
 
 @dataclass
@@ -187,12 +182,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                  c0, best_t, a_i, b_i, a_j, b_j, t_exit, m):
             """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``: stop,
             or enter the neighbouring pixel (or jump the centre ball) and climb one level."""
-            jump = pending_jump & (t_exit >= tb0)
-            t_next = dr.select(jump, tb1, t_exit)
-            finished = (best_t <= t_next) | (~jump & ((m == 4) | (steps >= cap)))
-            capped = capped | (~jump & (m != 4) & (steps >= cap) & (best_t > t_next))
-            active = active & ~finished
-            go = ~finished
+            jump, t_next, go, active, capped = leave(st, t_exit, m, active, best_t,
+                                                     pending_jump, steps, capped, cap)
             # The exit point in face coordinates gives the pixel along the exit border.
             z_e = dr.fma(t_exit, zd, z0)
             inv = dr.rcp(z_e)
@@ -206,11 +197,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             i = dr.select(go & inner, ni, i)
             j = dr.select(go & inner, nj, j)
 
-            def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
-                return next_face(st, n, f, m, jump, t_exit)
-
-            f, i, j, x0, y0, z0, xd, yd, zd = if_(go & ~inner, cross_face, f, i, j,
-                                                  x0, y0, z0, xd, yd, zd)
+            f, i, j, x0, y0, z0, xd, yd, zd = cross_face(st, n, go & ~inner, m, jump, t_exit,
+                                                         f, i, j, x0, y0, z0, xd, yd, zd)
             pending_jump = pending_jump & ~(go & jump)
             t_in = dr.select(go, t_next, t_in)
             lvl = dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl)
@@ -300,36 +288,21 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                     from_, pending_jump, steps, capped, c0, best_t, fcur, fend, mode)
 
         def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
-            """One move of the stackless pre-order walk (parent links) of a pixel's PIT; on
-            arrival at a node, its list and stop rule."""
-            ok = node >= 0
-            nd = dr.gather(T.Float, data.trees.disc, node, ok)
-            L = dr.gather(T.Int32, data.trees.left, node, ok)
-            R = dr.gather(T.Int32, data.trees.right, node, ok)
-            P = dr.gather(T.Int32, data.trees.parent, node, ok)
-            go_l = (lo < nd) & (L >= 0)
-            go_r = (hi > nd) & (R >= 0)
-            arrive = ok & (from_ == FROM_PARENT)
-            b0 = dr.gather(T.UInt32, data.trees.frag_begin, node, arrive)
-            cnt = dr.gather(T.UInt32, data.trees.frag_count, node, arrive)
+            """One move of the pixel's tree walk (:func:`.tree_walk.tree_move`); on arrival
+            at a node, its list and stop rule."""
+            mv = tree_move(data.trees, node, from_, lo, hi)
+            b0 = mv.begin
             if sorted_lists:
-                above = lo > nd
-                below = hi < nd
+                above = lo > mv.disc
+                below = hi < mv.disc
                 b0 = dr.select(above, b0 + half, b0)
-                mode = dr.select(arrive, dr.select(below, T.UInt32(SCAN_BELOW),
-                                                   dr.select(above, T.UInt32(SCAN_ABOVE),
-                                                             T.UInt32(SCAN_ALL))), mode)
-            fcur = dr.select(arrive, b0, fcur)
-            fend = dr.select(arrive, b0 + cnt, fend)
-            c1 = c1 + dr.select(arrive, 1, 0)
-            down_l = arrive & go_l
-            down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
-            up = ~down_l & ~down_r
-            pl = dr.gather(T.Int32, data.trees.left, P, up & (P >= 0))
-            new_node = dr.select(down_l, L, dr.select(down_r, R, P))
-            new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
-                                 T.UInt32(FROM_PARENT))
-            return new_node, new_from, fcur, fend, mode, lo, hi, c1
+                mode = dr.select(mv.arrive, dr.select(below, T.UInt32(SCAN_BELOW),
+                                                      dr.select(above, T.UInt32(SCAN_ABOVE),
+                                                                T.UInt32(SCAN_ALL))), mode)
+            fcur = dr.select(mv.arrive, b0, fcur)
+            fend = dr.select(mv.arrive, b0 + mv.count, fend)
+            c1 = c1 + dr.select(mv.arrive, 1, 0)
+            return mv.node, mv.from_, fcur, fend, mode, lo, hi, c1
 
         def body(s: FastState):
             if counters:
@@ -387,7 +360,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     if lanes is None:
         st = start(data, o, d, tmax, any_hit)
         (out,) = dr.while_loop((walk_state(st),), lambda s: s.active, make_body(st))
-        return _results(out, counters)
+        return results(out, counters)
     if not direct:
         return _refill(data, o, d, tmax, any_hit, counters, int(lanes), initial, make_body)
     # The direct path over every ray (one per lane), then the walk of the others: with lane
@@ -396,7 +369,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     dr.eval(o, d, tmax)
     st = start(data, o, d, tmax, any_hit)
     s0 = walk_state(st)
-    first = _results(s0, counters)
+    first = results(s0, counters)
     walking = T.Bool(s0.active)
     dr.eval(first, walking)
     rest = dr.compress(walking)
@@ -407,7 +380,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
         if lanes_r is None:
             st_r = start(data, o_r, d_r, tm_r, any_hit)
             (out_r,) = dr.while_loop((initial(st_r),), lambda s: s.active, make_body(st_r))
-            sub = _results(out_r, counters)
+            sub = results(out_r, counters)
         else:
             sub = _refill(data, o_r, d_r, tm_r, any_hit, counters, min(int(lanes), lanes_r),
                           initial, make_body)
@@ -518,17 +491,6 @@ def _after_direct(st: Start, taken, scan: ScanState) -> Start:
                  st.t_c, st.perp, st.tb0, st.tb1, st.pending_jump, st.q_start, st.t_start)
 
 
-def _results(out: FastState, counters: bool) -> dict:
-    """The walk's answers from its state: ``t`` (inf on a miss), ``prim``, ``u``, ``v``,
-    ``capped``, and with ``counters`` the per-ray counters."""
-    miss = out.best_prim == NONE
-    res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
-               v=out.best_v, capped=out.capped)
-    if counters:
-        res.update({f.name: getattr(out.counters, f.name) for f in fields(FastCounters)})
-    return res
-
-
 @dataclass
 class RayCarry:
     """What the refill loop carries per lane of its ray (:func:`_refill`)."""
@@ -567,7 +529,7 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
     dr.eval(o, d, tmax)
     rays = dr.width(o)
     counter = dr.opaque(T.UInt32, 0, 1)
-    # The answers, per ray, as the one-ray-per-lane walk returns them (:func:`_results`); a
+    # The answers, per ray, as the one-ray-per-lane walk returns them (:func:`.walk.results`); a
     # lane writes its ray's entries when the ray is done.
     out = dict(t=dr.full(T.Float, INF, rays), prim=dr.full(T.UInt32, NONE, rays),
                u=dr.zeros(T.Float, rays), v=dr.zeros(T.Float, rays),
@@ -603,7 +565,7 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
             """Lanes whose ray is done: write its answer, take the next ray of the queue
             (its start and initial state), or leave when the queue is empty."""
             wrote = done & (ray != NONE)
-            for k, value in _results(s, counters).items():
+            for k, value in results(s, counters).items():
                 dr.scatter(out[k], value, ray, wrote)
             nxt = dr.scatter_inc(counter, T.UInt32(0), done)
             got = done & (nxt < rays)
