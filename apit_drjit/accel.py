@@ -1,6 +1,13 @@
 """The object users hold: :func:`build` makes an :class:`Accel`; it answers
 :meth:`Accel.intersect` (closest hit) and :meth:`Accel.occluded` (any hit).
 
+One builder per method: :func:`build` validates its input and runs the phases every method
+shares (triage, upload, pairs and near list, the pixel-sorted fragments and their scan:
+:func:`_fragment_phases`), then hands them to the method's builder (:data:`BUILDERS`:
+:func:`_build_abuffer`, :func:`_build_pit`, :func:`_build_fast`), which returns the method's
+own structure class (:class:`ABufferAccel`, :class:`PitAccel`, :class:`FastAccel`, each an
+:class:`Accel` with its own groups and its own walk, :meth:`Accel._walk`).
+
 Units and conventions: positions and ``t`` are in world units, ``t`` measured in
 multiples of the direction vector (directions need not be normalised); a hit counts for
 ``0 < t < tmax``; ``prim`` is the row of ``faces`` that was hit (-1 on a miss);
@@ -134,36 +141,48 @@ class PixelArrays:
     whi: object = None
 
 
+@dataclass(eq=False, repr=False, kw_only=True)
 class Accel:
-    """A built A-Buffer (``method="abuffer"``), A-PIT (``method="pit"``) or ``fast``
-    structure: its layout is the typed array groups below, read by :mod:`.walk` /
-    :mod:`.walk_fast`.
+    """A built structure (made by :func:`build`, one class per method: :class:`ABufferAccel`,
+    :class:`PitAccel`, :class:`FastAccel`): its layout is the typed array groups below, read by
+    its own walk (:mod:`.walk` / :mod:`.walk_fast`); the queries (:meth:`intersect`,
+    :meth:`occluded`) are shared, the walk they run is the subclass's :meth:`_walk`.
 
-    ``method``, ``resolution`` (N), ``center`` (tuple) and ``center_o`` (opaque Array3f);
-    ``pad_w_rel`` / ``pad_w_abs``: depth padding of ray intervals (as the fragments');
-    ``tris`` (:class:`TriangleArrays`), ``near`` (:class:`NearList`), ``frags``
+    ``method`` (the class's), ``resolution`` (N), ``center`` (tuple) and ``center_o`` (opaque
+    Array3f); ``pad_w_rel`` / ``pad_w_abs``: depth padding of ray intervals (as the
+    fragments'); ``tris`` (:class:`TriangleArrays`), ``near`` (:class:`NearList`), ``frags``
     (:class:`FragmentArrays`), ``pixels`` (:class:`PixelArrays`); ``pit`` and ``fast``:
     ``trees`` (:class:`.trees.PitTrees`); ``fast``: ``fast`` (its :class:`FastOptions`),
     ``lists`` (:class:`.node_lists.NodeLists`), ``occupancy``
     (:class:`.occupancy.Occupancy`, None without skipping), ``pixel_lists``
-    (:class:`.node_lists.PixelLists`, the direct path's finer grid). ``stats`` holds fragments, nodes,
-    bytes, tree heights, empty pixels, near/degenerate/non-finite triangle counts and
-    per-phase build times.
+    (:class:`.node_lists.PixelLists`, the direct path's finer grid); a structure without one
+    of these groups reads None there. ``stats`` holds fragments, nodes, bytes, tree heights,
+    empty pixels, near/degenerate/non-finite triangle counts and per-phase build times.
+
+    Not frozen: callers may wrap a query (tests replace ``intersect`` on an instance).
     """
 
-    def __init__(self):
-        self.stats: dict = {}
-        self.method: str = ""
-        self.resolution: int = 0
-        self.tris: TriangleArrays | None = None
-        self.near: NearList | None = None
-        self.frags: FragmentArrays | None = None
-        self.pixels: PixelArrays | None = None
-        self.trees: PitTrees | None = None
-        self.lists: NodeLists | None = None
-        self.occupancy: Occupancy | None = None
-        self.fast: FastOptions | None = None
-        self.pixel_lists: PixelLists | None = None
+    #: The method name of the structure's class (``build(..., method=...)``).
+    method = ""
+    #: Whether the walk can refill its lanes (``refill=True``).
+    refills = False
+    # The groups a method's structure may lack read None (class attributes, not fields).
+    trees = None
+    lists = None
+    occupancy = None
+    fast = None
+    pixel_lists = None
+
+    resolution: int
+    center: tuple
+    center_o: object
+    pad_w_rel: float
+    pad_w_abs: object
+    tris: TriangleArrays
+    near: NearList
+    frags: FragmentArrays
+    pixels: PixelArrays
+    stats: dict = field(default_factory=dict)
 
     # --- queries -------------------------------------------------------------
     def _rays(self, origins, directions, tmax):
@@ -216,17 +235,20 @@ class Accel:
         cnt = {k: r[k] for k in COUNTERS if k in r}
         return r["prim"] != NONE, cnt
 
+    def _walk(self, o, d, tm, any_hit: bool, counters: bool, refill: bool) -> dict:
+        """The structure's own walk over rays ``o + t d``: a dict of Dr.Jit arrays, ``t``,
+        ``prim`` (NONE on a miss), ``u``, ``v``, ``capped`` and, with ``counters``, the
+        counters (:func:`.walk.results`)."""
+        raise NotImplementedError(f"{type(self).__name__} has no walk")
+
     def _query(self, o, d, tm, any_hit: bool, counters: bool, sort: bool = False,
                refill: bool = False) -> dict:
-        if refill and self.method != "fast":
+        if refill and not self.refills:
             raise ValueError(f"refill: only method 'fast' refills its lanes; this structure "
                              f"is {self.method!r}")
 
         def walk(o, d, tm):
-            if self.method != "fast":
-                return query(self, o, d, tm, any_hit=any_hit, counters=counters)
-            return query_fast(self, o, d, tm, any_hit, counters,
-                              lanes=refill_lanes(dr.width(o)) if refill else None)
+            return self._walk(o, d, tm, any_hit, counters, refill)
         if not sort or dr.width(o) < 2:
             return walk(o, d, tm)
         perm = self.ray_order(o, d)
@@ -261,6 +283,49 @@ class Accel:
         return (f"Accel(method={self.method!r}, resolution={self.resolution}, "
                 f"triangles={s.get('triangles')}, fragments={s.get('fragments')}, "
                 f"nodes={s.get('nodes')}, bytes={s.get('bytes')})")
+
+
+@dataclass(eq=False, repr=False, kw_only=True)
+class ABufferAccel(Accel):
+    """The paper's cube-map A-Buffer (``method="abuffer"``): fragments pixel-sorted, per pixel
+    ``count`` / ``offset`` (``pixels.wlo`` / ``whi`` None); its walk scans each pixel's list
+    whole (:func:`.walk.query`)."""
+    method = "abuffer"
+
+    def _walk(self, o, d, tm, any_hit, counters, refill):
+        return query(self, o, d, tm, any_hit=any_hit, counters=counters)
+
+
+@dataclass(eq=False, repr=False, kw_only=True)
+class PitAccel(Accel):
+    """The paper's A-PIT (``method="pit"``): one pseudo-interval tree per pixel (``trees``),
+    fragments node-sorted, per-pixel depth bounds ``pixels.wlo`` / ``whi``; its walk
+    descends each pixel's tree (:func:`.walk.query`)."""
+    method = "pit"
+    trees: PitTrees = field()
+
+    def _walk(self, o, d, tm, any_hit, counters, refill):
+        return query(self, o, d, tm, any_hit=any_hit, counters=counters)
+
+
+@dataclass(eq=False, repr=False, kw_only=True)
+class FastAccel(Accel):
+    """This project's A-PIT beyond the paper (``method="fast"``): the PIT's trees with sorted
+    node lists (``lists``), tile occupancy (``occupancy``, None without ``skip``) and the
+    direct path's finer per-pixel lists (``pixel_lists``; resolution 0 without them), each
+    switched by ``fast`` (:class:`FastOptions`); its walk is :func:`.walk_fast.query_fast`,
+    with lane refill on request."""
+    method = "fast"
+    refills = True
+    trees: PitTrees = field()
+    lists: NodeLists = field()
+    occupancy: Occupancy | None = field()
+    fast: FastOptions = field()
+    pixel_lists: PixelLists = field()
+
+    def _walk(self, o, d, tm, any_hit, counters, refill):
+        return query_fast(self, o, d, tm, any_hit, counters,
+                          lanes=refill_lanes(dr.width(o)) if refill else None)
 
 
 def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o, est,
@@ -346,7 +411,8 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
           max_bytes: int | None = None, nonfinite: str = "error", pad_uv: float = 2e-5,
           pad_w_rel: float = 1e-5, pad_w_abs_rel: float = 1e-6, near_rel: float = 1e-4,
           fast: FastOptions | None = None) -> Accel:
-    """Build the A-Buffer (``method="abuffer"``) or A-PIT (``method="pit"``) structure.
+    """Build the A-Buffer (``method="abuffer"``), A-PIT (``method="pit"``) or ``fast``
+    structure: an :class:`ABufferAccel`, :class:`PitAccel` or :class:`FastAccel`.
 
     :param vertices: float32 (V, 3) world positions.
     :param faces: int (F, 3) vertex indices; ``prim`` in query results is a row of it.
@@ -358,15 +424,108 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
 
     Degenerate (zero-area) triangles can never be hit by the watertight test; they are
     left out and counted in ``stats["degenerate_triangles"]``.
+
+    The phases every method shares (validation, triage, upload, pairs, fragments, the
+    per-pixel scan: :func:`_fragment_phases`) run here; then the method's own builder
+    (:data:`BUILDERS`) makes its structure from them.
     """
     t_all = time.perf_counter()
-    phases = {}
     v, f, c = _validate(vertices, faces, center, resolution, method)
     if fast is not None and method != "fast":
         raise ValueError(f"fast={fast!r} applies to method 'fast' only, not {method!r}")
-    fast = FastOptions() if (method == "fast" and fast is None) else fast
-    n = int(resolution)
+    options = {"fast": FastOptions() if fast is None else fast} if method == "fast" else {}
     max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
+    sh = _fragment_phases(v, f, c, int(resolution), method, max_bytes, nonfinite, pad_uv,
+                          pad_w_rel, pad_w_abs_rel, near_rel)
+    sh.t_all = t_all
+    return BUILDERS[method](sh, **options)
+
+
+@dataclass
+class _Shared:
+    """What the shared phases of :func:`build` hand to a method's builder: the resolution
+    ``n`` (``npix`` pixels), the triangle count ``nt``, the centre ``c``, the budget
+    ``max_bytes`` and its estimate so far ``est``, the padding and near-list parameters
+    (``pad_abs_o``, ``near_o`` opaque), the triangles (world ``px, py, pz``; centred ``qx, qy,
+    qz``, which a builder drops when done with them; ``ids``, the usable ones), the near list,
+    the pixel-sorted fragments ``frag_*`` / ``wmin`` / ``wmax`` with the per-pixel ``count`` /
+    ``offset``, the statistics and phase times so far."""
+    n: int
+    npix: int
+    nt: int
+    c: object
+    max_bytes: int
+    est: int
+    pad_uv: float
+    pad_w_rel: float
+    pad_abs_o: object
+    near_o: object
+    near_radius: float
+    px: object
+    py: object
+    pz: object
+    qx: object
+    qy: object
+    qz: object
+    ids: object
+    near_tris: object
+    near_count: int
+    frag_tri: object
+    frag_pixel: object
+    wmin: object
+    wmax: object
+    count: object
+    offset: object
+    nfrag: int
+    stats: dict
+    phases: dict
+    t_all: float = 0.0
+
+    def drop_centred(self):
+        """The centred triangle coordinates are no longer needed."""
+        self.qx = self.qy = self.qz = None
+
+    def timed(self, name, fn, *args):
+        """``fn(*args)``, its time (to the end of its kernels) recorded as phase ``name``."""
+        t0 = time.perf_counter()
+        out = fn(*args)
+        dr.sync_thread()
+        self.phases[name] = (time.perf_counter() - t0) * 1e3
+        return out
+
+    def finish(self, cls, frags: FragmentArrays, pixels: PixelArrays, nbytes: int, **groups):
+        """The structure ``cls`` from the method's ``frags``, ``pixels`` and further
+        ``groups``, with the shared groups, its byte count (``nbytes`` plus the triangles and
+        the near list) and the total build time."""
+        # Dr.Jit refuses a gather from an empty array even in masked-off lanes: an empty
+        # scene (or one with no fragments) gets one entry that no pixel or near list refers to.
+        def nonempty(a, fill):
+            return dr.full(type(a), fill, 1) if dr.width(a) == 0 else a
+
+        c = self.c
+        stats = self.stats
+        stats["bytes"] = int(nbytes + self.nt * 36 + self.near_count * 4)
+        self.phases["total"] = (time.perf_counter() - self.t_all) * 1e3
+        stats["build_ms"] = self.phases
+        return cls(
+            resolution=self.n, center=tuple(float(x) for x in c),
+            center_o=T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c)),
+            pad_w_rel=self.pad_w_rel, pad_w_abs=self.pad_abs_o,
+            tris=TriangleArrays(nonempty(self.px, 0.0), nonempty(self.py, 0.0),
+                                nonempty(self.pz, 0.0)),
+            near=NearList(self.near_tris, self.near_count, dr.opaque(T.UInt32, self.near_count),
+                          self.near_o, dr.opaque(T.Float, self.near_radius * BALL_FRACTION)),
+            frags=FragmentArrays(nonempty(frags.tri, 0), nonempty(frags.wmin, float("inf")),
+                                 nonempty(frags.wmax, -float("inf"))),
+            pixels=pixels, stats=stats, **groups)
+
+
+def _fragment_phases(v, f, c, n, method, max_bytes, nonfinite, pad_uv, pad_w_rel,
+                     pad_w_abs_rel, near_rel) -> _Shared:
+    """The phases every method shares: input triage (explicit, counted), upload, the
+    (triangle, face) pairs and near list, the exact clipped fragments sorted by pixel, and
+    the per-pixel scan."""
+    phases = {}
     nt = len(f)
     npix = 6 * n * n
 
@@ -400,9 +559,6 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
             f"build(resolution={n}, {nt} triangles): the per-pixel arrays and triangle pairs "
             f"alone need about {_gib(est0)}, over the budget max_bytes={_gib(max_bytes)}")
 
-    acc = Accel()
-    acc.method, acc.resolution = method, n
-    acc.center = tuple(float(x) for x in c)
     flat = tri.reshape(-1, 3)
     px, py, pz = (T.Float(np.ascontiguousarray(flat[:, k])) for k in range(3))
     qf = q.reshape(-1, 3)
@@ -446,19 +602,6 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     dr.sync_thread()
     phases["scan"] = (time.perf_counter() - t0) * 1e3
     nfrag = int(dr.width(frag_tri))
-    direct_grid = None
-    if method == "fast" and fast.direct and nfrag:
-        t0 = time.perf_counter()
-        direct_grid = _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o,
-                                   est, max_bytes)
-        dr.sync_thread()
-        phases["direct_lists"] = (time.perf_counter() - t0) * 1e3
-    del qx, qy, qz
-
-    acc.near = NearList(near_tris, near_count, dr.opaque(T.UInt32, near_count), near_o,
-                        dr.opaque(T.Float, near_radius * BALL_FRACTION))
-    acc.pad_w_rel, acc.pad_w_abs = pad_w_rel, pad_abs_o
-    acc.center_o = T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c))
     stats = dict(method=method, resolution=n, triangles=nt, candidates=candidates,
                  fragments=nfrag, near_triangles=near_count,
                  degenerate_triangles=int(degenerate.sum()), nonfinite_triangles=n_nonfinite,
@@ -466,86 +609,109 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
                  max_fragments_per_pixel=int(dr.max(count)[0]) if npix else 0,
                  near_radius=near_radius, ball_radius=near_radius * BALL_FRACTION,
                  backend=backend())
-    if method == "abuffer":
-        acc.frags = FragmentArrays(frag_tri, wmin, wmax)
-        acc.pixels = PixelArrays(count, offset)
-        stats.update(nodes=0, max_height=0, mean_height=0.0)
-        nbytes = nfrag * 12 + npix * 8
-    else:
-        t0 = time.perf_counter()
-        tr = build_pit(frag_pixel, wmin, wmax, count, offset, npix)
-        o = tr.order
-        if method == "fast" and fast.sorted_lists:
-            acc.lists = build_node_lists(frag_tri, wmin, wmax, o, tr.node_of, tr.frag_begin)
-            acc.frags = FragmentArrays(acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax)
-        else:
-            acc.frags = FragmentArrays(dr.gather(T.UInt32, frag_tri, o), dr.gather(T.Float, wmin, o),
-                                       dr.gather(T.Float, wmax, o))
-            if method == "fast":
-                acc.lists = NodeLists(acc.frags.tri, acc.frags.wmin, acc.frags.wmax,
-                                      dr.opaque(T.UInt32, 0))
-        acc.trees = tr
-        # The node-sorted arrays are pixel-contiguous too (trees.py), so the A-Buffer's
-        # per-pixel ranges also index them: the walk scans small pixels as lists.
-        # Per-pixel depth bounds (an addition to the paper): the walk skips a pixel's
-        # tree when the ray's depth interval there misses [wlo, whi].
-        wlo = dr.full(T.Float, float("inf"), npix)
-        whi = dr.full(T.Float, -float("inf"), npix)
-        if nfrag:
-            dr.scatter_reduce(dr.ReduceOp.Min, wlo, wmin, frag_pixel)
-            dr.scatter_reduce(dr.ReduceOp.Max, whi, wmax, frag_pixel)
-        acc.pixels = PixelArrays(count, offset, wlo, whi)
-        dr.eval(wlo, whi, acc.frags.tri, acc.frags.wmin, acc.frags.wmax)
-        dr.sync_thread()
-        phases["trees"] = (time.perf_counter() - t0) * 1e3
-        occ_bytes = 0
-        if method == "fast":
-            acc.fast = fast
-            if direct_grid is not None:
-                acc.frags, acc.pixel_lists = _with_pixel_lists(acc.frags, *direct_grid)
-            else:
-                z = dr.opaque(T.UInt32, 0)
-                acc.pixel_lists = PixelLists(z, z, dr.zeros(T.UInt32, 1), dr.zeros(T.UInt32, 1), 0)
-            acc.lists.frag_tri, acc.lists.frag_wmin, acc.lists.frag_wmax = (
-                acc.frags.tri, acc.frags.wmin, acc.frags.wmax)
-            if fast.skip:
-                t0 = time.perf_counter()
-                acc.occupancy = build_occupancy(frag_pixel, wmin, wmax, n)
-                occ_bytes = acc.occupancy.nbytes
-                dr.sync_thread()
-                phases["occupancy"] = (time.perf_counter() - t0) * 1e3
-        nnodes = int(dr.count(tr.frag_count > 0)[0]) if nfrag else 0
-        # Per-pixel tree height = 1 + deepest node of the pixel.
-        heights = dr.zeros(T.UInt32, npix)
-        if nnodes:
-            node_pixel = dr.gather(T.UInt32, frag_pixel, dr.gather(T.UInt32, o, tr.frag_begin))
-            dr.scatter_reduce(dr.ReduceOp.Max, heights, tr.depth + 1, node_pixel, tr.frag_count > 0)
-        nonempty = npix - stats["empty_pixels"]
-        stats.update(nodes=nnodes, max_height=int(dr.max(heights)[0]) if nnodes else 0,
-                     mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
-                     insertion_order="increasing triangle index within each pixel")
-        nbytes = nfrag * 12 + npix * 12 + nnodes * 24 + occ_bytes
-        if method == "fast":
-            nbytes += nfrag * 12 if fast.sorted_lists else 0
-            if direct_grid is not None:
-                nd = acc.pixel_lists.resolution
-                nbytes += dr.width(direct_grid[0]) * 24 + 6 * nd * nd * 8
-                stats["direct_resolution"] = nd
-                stats["direct_fragments"] = int(dr.width(direct_grid[0]))
-            stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,
-                                   direct=fast.direct,
-                                   levels=acc.occupancy.top + 1 if fast.skip else 1))
-    # Dr.Jit refuses a gather from an empty array even in masked-off lanes: an empty scene
-    # (or one with no fragments) gets one entry that no pixel or near list refers to.
-    def nonempty(a, fill):
-        return dr.full(type(a), fill, 1) if dr.width(a) == 0 else a
+    return _Shared(n=n, npix=npix, nt=nt, c=c, max_bytes=max_bytes, est=est, pad_uv=pad_uv,
+                   pad_w_rel=pad_w_rel, pad_abs_o=pad_abs_o, near_o=near_o,
+                   near_radius=near_radius, px=px, py=py, pz=pz, qx=qx, qy=qy, qz=qz, ids=ids,
+                   near_tris=near_tris, near_count=near_count, frag_tri=frag_tri,
+                   frag_pixel=frag_pixel, wmin=wmin, wmax=wmax, count=count, offset=offset,
+                   nfrag=nfrag, stats=stats, phases=phases)
 
-    acc.tris = TriangleArrays(nonempty(px, 0.0), nonempty(py, 0.0), nonempty(pz, 0.0))
-    acc.frags = FragmentArrays(nonempty(acc.frags.tri, 0), nonempty(acc.frags.wmin, float("inf")),
-                               nonempty(acc.frags.wmax, -float("inf")))
-    nbytes += nt * 36 + near_count * 4
-    stats["bytes"] = int(nbytes)
-    phases["total"] = (time.perf_counter() - t_all) * 1e3
-    stats["build_ms"] = phases
-    acc.stats = stats
-    return acc
+
+def _build_abuffer(sh: _Shared) -> ABufferAccel:
+    """The A-Buffer: the shared pixel-sorted fragments as they are."""
+    sh.drop_centred()
+    sh.stats.update(nodes=0, max_height=0, mean_height=0.0)
+    return sh.finish(ABufferAccel, FragmentArrays(sh.frag_tri, sh.wmin, sh.wmax),
+                     PixelArrays(sh.count, sh.offset), sh.nfrag * 12 + sh.npix * 8)
+
+
+def _trees(sh: _Shared, sorted_lists: bool):
+    """``pit`` and ``fast``: every pixel's PIT over the shared fragments, the fragments in
+    node order (``sorted_lists``: as the two sorted node lists, :mod:`.node_lists`) and the
+    per-pixel arrays with depth bounds: ``(trees, frags, pixels, lists or None)``."""
+    tr = build_pit(sh.frag_pixel, sh.wmin, sh.wmax, sh.count, sh.offset, sh.npix)
+    o = tr.order
+    lists = None
+    if sorted_lists:
+        lists = build_node_lists(sh.frag_tri, sh.wmin, sh.wmax, o, tr.node_of, tr.frag_begin)
+        frags = FragmentArrays(lists.frag_tri, lists.frag_wmin, lists.frag_wmax)
+    else:
+        frags = FragmentArrays(dr.gather(T.UInt32, sh.frag_tri, o), dr.gather(T.Float, sh.wmin, o),
+                               dr.gather(T.Float, sh.wmax, o))
+    # The node-sorted arrays are pixel-contiguous too (trees.py), so the A-Buffer's
+    # per-pixel ranges also index them: the walk scans small pixels as lists.
+    # Per-pixel depth bounds (an addition to the paper): the walk skips a pixel's
+    # tree when the ray's depth interval there misses [wlo, whi].
+    wlo = dr.full(T.Float, float("inf"), sh.npix)
+    whi = dr.full(T.Float, -float("inf"), sh.npix)
+    if sh.nfrag:
+        dr.scatter_reduce(dr.ReduceOp.Min, wlo, sh.wmin, sh.frag_pixel)
+        dr.scatter_reduce(dr.ReduceOp.Max, whi, sh.wmax, sh.frag_pixel)
+    dr.eval(wlo, whi, frags.tri, frags.wmin, frags.wmax)
+    return tr, frags, PixelArrays(sh.count, sh.offset, wlo, whi), lists
+
+
+def _tree_stats(sh: _Shared, tr) -> int:
+    """The trees' statistics (nodes, tree heights) into ``sh.stats``; returns the node count."""
+    nnodes = int(dr.count(tr.frag_count > 0)[0]) if sh.nfrag else 0
+    # Per-pixel tree height = 1 + deepest node of the pixel.
+    heights = dr.zeros(T.UInt32, sh.npix)
+    if nnodes:
+        node_pixel = dr.gather(T.UInt32, sh.frag_pixel, dr.gather(T.UInt32, tr.order, tr.frag_begin))
+        dr.scatter_reduce(dr.ReduceOp.Max, heights, tr.depth + 1, node_pixel, tr.frag_count > 0)
+    nonempty = sh.npix - sh.stats["empty_pixels"]
+    sh.stats.update(nodes=nnodes, max_height=int(dr.max(heights)[0]) if nnodes else 0,
+                    mean_height=float(dr.sum(T.Float(heights))[0]) / nonempty if nonempty else 0.0,
+                    insertion_order="increasing triangle index within each pixel")
+    return nnodes
+
+
+def _build_pit(sh: _Shared) -> PitAccel:
+    """The A-PIT: the trees, fragments in node order."""
+    sh.drop_centred()
+    tr, frags, pixels, _ = sh.timed("trees", _trees, sh, False)
+    nnodes = _tree_stats(sh, tr)
+    nbytes = sh.nfrag * 12 + sh.npix * 12 + nnodes * 24
+    return sh.finish(PitAccel, frags, pixels, nbytes, trees=tr)
+
+
+def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
+    """``fast``: the direct path's finer lists (``fast.direct``), the trees with sorted node
+    lists (``fast.sorted_lists``; else node order, lists without a second half) and the tile
+    occupancy (``fast.skip``)."""
+    direct_grid = None
+    if fast.direct and sh.nfrag:
+        direct_grid = sh.timed("direct_lists", _direct_grid, sh.qx, sh.qy, sh.qz, sh.ids, sh.n,
+                               fast, sh.pad_uv, sh.pad_w_rel, sh.pad_abs_o, sh.near_o, sh.est,
+                               sh.max_bytes)
+    sh.drop_centred()
+    tr, frags, pixels, lists = sh.timed("trees", _trees, sh, fast.sorted_lists)
+    if lists is None:
+        lists = NodeLists(frags.tri, frags.wmin, frags.wmax, dr.opaque(T.UInt32, 0))
+    if direct_grid is not None:
+        frags, pixel_lists = _with_pixel_lists(frags, *direct_grid)
+    else:
+        z = dr.opaque(T.UInt32, 0)
+        pixel_lists = PixelLists(z, z, dr.zeros(T.UInt32, 1), dr.zeros(T.UInt32, 1), 0)
+    lists.frag_tri, lists.frag_wmin, lists.frag_wmax = frags.tri, frags.wmin, frags.wmax
+    occupancy, occ_bytes = None, 0
+    if fast.skip:
+        occupancy = sh.timed("occupancy", build_occupancy, sh.frag_pixel, sh.wmin, sh.wmax, sh.n)
+        occ_bytes = occupancy.nbytes
+    nnodes = _tree_stats(sh, tr)
+    nbytes = sh.nfrag * 12 + sh.npix * 12 + nnodes * 24 + occ_bytes
+    nbytes += sh.nfrag * 12 if fast.sorted_lists else 0
+    if direct_grid is not None:
+        nd = pixel_lists.resolution
+        nbytes += dr.width(direct_grid[0]) * 24 + 6 * nd * nd * 8
+        sh.stats["direct_resolution"] = nd
+        sh.stats["direct_fragments"] = int(dr.width(direct_grid[0]))
+    sh.stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,
+                              direct=fast.direct,
+                              levels=occupancy.top + 1 if fast.skip else 1))
+    return sh.finish(FastAccel, frags, pixels, nbytes, trees=tr, lists=lists,
+                     occupancy=occupancy, fast=fast, pixel_lists=pixel_lists)
+
+
+#: One builder per method: ``builder(shared phases' output, **options) -> its structure``.
+BUILDERS = {"abuffer": _build_abuffer, "pit": _build_pit, "fast": _build_fast}

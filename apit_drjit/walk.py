@@ -328,9 +328,10 @@ def examine_candidate(data, rs: RaySetup, s, any_hit: bool):
 def query(data, o, d, tmax, any_hit: bool, counters: bool):
     """Closest hit (``any_hit=False``) or first hit of rays ``o + t d``, ``0 < t < tmax``.
 
-    ``data`` is an :class:`apit_drjit.accel.Accel`'s array bundle. Returns a dict of
-    Dr.Jit arrays: ``t``, ``prim`` (UInt32, NONE on a miss), ``u``, ``v``, ``capped``
-    and, with ``counters``, ``frusta``, ``nodes``, ``fragments``, ``tests``.
+    ``data`` is an :class:`~apit_drjit.accel.ABufferAccel` or a
+    :class:`~apit_drjit.accel.PitAccel`. Returns a dict of Dr.Jit arrays: ``t``, ``prim``
+    (UInt32, NONE on a miss), ``u``, ``v``, ``capped`` and, with ``counters``, ``frusta``,
+    ``nodes``, ``fragments``, ``tests``.
     """
     n = data.resolution
     pit = data.method == "pit"

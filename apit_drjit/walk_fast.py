@@ -130,7 +130,7 @@ class FastState:
 
 
 def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | None = None):
-    """As :func:`.walk.query`, for an :class:`~apit_drjit.accel.Accel` of method ``fast``;
+    """As :func:`.walk.query`, for a :class:`~apit_drjit.accel.FastAccel`;
     with ``counters`` also ``iterations``.
 
     ``lanes``: None traces one ray per lane (the form that can sit inside a symbolic loop).
