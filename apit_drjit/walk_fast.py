@@ -52,6 +52,12 @@ fine pixel at its start (a camera ray; a shadow ray aimed at the centre) is answ
 before the walk, in a loop of its own (:func:`direct_first`); the walk scans a ray's last pixel
 the same way when it gets there.
 
+State: the loop carries a :class:`FastState`, built of named parts that the branches take
+and give back whole: a :class:`Place` (where the lane is: what leaving a tile or pixel, the
+walk's ``move``, changes) inside a :class:`Cursor` (section 1's state, the walk's
+``advance``: the place, the pixel being examined and what to scan next), with the candidate,
+the best hit and the counters beside it; the tile a lane leaves is a :class:`TileExit`.
+
 Lane refill (``query_fast(..., lanes=...)``, :func:`_refill`; ``Accel.intersect(...,
 refill=True)``) runs the same loop with lanes that take the next ray of a shared queue when
 theirs is done, for evaluated ray batches.
@@ -64,6 +70,7 @@ in: what the time follows).
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, is_dataclass
+from typing import NamedTuple
 
 import drjit as dr
 
@@ -90,14 +97,12 @@ class FastCounters(Counters):
 
 
 @dataclass
-class FastState:
-    """Loop state, one lane per ray. Position: face ``f``, pixel ``(i, j)``, tile level
-    ``lvl``, ray parameter ``t_in`` where the ray entered its current tile / pixel; the ray
-    in face-local coordinates ``(x0, y0, z0) + t (xd, yd, zd)``. ``loaded``: the pixel
-    ``(i, j)`` is being examined, over ``[t_in, t_out)``, leaving across plane ``m_out``.
-    Tree walk: ``node`` (-1 = none), ``from_``; fragment scan ``[fcur, fend)`` with stop rule
-    ``mode``; ``cand``: triangle waiting for its test. Best hit ``best_*``; ``pending_jump``,
-    ``steps`` (moves, against the cap), ``capped`` as in :class:`.walk.WalkState`."""
+class Place:
+    """Where a lane is and how far it has come: what leaving a tile or pixel changes (the
+    walk's ``move``). ``active``: the lane still traces its ray; face ``f``, pixel ``(i, j)``, tile level ``lvl``, ray parameter ``t_in``
+    where the ray entered its current tile / pixel; the ray in face-local coordinates
+    ``(x0, y0, z0) + t (xd, yd, zd)``; ``pending_jump``, ``steps`` (moves, against the cap),
+    ``capped`` as in :class:`.walk.WalkState`."""
     active: object
     f: object
     i: object
@@ -110,6 +115,17 @@ class FastState:
     xd: object
     yd: object
     zd: object
+    pending_jump: object
+    steps: object
+    capped: object
+
+
+@dataclass
+class Cursor(Place):
+    """Section 1's state (the walk's ``advance``: move, descend or enter a pixel): a
+    :class:`Place`; ``loaded``: the pixel ``(i, j)`` is being examined, over ``[t_in,
+    t_out)``, leaving across plane ``m_out``; what is to be scanned next: tree walk ``node``
+    (-1 = none), ``from_``, fragment scan ``[fcur, fend)`` with stop rule ``mode``."""
     loaded: object
     t_out: object
     m_out: object
@@ -118,15 +134,35 @@ class FastState:
     fcur: object
     fend: object
     mode: object
+
+
+@dataclass
+class FastState(Cursor):
+    """The walk's loop state, one lane per ray: a :class:`Cursor`, the triangle waiting for
+    its test ``cand``, the best hit ``best_*`` and the counters."""
     cand: object
     best_t: object
     best_prim: object
     best_u: object
     best_v: object
-    pending_jump: object
-    steps: object
-    capped: object
     counters: FastCounters | None = None
+
+
+class TileExit(NamedTuple):
+    """The tile ``[a_i, b_i) x [a_j, b_j)`` a lane leaves, at ``t_exit`` across plane ``m``."""
+    a_i: object
+    b_i: object
+    a_j: object
+    b_j: object
+    t_exit: object
+    m: object
+
+
+def _part(cls, src, **values):
+    """A ``cls`` (a state dataclass) of ``src``'s fields of the same names, ``values``
+    replacing some."""
+    return cls(**{f.name: values[f.name] if f.name in values else getattr(src, f.name)
+                  for f in fields(cls)})
 
 
 def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | None = None):
@@ -178,12 +214,15 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             b = dr.minimum(a + (T.UInt32(1) << lvl), n)
             return a, b
 
-        def move(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
-                 c0, best_t, a_i, b_i, a_j, b_j, t_exit, m):
-            """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``: stop,
-            or enter the neighbouring pixel (or jump the centre ball) and climb one level."""
-            jump, t_next, go, active, capped = leave(st, t_exit, m, active, best_t,
-                                                     pending_jump, steps, capped, cap)
+        def move(p: Place, c0, ex: TileExit, best_t):
+            """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``
+            (``ex``): stop, or enter the neighbouring pixel (or jump the centre ball) and
+            climb one level; ``c0``, the frusta counter, counts the move. Returns ``(p, c0)``."""
+            a_i, b_i, a_j, b_j, t_exit, m = ex
+            f, i, j, lvl, t_in = p.f, p.i, p.j, p.lvl, p.t_in
+            x0, y0, z0, xd, yd, zd = p.x0, p.y0, p.z0, p.xd, p.yd, p.zd
+            jump, t_next, go, active, capped = leave(st, t_exit, m, p.active, best_t,
+                                                     p.pending_jump, p.steps, p.capped, cap)
             # The exit point in face coordinates gives the pixel along the exit border.
             z_e = dr.fma(t_exit, zd, z0)
             inv = dr.rcp(z_e)
@@ -199,21 +238,24 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
 
             f, i, j, x0, y0, z0, xd, yd, zd = cross_face(st, n, go & ~inner, m, jump, t_exit,
                                                          f, i, j, x0, y0, z0, xd, yd, zd)
-            pending_jump = pending_jump & ~(go & jump)
-            t_in = dr.select(go, t_next, t_in)
-            lvl = dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl)
-            steps = steps + dr.select(go, 1, 0)
-            c0 = c0 + dr.select(go, 1, 0)
-            return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
-                    c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
+            moved = Place(active=active, f=f, i=i, j=j,
+                          lvl=dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl),
+                          t_in=dr.select(go, t_next, t_in), x0=x0, y0=y0, z0=z0, xd=xd, yd=yd,
+                          zd=zd, pending_jump=p.pending_jump & ~(go & jump),
+                          steps=p.steps + dr.select(go, 1, 0), capped=capped)
+            return moved, c0 + dr.select(go, 1, 0)
 
-        def advance(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                    from_, pending_jump, steps, capped, c0, best_t, fcur, fend, mode):
+        def advance(cur: Cursor, c0, best_t):
             """Section 1, for the lanes with nothing left to examine (a real branch: packets
-            whose lanes are all busy skip it)."""
-            leave = T.Bool(loaded)
+            whose lanes are all busy skip it): ``(cur, c0)`` after it, ``c0`` the frusta
+            counter."""
+            loaded, t_out, m_out = cur.loaded, cur.t_out, cur.m_out
+            node, from_, fcur, fend, mode = cur.node, cur.from_, cur.fcur, cur.fend, cur.mode
+            leaving = T.Bool(loaded)
             look = ~loaded
-            lvl = dr.select(leave, 0, lvl)
+            lvl = dr.select(leaving, 0, cur.lvl)
+            f, i, j, t_in = cur.f, cur.i, cur.j, cur.t_in
+            x0, y0, z0, xd, yd, zd = cur.x0, cur.y0, cur.z0, cur.xd, cur.yd, cur.zd
             a_i, b_i = tile_bounds(i, lvl)
             a_j, b_j = tile_bounds(j, lvl)
             u0, _ = pixel_bounds(a_i, n)
@@ -221,8 +263,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             v0, _ = pixel_bounds(a_j, n)
             _, v1 = pixel_bounds(b_j - 1, n)
             t_exit, m = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
-            t_exit = dr.select(leave, t_out, t_exit)
-            m = dr.select(leave, m_out, m)
+            t_exit = dr.select(leaving, t_out, t_exit)
+            m = dr.select(leaving, m_out, m)
             pixel = (f * n + j) * n + i
             lo, hi = depth_interval(data, t_in, t_exit, best_t, z0, zd)
             if skip:
@@ -240,12 +282,15 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                 empty = look & ((plo > hi) | (phi < lo))
             descend = look & ~empty & (lvl > 0)
             enter = look & ~empty & (lvl == 0)
-            moving = leave | empty
-            (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped, c0,
-             *_) = if_(moving, move, active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd,
-                       pending_jump, steps, capped, c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
+            moving = leaving | empty
+            ex = TileExit(a_i, b_i, a_j, b_j, t_exit, m)
+            p, c0 = if_(moving, lambda p, c0: move(p, c0, ex, best_t), _part(Place, cur, lvl=lvl),
+                        c0)
+            f, i, j, lvl, t_in = p.f, p.i, p.j, p.lvl, p.t_in
+            x0, y0, z0, xd, yd, zd = p.x0, p.y0, p.z0, p.xd, p.yd, p.zd
+            pending_jump = p.pending_jump
             lvl = dr.select(descend, lvl - 1, lvl)
-            loaded = dr.select(leave, False, dr.select(enter, True, loaded))
+            loaded = dr.select(leaving, False, dr.select(enter, True, loaded))
             t_out = dr.select(enter, t_exit, t_out)
             m_out = dr.select(enter, m, m_out)
             tree = enter
@@ -284,8 +329,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                                                      T.UInt32(SCAN_BELOW)), mode)
             node = dr.select(tree, dr.gather(T.Int32, data.trees.entry, pixel, tree), node)
             from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
-            return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                    from_, pending_jump, steps, capped, c0, best_t, fcur, fend, mode)
+            return _part(Cursor, p, lvl=lvl, loaded=loaded, t_out=t_out, m_out=m_out, node=node,
+                         from_=from_, fcur=fcur, fend=fend, mode=mode), c0
 
         def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
             """One move of the pixel's tree walk (:func:`.tree_walk.tree_move`); on arrival
@@ -312,12 +357,10 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
 
             # --- 1. Move, descend or enter a pixel ---
             idle = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node < 0)
-            (s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd, s.zd, s.loaded,
-             s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped, c0, _,
-             s.fcur, s.fend, s.mode) = if_(
-                idle, advance, s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd,
-                s.zd, s.loaded, s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped,
-                c0, s.best_t, s.fcur, s.fend, s.mode)
+            best_t = s.best_t
+            cur, c0 = if_(idle, lambda c, c0: advance(c, c0, best_t), _part(Cursor, s), c0)
+            for fld in fields(Cursor):
+                setattr(s, fld.name, getattr(cur, fld.name))
             lo, hi = depth_interval(data, s.t_in, s.t_out, s.best_t, s.z0, s.zd)
 
             # --- 2. One move of the pixel's tree walk ---
