@@ -26,8 +26,9 @@ without them the loop state and the kernel do not contain them.
 The steps here that the ``fast`` walk (:mod:`.walk_fast`) shares: :func:`start` (ray
 validity, near list, centre ball), :func:`frustum_exit`, :func:`depth_interval`,
 :func:`leave` (finish / centre-ball jump / step cap when a lane leaves a frustum or tile),
-:func:`cross_face` / :func:`next_face`, :func:`examine_candidate`, :func:`results`, and
-:class:`Counters`; the tree move is :mod:`.tree_walk`'s.
+:func:`cross_face` / :func:`next_face`, :func:`examine_candidate`, :func:`results`,
+:class:`Counters`, and the parts of the loop state (:class:`Position`, :class:`Examined`,
+:class:`Candidate`); the tree move is :mod:`.tree_walk`'s.
 """
 from __future__ import annotations
 
@@ -75,44 +76,60 @@ class Counters:
 
 
 @dataclass
-class WalkState:
-    """The walk's loop state, one lane per ray (a Dr.Jit PyTree: ``dr.while_loop`` carries
-    every field).
+class Candidate:
+    """The part of every walk's loop state that :func:`examine_candidate` reads and changes
+    (besides ``active``): ``cand``, the triangle waiting for its test (NONE = none), and the
+    best hit so far, ``best_*`` (``best_t`` starts at ``tmax``)."""
+    cand: object
+    best_t: object
+    best_prim: object
+    best_u: object
+    best_v: object
 
-    Frustum: face ``f``, pixel ``(i, j)``, the ray's parameter range ``[t_in, t_out)`` in it
-    and its exit plane ``m_out`` (0..3, 4 = never leaves); the ray in that face's local
-    coordinates ``(x0, y0, z0) + t (xd, yd, zd)`` (z = depth). Tree walk (``pit``): ``node``
-    (-1 = none) and the direction it was reached from (``from_``). Fragment range being
-    scanned: ``[fcur, fend)``. ``cand``: the triangle waiting for its test (NONE = none).
-    Best hit so far: ``best_*`` (``best_t`` starts at ``tmax``). ``pending_jump``: the ray
-    has yet to cross the centre ball; ``steps``: frusta entered, against the cap; ``capped``:
-    the cap was reached.
-    """
+
+@dataclass
+class Position:
+    """Where a lane is on the cube, in both walks' loop states: ``active`` (its ray is still
+    traced), face ``f``, pixel ``(i, j)``, the ray parameter ``t_in`` where it entered its
+    current frustum (a pixel's, or in the ``fast`` walk a tile's), the ray in that face's
+    local coordinates ``(x0, y0, z0) + t (xd, yd, zd)`` (z = depth); ``pending_jump``: the
+    ray has yet to cross the centre ball; ``steps``: frusta entered, against the cap;
+    ``capped``: the cap was reached."""
     active: object
     f: object
     i: object
     j: object
     t_in: object
-    t_out: object
-    m_out: object
     x0: object
     y0: object
     z0: object
     xd: object
     yd: object
     zd: object
+    pending_jump: object
+    steps: object
+    capped: object
+
+
+@dataclass
+class Examined:
+    """The frustum a lane examines and what it scans next, in both walks' loop states: the
+    ray's parameter range in it ends at ``t_out``, across its exit plane ``m_out`` (0..3,
+    4 = never leaves); the tree walk's ``node`` (-1 = none) and the direction it was reached
+    from (``from_``, :mod:`.tree_walk`); the fragment range being scanned, ``[fcur, fend)``."""
+    t_out: object
+    m_out: object
     node: object
     from_: object
     fcur: object
     fend: object
-    best_t: object
-    best_prim: object
-    best_u: object
-    best_v: object
-    pending_jump: object
-    steps: object
-    capped: object
-    cand: object
+
+
+@dataclass
+class WalkState(Examined, Position, Candidate):
+    """The walk's loop state, one lane per ray (a Dr.Jit PyTree: ``dr.while_loop`` carries
+    every field): a :class:`Position`, the :class:`Examined` frustum (the tree walk:
+    ``pit`` only), a :class:`Candidate` and the counters."""
     counters: Counters | None = None
 
 

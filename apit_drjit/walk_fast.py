@@ -53,10 +53,12 @@ before the walk, in a loop of its own (:func:`direct_first`); the walk scans a r
 the same way when it gets there.
 
 State: the loop carries a :class:`FastState`, built of named parts that the branches take
-and give back whole: a :class:`Place` (where the lane is: what leaving a tile or pixel, the
-walk's ``move``, changes) inside a :class:`Cursor` (section 1's state, the walk's
-``advance``: the place, the pixel being examined and what to scan next), with the candidate,
-the best hit and the counters beside it; the tile a lane leaves is a :class:`TileExit`.
+and give back whole: a :class:`Place` (where the lane is, :class:`.walk.Position` and the
+tile level: what leaving a tile or pixel, the walk's ``move``, changes) inside a
+:class:`Cursor` (section 1's state, the walk's ``advance``: the place, the
+:class:`.walk.Examined` pixel and its scan), with the :class:`.walk.Candidate` (candidate
+and best hit) and the counters beside it; the tile a lane leaves is a :class:`TileExit`. The
+parts from :mod:`.walk` are those of its own :class:`.walk.WalkState`.
 
 Lane refill (``query_fast(..., lanes=...)``, :func:`_refill`; ``Accel.intersect(...,
 refill=True)``) runs the same loop with lanes that take the next ray of a shared queue when
@@ -80,8 +82,8 @@ from .occupancy import wanted_bits
 from .variant import types
 from .triangle import ray_setup
 from .tree_walk import FROM_PARENT, tree_move
-from .walk import (INF, NONE, Counters, Start, cross_face, depth_interval, examine_candidate,
-                   frustum_exit, if_, leave, results, start)
+from .walk import (INF, NONE, Candidate, Counters, Examined, Position, Start, cross_face,
+                   depth_interval, examine_candidate, frustum_exit, if_, leave, results, start)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -97,54 +99,27 @@ class FastCounters(Counters):
 
 
 @dataclass
-class Place:
+class Place(Position):
     """Where a lane is and how far it has come: what leaving a tile or pixel changes (the
-    walk's ``move``). ``active``: the lane still traces its ray; face ``f``, pixel ``(i, j)``, tile level ``lvl``, ray parameter ``t_in``
-    where the ray entered its current tile / pixel; the ray in face-local coordinates
-    ``(x0, y0, z0) + t (xd, yd, zd)``; ``pending_jump``, ``steps`` (moves, against the cap),
-    ``capped`` as in :class:`.walk.WalkState`."""
-    active: object
-    f: object
-    i: object
-    j: object
+    walk's ``move``): a :class:`.walk.Position` (``t_in``: where the ray entered its current
+    tile or pixel) and the tile level ``lvl``."""
     lvl: object
-    t_in: object
-    x0: object
-    y0: object
-    z0: object
-    xd: object
-    yd: object
-    zd: object
-    pending_jump: object
-    steps: object
-    capped: object
 
 
 @dataclass
-class Cursor(Place):
+class Cursor(Place, Examined):
     """Section 1's state (the walk's ``advance``: move, descend or enter a pixel): a
-    :class:`Place`; ``loaded``: the pixel ``(i, j)`` is being examined, over ``[t_in,
-    t_out)``, leaving across plane ``m_out``; what is to be scanned next: tree walk ``node``
-    (-1 = none), ``from_``, fragment scan ``[fcur, fend)`` with stop rule ``mode``."""
+    :class:`Place` and the :class:`.walk.Examined` pixel, valid where ``loaded`` (the pixel
+    ``(i, j)`` is being examined, over ``[t_in, t_out)``, leaving across plane ``m_out``),
+    its fragment scan's stop rule ``mode``."""
     loaded: object
-    t_out: object
-    m_out: object
-    node: object
-    from_: object
-    fcur: object
-    fend: object
     mode: object
 
 
 @dataclass
-class FastState(Cursor):
-    """The walk's loop state, one lane per ray: a :class:`Cursor`, the triangle waiting for
-    its test ``cand``, the best hit ``best_*`` and the counters."""
-    cand: object
-    best_t: object
-    best_prim: object
-    best_u: object
-    best_v: object
+class FastState(Cursor, Candidate):
+    """The walk's loop state, one lane per ray: a :class:`Cursor`, a :class:`.walk.Candidate`
+    (the triangle waiting for its test ``cand``, the best hit ``best_*``) and the counters."""
     counters: FastCounters | None = None
 
 
@@ -452,18 +427,13 @@ def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
 
 
 @dataclass
-class ScanState:
+class ScanState(Candidate):
     """The direct path's loop state (:func:`direct_first`), one lane per ray: the fine
-    pixel's list being scanned ``[fcur, fend)`` (list B where ``use_b``), the candidate
-    ``cand`` and the best hit ``best_*``."""
+    pixel's list being scanned ``[fcur, fend)`` (list B where ``use_b``) and a
+    :class:`.walk.Candidate` (the candidate ``cand`` and the best hit ``best_*``)."""
     active: object
     fcur: object
     fend: object
-    cand: object
-    best_t: object
-    best_prim: object
-    best_u: object
-    best_v: object
     counters: FastCounters | None = None
 
 
@@ -499,8 +469,9 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         use_b = zd < 0
     b0 = dr.select(use_b, pl.b, pl.a) + off
     cnt_c = FastCounters.zero(width) if counters else None
-    s0 = ScanState(taken, b0, b0 + cnt, dr.full(T.UInt32, NONE, width), T.Float(st.best_t),
-                   T.UInt32(st.best_prim), T.Float(st.best_u), T.Float(st.best_v), cnt_c)
+    s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt, cand=dr.full(T.UInt32, NONE, width),
+                   best_t=T.Float(st.best_t), best_prim=T.UInt32(st.best_prim),
+                   best_u=T.Float(st.best_u), best_v=T.Float(st.best_v), counters=cnt_c)
 
     def body(s: ScanState):
         if counters:

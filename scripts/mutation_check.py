@@ -100,8 +100,8 @@ MUTATIONS = [
         "leaked shadow ray unexplained)"),
     Mutation(
         "direct path scans half of each fine pixel's list",
-        [("apit_drjit/walk_fast.py", "s0 = ScanState(taken, b0, b0 + cnt,",
-          "s0 = ScanState(taken, b0, b0 + cnt // 2,")],
+        [("apit_drjit/walk_fast.py", "s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt,",
+          "s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt // 2,")],
         ["tests/test_centre_rays.py", "-k", "direct"],
         "test_centre_rays::test_direct_path_* (camera rays and rays aimed at the centre "
         "against the float64 brute force)"),
