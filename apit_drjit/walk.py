@@ -39,7 +39,7 @@ import drjit as dr
 
 from .cube import (dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
                    to_face)
-from .tree_walk import FROM_LEFT, FROM_PARENT, FROM_RIGHT, tree_move  # noqa: F401 (re-export)
+from .tree_walk import FROM_PARENT, tree_move
 from .triangle import RaySetup, intersect_triangle, ray_setup
 from .variant import types
 
