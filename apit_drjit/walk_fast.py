@@ -14,7 +14,8 @@ loop steps. One flat symbolic loop; each iteration a lane may:
    the pixel is entered: its tree root is loaded, and when the pixel is done the ray leaves
    it across its exit plane and climbs to level 1. (Hierarchical "Hi-Z" traversal, here on
    the cube's frusta.)
-2. **One move of the pixel's tree walk** (the PIT's stackless pre-order walk). On arriving
+2. **One move of the pixel's tree walk** (the PIT's stackless pre-order walk,
+   :func:`.tree_walk.tree_move`, the same move as ``pit``'s). On arriving
    at a node it picks that node's list (:mod:`.node_lists`): by ``wmin`` ascending when the
    ray's depth range lies below the node's discriminant, by ``wmax`` descending when above,
    and either when it straddles it.
@@ -28,7 +29,9 @@ has a fragment in some pixel of the tile whose interval holds the hit's depth. W
 ray leaves a tile at a corner, the neighbour is chosen from the exit point; rounding there
 puts the ray at most float32 error away from the pixel's border, inside its padding (the
 same argument as :mod:`.walk`'s face crossing). The near list and the centre ball are
-handled exactly as in :mod:`.walk` (:func:`.walk.start`).
+handled exactly as in :mod:`.walk` (:func:`.walk.start`); so are leaving a tile or pixel
+(:func:`.walk.leave`: finish, centre-ball jump, step cap), the face crossing, the candidate
+test and the results.
 
 Options (``Accel.fast``, a :class:`~apit_drjit.accel.FastOptions` given as
 ``build(..., method="fast", fast=FastOptions(...))``) switch each idea off for measurement:
@@ -49,6 +52,14 @@ fine pixel at its start (a camera ray; a shadow ray aimed at the centre) is answ
 before the walk, in a loop of its own (:func:`direct_first`); the walk scans a ray's last pixel
 the same way when it gets there.
 
+State: the loop carries a :class:`FastState`, built of named parts that the branches take
+and give back whole: a :class:`Place` (where the lane is, :class:`.walk.Position` and the
+tile level: what leaving a tile or pixel, the walk's ``move``, changes) inside a
+:class:`Cursor` (section 1's state, the walk's ``advance``: the place, the
+:class:`.walk.Examined` pixel and its scan), with the :class:`.walk.Candidate` (candidate
+and best hit) and the counters beside it; the tile a lane leaves is a :class:`TileExit`. The
+parts from :mod:`.walk` are those of its own :class:`.walk.WalkState`.
+
 Lane refill (``query_fast(..., lanes=...)``, :func:`_refill`; ``Accel.intersect(...,
 refill=True)``) runs the same loop with lanes that take the next ray of a shared queue when
 theirs is done, for evaluated ray batches.
@@ -61,6 +72,7 @@ in: what the time follows).
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, is_dataclass
+from typing import NamedTuple
 
 import drjit as dr
 
@@ -69,8 +81,9 @@ from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
 from .occupancy import wanted_bits
 from .variant import types
 from .triangle import ray_setup
-from .walk import (FROM_LEFT, FROM_PARENT, FROM_RIGHT, INF, NONE, Start, depth_interval,
-                   examine_candidate, frustum_exit, if_, next_face, start)
+from .tree_walk import FROM_PARENT, tree_move
+from .walk import (INF, NONE, Candidate, Counters, Examined, Position, Start, cross_face,
+                   depth_interval, examine_candidate, frustum_exit, if_, leave, results, start)
 
 T = types()
 #: Node-list scan modes: every fragment through the depth filter; stop at the first
@@ -79,63 +92,56 @@ SCAN_ALL, SCAN_BELOW, SCAN_ABOVE = 0, 1, 2
 
 
 @dataclass
-class FastCounters:
-    frusta: object
-    nodes: object
-    fragments: object
-    tests: object
+class FastCounters(Counters):
+    """:class:`.walk.Counters` and ``iterations``, the loop iterations the ray was active in
+    (``FastCounters.zero``: ``frusta`` 1, the others 0)."""
     iterations: object
-
-    @staticmethod
-    def zero(width: int) -> "FastCounters":
-        """Counters of rays that have not moved: ``frusta`` is 1 (the first frustum, as
-        :class:`.walk.Counters` counts it), the others 0."""
-        return FastCounters(dr.full(T.UInt32, 1, width),
-                            *(dr.zeros(T.UInt32, width) for _ in fields(FastCounters)[1:]))
 
 
 @dataclass
-class FastState:
-    """Loop state, one lane per ray. Position: face ``f``, pixel ``(i, j)``, tile level
-    ``lvl``, ray parameter ``t_in`` where the ray entered its current tile / pixel; the ray
-    in face-local coordinates ``(x0, y0, z0) + t (xd, yd, zd)``. ``loaded``: the pixel
-    ``(i, j)`` is being examined, over ``[t_in, t_out)``, leaving across plane ``m_out``.
-    Tree walk: ``node`` (-1 = none), ``from_``; fragment scan ``[fcur, fend)`` with stop rule
-    ``mode``; ``cand``: triangle waiting for its test. Best hit ``best_*``; ``pending_jump``,
-    ``steps`` (moves, against the cap), ``capped`` as in :class:`.walk.WalkState`."""
-    active: object
-    f: object
-    i: object
-    j: object
+class Place(Position):
+    """Where a lane is and how far it has come: what leaving a tile or pixel changes (the
+    walk's ``move``): a :class:`.walk.Position` (``t_in``: where the ray entered its current
+    tile or pixel) and the tile level ``lvl``."""
     lvl: object
-    t_in: object
-    x0: object
-    y0: object
-    z0: object
-    xd: object
-    yd: object
-    zd: object
+
+
+@dataclass
+class Cursor(Place, Examined):
+    """Section 1's state (the walk's ``advance``: move, descend or enter a pixel): a
+    :class:`Place` and the :class:`.walk.Examined` pixel, valid where ``loaded`` (the pixel
+    ``(i, j)`` is being examined, over ``[t_in, t_out)``, leaving across plane ``m_out``),
+    its fragment scan's stop rule ``mode``."""
     loaded: object
-    t_out: object
-    m_out: object
-    node: object
-    from_: object
-    fcur: object
-    fend: object
     mode: object
-    cand: object
-    best_t: object
-    best_prim: object
-    best_u: object
-    best_v: object
-    pending_jump: object
-    steps: object
-    capped: object
+
+
+@dataclass
+class FastState(Cursor, Candidate):
+    """The walk's loop state, one lane per ray: a :class:`Cursor`, a :class:`.walk.Candidate`
+    (the triangle waiting for its test ``cand``, the best hit ``best_*``) and the counters."""
     counters: FastCounters | None = None
 
 
+class TileExit(NamedTuple):
+    """The tile ``[a_i, b_i) x [a_j, b_j)`` a lane leaves, at ``t_exit`` across plane ``m``."""
+    a_i: object
+    b_i: object
+    a_j: object
+    b_j: object
+    t_exit: object
+    m: object
+
+
+def _part(cls, src, **values):
+    """A ``cls`` (a state dataclass) of ``src``'s fields of the same names, ``values``
+    replacing some."""
+    return cls(**{f.name: values[f.name] if f.name in values else getattr(src, f.name)
+                  for f in fields(cls)})
+
+
 def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | None = None):
-    """As :func:`.walk.query`, for an :class:`~apit_drjit.accel.Accel` of method ``fast``;
+    """As :func:`.walk.query`, for a :class:`~apit_drjit.accel.FastAccel`;
     with ``counters`` also ``iterations``.
 
     ``lanes``: None traces one ray per lane (the form that can sit inside a symbolic loop).
@@ -183,16 +189,15 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             b = dr.minimum(a + (T.UInt32(1) << lvl), n)
             return a, b
 
-        def move(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
-                 c0, best_t, a_i, b_i, a_j, b_j, t_exit, m):
-            """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``: stop,
-            or enter the neighbouring pixel (or jump the centre ball) and climb one level."""
-            jump = pending_jump & (t_exit >= tb0)
-            t_next = dr.select(jump, tb1, t_exit)
-            finished = (best_t <= t_next) | (~jump & ((m == 4) | (steps >= cap)))
-            capped = capped | (~jump & (m != 4) & (steps >= cap) & (best_t > t_next))
-            active = active & ~finished
-            go = ~finished
+        def move(p: Place, c0, ex: TileExit, best_t):
+            """Leave the tile ``[a_i, b_i) x [a_j, b_j)`` at ``t_exit`` across plane ``m``
+            (``ex``): stop, or enter the neighbouring pixel (or jump the centre ball) and
+            climb one level; ``c0``, the frusta counter, counts the move. Returns ``(p, c0)``."""
+            a_i, b_i, a_j, b_j, t_exit, m = ex
+            f, i, j, lvl, t_in = p.f, p.i, p.j, p.lvl, p.t_in
+            x0, y0, z0, xd, yd, zd = p.x0, p.y0, p.z0, p.xd, p.yd, p.zd
+            jump, t_next, go, active, capped = leave(st, t_exit, m, p.active, best_t,
+                                                     p.pending_jump, p.steps, p.capped, cap)
             # The exit point in face coordinates gives the pixel along the exit border.
             z_e = dr.fma(t_exit, zd, z0)
             inv = dr.rcp(z_e)
@@ -206,26 +211,26 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             i = dr.select(go & inner, ni, i)
             j = dr.select(go & inner, nj, j)
 
-            def cross_face(f, i, j, x0, y0, z0, xd, yd, zd):
-                return next_face(st, n, f, m, jump, t_exit)
+            f, i, j, x0, y0, z0, xd, yd, zd = cross_face(st, n, go & ~inner, m, jump, t_exit,
+                                                         f, i, j, x0, y0, z0, xd, yd, zd)
+            moved = Place(active=active, f=f, i=i, j=j,
+                          lvl=dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl),
+                          t_in=dr.select(go, t_next, t_in), x0=x0, y0=y0, z0=z0, xd=xd, yd=yd,
+                          zd=zd, pending_jump=p.pending_jump & ~(go & jump),
+                          steps=p.steps + dr.select(go, 1, 0), capped=capped)
+            return moved, c0 + dr.select(go, 1, 0)
 
-            f, i, j, x0, y0, z0, xd, yd, zd = if_(go & ~inner, cross_face, f, i, j,
-                                                  x0, y0, z0, xd, yd, zd)
-            pending_jump = pending_jump & ~(go & jump)
-            t_in = dr.select(go, t_next, t_in)
-            lvl = dr.select(go, dr.select(jump, 0, dr.minimum(lvl + 1, top)), lvl)
-            steps = steps + dr.select(go, 1, 0)
-            c0 = c0 + dr.select(go, 1, 0)
-            return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped,
-                    c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
-
-        def advance(active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                    from_, pending_jump, steps, capped, c0, best_t, fcur, fend, mode):
+        def advance(cur: Cursor, c0, best_t):
             """Section 1, for the lanes with nothing left to examine (a real branch: packets
-            whose lanes are all busy skip it)."""
-            leave = T.Bool(loaded)
+            whose lanes are all busy skip it): ``(cur, c0)`` after it, ``c0`` the frusta
+            counter."""
+            loaded, t_out, m_out = cur.loaded, cur.t_out, cur.m_out
+            node, from_, fcur, fend, mode = cur.node, cur.from_, cur.fcur, cur.fend, cur.mode
+            leaving = T.Bool(loaded)
             look = ~loaded
-            lvl = dr.select(leave, 0, lvl)
+            lvl = dr.select(leaving, 0, cur.lvl)
+            f, i, j, t_in = cur.f, cur.i, cur.j, cur.t_in
+            x0, y0, z0, xd, yd, zd = cur.x0, cur.y0, cur.z0, cur.xd, cur.yd, cur.zd
             a_i, b_i = tile_bounds(i, lvl)
             a_j, b_j = tile_bounds(j, lvl)
             u0, _ = pixel_bounds(a_i, n)
@@ -233,8 +238,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             v0, _ = pixel_bounds(a_j, n)
             _, v1 = pixel_bounds(b_j - 1, n)
             t_exit, m = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
-            t_exit = dr.select(leave, t_out, t_exit)
-            m = dr.select(leave, m_out, m)
+            t_exit = dr.select(leaving, t_out, t_exit)
+            m = dr.select(leaving, m_out, m)
             pixel = (f * n + j) * n + i
             lo, hi = depth_interval(data, t_in, t_exit, best_t, z0, zd)
             if skip:
@@ -252,12 +257,15 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                 empty = look & ((plo > hi) | (phi < lo))
             descend = look & ~empty & (lvl > 0)
             enter = look & ~empty & (lvl == 0)
-            moving = leave | empty
-            (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, pending_jump, steps, capped, c0,
-             *_) = if_(moving, move, active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd,
-                       pending_jump, steps, capped, c0, best_t, a_i, b_i, a_j, b_j, t_exit, m)
+            moving = leaving | empty
+            ex = TileExit(a_i, b_i, a_j, b_j, t_exit, m)
+            p, c0 = if_(moving, lambda p, c0: move(p, c0, ex, best_t), _part(Place, cur, lvl=lvl),
+                        c0)
+            f, i, j, lvl, t_in = p.f, p.i, p.j, p.lvl, p.t_in
+            x0, y0, z0, xd, yd, zd = p.x0, p.y0, p.z0, p.xd, p.yd, p.zd
+            pending_jump = p.pending_jump
             lvl = dr.select(descend, lvl - 1, lvl)
-            loaded = dr.select(leave, False, dr.select(enter, True, loaded))
+            loaded = dr.select(leaving, False, dr.select(enter, True, loaded))
             t_out = dr.select(enter, t_exit, t_out)
             m_out = dr.select(enter, m, m_out)
             tree = enter
@@ -296,40 +304,25 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
                                                      T.UInt32(SCAN_BELOW)), mode)
             node = dr.select(tree, dr.gather(T.Int32, data.trees.entry, pixel, tree), node)
             from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
-            return (active, f, i, j, lvl, t_in, x0, y0, z0, xd, yd, zd, loaded, t_out, m_out, node,
-                    from_, pending_jump, steps, capped, c0, best_t, fcur, fend, mode)
+            return _part(Cursor, p, lvl=lvl, loaded=loaded, t_out=t_out, m_out=m_out, node=node,
+                         from_=from_, fcur=fcur, fend=fend, mode=mode), c0
 
         def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
-            """One move of the stackless pre-order walk (parent links) of a pixel's PIT; on
-            arrival at a node, its list and stop rule."""
-            ok = node >= 0
-            nd = dr.gather(T.Float, data.trees.disc, node, ok)
-            L = dr.gather(T.Int32, data.trees.left, node, ok)
-            R = dr.gather(T.Int32, data.trees.right, node, ok)
-            P = dr.gather(T.Int32, data.trees.parent, node, ok)
-            go_l = (lo < nd) & (L >= 0)
-            go_r = (hi > nd) & (R >= 0)
-            arrive = ok & (from_ == FROM_PARENT)
-            b0 = dr.gather(T.UInt32, data.trees.frag_begin, node, arrive)
-            cnt = dr.gather(T.UInt32, data.trees.frag_count, node, arrive)
+            """One move of the pixel's tree walk (:func:`.tree_walk.tree_move`); on arrival
+            at a node, its list and stop rule."""
+            mv = tree_move(data.trees, node, from_, lo, hi)
+            b0 = mv.begin
             if sorted_lists:
-                above = lo > nd
-                below = hi < nd
+                above = lo > mv.disc
+                below = hi < mv.disc
                 b0 = dr.select(above, b0 + half, b0)
-                mode = dr.select(arrive, dr.select(below, T.UInt32(SCAN_BELOW),
-                                                   dr.select(above, T.UInt32(SCAN_ABOVE),
-                                                             T.UInt32(SCAN_ALL))), mode)
-            fcur = dr.select(arrive, b0, fcur)
-            fend = dr.select(arrive, b0 + cnt, fend)
-            c1 = c1 + dr.select(arrive, 1, 0)
-            down_l = arrive & go_l
-            down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
-            up = ~down_l & ~down_r
-            pl = dr.gather(T.Int32, data.trees.left, P, up & (P >= 0))
-            new_node = dr.select(down_l, L, dr.select(down_r, R, P))
-            new_from = dr.select(up, dr.select(pl == node, T.UInt32(FROM_LEFT), T.UInt32(FROM_RIGHT)),
-                                 T.UInt32(FROM_PARENT))
-            return new_node, new_from, fcur, fend, mode, lo, hi, c1
+                mode = dr.select(mv.arrive, dr.select(below, T.UInt32(SCAN_BELOW),
+                                                      dr.select(above, T.UInt32(SCAN_ABOVE),
+                                                                T.UInt32(SCAN_ALL))), mode)
+            fcur = dr.select(mv.arrive, b0, fcur)
+            fend = dr.select(mv.arrive, b0 + mv.count, fend)
+            c1 = c1 + dr.select(mv.arrive, 1, 0)
+            return mv.node, mv.from_, fcur, fend, mode, lo, hi, c1
 
         def body(s: FastState):
             if counters:
@@ -339,12 +332,10 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
 
             # --- 1. Move, descend or enter a pixel ---
             idle = s.active & (s.cand == NONE) & (s.fcur >= s.fend) & (s.node < 0)
-            (s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd, s.zd, s.loaded,
-             s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped, c0, _,
-             s.fcur, s.fend, s.mode) = if_(
-                idle, advance, s.active, s.f, s.i, s.j, s.lvl, s.t_in, s.x0, s.y0, s.z0, s.xd, s.yd,
-                s.zd, s.loaded, s.t_out, s.m_out, s.node, s.from_, s.pending_jump, s.steps, s.capped,
-                c0, s.best_t, s.fcur, s.fend, s.mode)
+            best_t = s.best_t
+            cur, c0 = if_(idle, lambda c, c0: advance(c, c0, best_t), _part(Cursor, s), c0)
+            for fld in fields(Cursor):
+                setattr(s, fld.name, getattr(cur, fld.name))
             lo, hi = depth_interval(data, s.t_in, s.t_out, s.best_t, s.z0, s.zd)
 
             # --- 2. One move of the pixel's tree walk ---
@@ -387,7 +378,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     if lanes is None:
         st = start(data, o, d, tmax, any_hit)
         (out,) = dr.while_loop((walk_state(st),), lambda s: s.active, make_body(st))
-        return _results(out, counters)
+        return results(out, counters)
     if not direct:
         return _refill(data, o, d, tmax, any_hit, counters, int(lanes), initial, make_body)
     # The direct path over every ray (one per lane), then the walk of the others: with lane
@@ -396,7 +387,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     dr.eval(o, d, tmax)
     st = start(data, o, d, tmax, any_hit)
     s0 = walk_state(st)
-    first = _results(s0, counters)
+    first = results(s0, counters)
     walking = T.Bool(s0.active)
     dr.eval(first, walking)
     rest = dr.compress(walking)
@@ -407,7 +398,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
         if lanes_r is None:
             st_r = start(data, o_r, d_r, tm_r, any_hit)
             (out_r,) = dr.while_loop((initial(st_r),), lambda s: s.active, make_body(st_r))
-            sub = _results(out_r, counters)
+            sub = results(out_r, counters)
         else:
             sub = _refill(data, o_r, d_r, tm_r, any_hit, counters, min(int(lanes), lanes_r),
                           initial, make_body)
@@ -436,18 +427,13 @@ def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
 
 
 @dataclass
-class ScanState:
+class ScanState(Candidate):
     """The direct path's loop state (:func:`direct_first`), one lane per ray: the fine
-    pixel's list being scanned ``[fcur, fend)`` (list B where ``use_b``), the candidate
-    ``cand`` and the best hit ``best_*``."""
+    pixel's list being scanned ``[fcur, fend)`` (list B where ``use_b``) and a
+    :class:`.walk.Candidate` (the candidate ``cand`` and the best hit ``best_*``)."""
     active: object
     fcur: object
     fend: object
-    cand: object
-    best_t: object
-    best_prim: object
-    best_u: object
-    best_v: object
     counters: FastCounters | None = None
 
 
@@ -483,8 +469,9 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         use_b = zd < 0
     b0 = dr.select(use_b, pl.b, pl.a) + off
     cnt_c = FastCounters.zero(width) if counters else None
-    s0 = ScanState(taken, b0, b0 + cnt, dr.full(T.UInt32, NONE, width), T.Float(st.best_t),
-                   T.UInt32(st.best_prim), T.Float(st.best_u), T.Float(st.best_v), cnt_c)
+    s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt, cand=dr.full(T.UInt32, NONE, width),
+                   best_t=T.Float(st.best_t), best_prim=T.UInt32(st.best_prim),
+                   best_u=T.Float(st.best_u), best_v=T.Float(st.best_v), counters=cnt_c)
 
     def body(s: ScanState):
         if counters:
@@ -516,17 +503,6 @@ def _after_direct(st: Start, taken, scan: ScanState) -> Start:
                  dr.select(taken, scan.best_prim, st.best_prim),
                  dr.select(taken, scan.best_u, st.best_u), dr.select(taken, scan.best_v, st.best_v),
                  st.t_c, st.perp, st.tb0, st.tb1, st.pending_jump, st.q_start, st.t_start)
-
-
-def _results(out: FastState, counters: bool) -> dict:
-    """The walk's answers from its state: ``t`` (inf on a miss), ``prim``, ``u``, ``v``,
-    ``capped``, and with ``counters`` the per-ray counters."""
-    miss = out.best_prim == NONE
-    res = dict(t=dr.select(miss, INF, out.best_t), prim=out.best_prim, u=out.best_u,
-               v=out.best_v, capped=out.capped)
-    if counters:
-        res.update({f.name: getattr(out.counters, f.name) for f in fields(FastCounters)})
-    return res
 
 
 @dataclass
@@ -567,7 +543,7 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
     dr.eval(o, d, tmax)
     rays = dr.width(o)
     counter = dr.opaque(T.UInt32, 0, 1)
-    # The answers, per ray, as the one-ray-per-lane walk returns them (:func:`_results`); a
+    # The answers, per ray, as the one-ray-per-lane walk returns them (:func:`.walk.results`); a
     # lane writes its ray's entries when the ray is done.
     out = dict(t=dr.full(T.Float, INF, rays), prim=dr.full(T.UInt32, NONE, rays),
                u=dr.zeros(T.Float, rays), v=dr.zeros(T.Float, rays),
@@ -603,7 +579,7 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
             """Lanes whose ray is done: write its answer, take the next ray of the queue
             (its start and initial state), or leave when the queue is empty."""
             wrote = done & (ray != NONE)
-            for k, value in _results(s, counters).items():
+            for k, value in results(s, counters).items():
                 dr.scatter(out[k], value, ray, wrote)
             nxt = dr.scatter_inc(counter, T.UInt32(0), done)
             got = done & (nxt < rays)
