@@ -31,6 +31,7 @@ import numpy as np
 from . import fragments as _frag
 from .node_lists import NodeLists, PixelLists, build_node_lists, pixel_sorted
 from .occupancy import Occupancy, build_occupancy
+from .packets import Packets, build_packets
 from .trees import PitTrees, build_pit
 from .variant import backend, types
 from .walk import BALL_FRACTION, NONE, query
@@ -40,7 +41,8 @@ T = types()
 #: ``abuffer`` and ``pit``: the paper's two structures; ``fast``: this project's A-PIT
 #: beyond the paper (depth-slice tile skipping and sorted node lists, :mod:`.walk_fast`).
 METHODS = ("pit", "abuffer", "fast")
-COUNTERS = ("frusta", "nodes", "fragments", "tests", "iterations")
+COUNTERS = ("frusta", "nodes", "fragments", "tests", "iterations", "advances", "tree_steps",
+            "direct_steps")
 
 
 @dataclass(frozen=True)
@@ -51,14 +53,21 @@ class FastOptions:
     (:mod:`.node_lists`)."""
     skip: bool = True
     sorted_lists: bool = True
-    #: ``direct``, the direct path: a ray whose stretch in the pixel it enters reaches its
-    #: own end scans that pixel's fragments sorted by depth (:class:`.node_lists.PixelLists`)
-    #: instead of its tree, and stops as soon as no remaining fragment can be nearer.
+    #: ``direct``, the direct path (:func:`.walk_fast.direct_first`): a ray whose whole
+    #: remaining stretch lies in one pixel of the direct grid (a ray from or towards the
+    #: centre) scans that pixel's fragments sorted by depth (:class:`.node_lists.PixelLists`)
+    #: instead of walking, and stops as soon as no remaining fragment can be nearer.
     direct: bool = True
     #: Pixels per face side of the direct path's lists: ``direct_factor`` times N, at most
     #: ``DIRECT_MAX_RESOLUTION`` (finer pixels hold fewer triangles, so a camera ray tests
     #: fewer of them; a ray whose stretch does not stay inside one fine pixel walks the tree).
-    direct_factor: int = 4
+    #: 2: on 2026-12-18 (AMD EPYC, N = 128, camera rays of the three paper meshes in their
+    #: boxes, interleaved runs) factors 4 and 2 ran at the same speed within 2 %, factor 1 up
+    #: to 11 % slower (Buddha); factor 2's lists build in about half of factor 4's time.
+    direct_factor: int = 2
+    #: ``packets``, packed records (:mod:`.packets`): a triangle's corners, a fragment and a
+    #: tree node each read with packet loads instead of one gather per value.
+    packets: bool = True
 MAX_RESOLUTION = 16384
 DIRECT_MAX_RESOLUTION = 1024
 
@@ -322,6 +331,8 @@ class FastAccel(Accel):
     occupancy: Occupancy | None = field()
     fast: FastOptions = field()
     pixel_lists: PixelLists = field()
+    #: Packed records (:mod:`.packets`; None without ``fast.packets``).
+    packets: Packets | None = None
 
     def _walk(self, o, d, tm, any_hit, counters, refill):
         return query_fast(self, o, d, tm, any_hit, counters,
@@ -709,8 +720,19 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
     sh.stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,
                               direct=fast.direct,
                               levels=occupancy.top + 1 if fast.skip else 1))
-    return sh.finish(FastAccel, frags, pixels, nbytes, trees=tr, lists=lists,
-                     occupancy=occupancy, fast=fast, pixel_lists=pixel_lists)
+    acc = sh.finish(FastAccel, frags, pixels, nbytes, trees=tr, lists=lists,
+                    occupancy=occupancy, fast=fast, pixel_lists=pixel_lists)
+    acc.stats["fast"]["packets"] = fast.packets
+    if fast.packets:
+        # From the final arrays (after the empty-scene padding): copies, never written after.
+        t0 = time.perf_counter()
+        acc.packets = build_packets(acc.tris, acc.frags, acc.trees)
+        dr.sync_thread()
+        ms = (time.perf_counter() - t0) * 1e3
+        acc.stats["build_ms"]["packets"] = ms
+        acc.stats["build_ms"]["total"] += ms
+        acc.stats["bytes"] += acc.packets.nbytes
+    return acc
 
 
 #: One builder per method: ``builder(shared phases' output, **options) -> its structure``.

@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import drjit as dr
 
+from .packets import node_links, node_range
 from .variant import types
 
 T = types()
@@ -47,20 +48,28 @@ class TreeMove(NamedTuple):
     from_: object
 
 
-def tree_move(trees, node, from_, lo, hi) -> TreeMove:
+def tree_move(trees, node, from_, lo, hi, packets=None) -> TreeMove:
     """One move of the stackless pre-order walk of ``trees`` (a :class:`.trees.PitTrees`) from
     ``node`` (reached from ``from_``) for the ray's depth range ``[lo, hi]``; lanes with
-    ``node < 0`` read nothing (and go to node -1)."""
+    ``node < 0`` read nothing (and go to node -1). ``packets`` (:class:`.packets.Packets`,
+    the ``fast`` method's): read the node from its packed record (two packet loads) instead
+    of six gathers; the same values."""
     ok = node >= 0
-    nd = dr.gather(T.Float, trees.disc, node, ok)
-    L = dr.gather(T.Int32, trees.left, node, ok)
-    R = dr.gather(T.Int32, trees.right, node, ok)
-    P = dr.gather(T.Int32, trees.parent, node, ok)
+    if packets is not None:
+        nd, L, R, P = node_links(packets, node, ok)
+    else:
+        nd = dr.gather(T.Float, trees.disc, node, ok)
+        L = dr.gather(T.Int32, trees.left, node, ok)
+        R = dr.gather(T.Int32, trees.right, node, ok)
+        P = dr.gather(T.Int32, trees.parent, node, ok)
     go_l = (lo < nd) & (L >= 0)
     go_r = (hi > nd) & (R >= 0)
     arrive = ok & (from_ == FROM_PARENT)
-    b0 = dr.gather(T.UInt32, trees.frag_begin, node, arrive)
-    cnt = dr.gather(T.UInt32, trees.frag_count, node, arrive)
+    if packets is not None:
+        b0, cnt = node_range(packets, node, arrive)
+    else:
+        b0 = dr.gather(T.UInt32, trees.frag_begin, node, arrive)
+        cnt = dr.gather(T.UInt32, trees.frag_count, node, arrive)
     down_l = arrive & go_l
     down_r = (arrive & ~go_l & go_r) | ((from_ == FROM_LEFT) & go_r)
     up = ~down_l & ~down_r

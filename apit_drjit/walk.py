@@ -39,6 +39,7 @@ import drjit as dr
 
 from .cube import (dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
                    to_face)
+from .packets import tri_vertices
 from .tree_walk import FROM_PARENT, tree_move
 from .triangle import RaySetup, intersect_triangle, ray_setup
 from .variant import types
@@ -134,6 +135,10 @@ class WalkState(Examined, Position, Candidate):
 
 
 def _tri_vertices(data, tri, active):
+    """The corners (Array3f) of triangle ``tri``: from the packed records where the
+    structure has them (``fast``, :mod:`.packets`), else nine scalar gathers."""
+    if getattr(data, "packets", None) is not None:
+        return tri_vertices(data.packets, tri, active)
     out = []
     for c in range(3):
         idx = tri * 3 + c

@@ -37,20 +37,20 @@ Options (``Accel.fast``, a :class:`~apit_drjit.accel.FastOptions` given as
 ``build(..., method="fast", fast=FastOptions(...))``) switch each idea off for measurement:
 without ``skip`` the walk moves pixel by pixel and uses the pixel's exact depth bounds, as
 ``pit`` does; without ``sorted_lists`` each node's fragments are scanned whole, as ``pit``
-does; without ``direct`` a ray's last pixel is walked by its tree too.
+does; without ``direct`` every ray is walked; without ``packets`` every value is read by a
+gather of its own (:mod:`.packets`).
 
-The direct path (``direct``): when a ray enters a pixel and its stretch there reaches its own
-end (``t_out >= best_t``, or the rest lies beyond the centre ball: a ray from the centre, a
-camera ray, or one aimed at it, a shadow ray in a light-centred structure), and the stretch
-also stays inside one pixel of the structure's finer direct grid
-(:class:`.node_lists.PixelLists`), the lane scans that fine pixel's fragments sorted by
-depth, with the node lists' stop rules: closest hit nearest-first along the ray (A when
-depth grows along it, B when it falls), any hit by the list whose stop rule leaves fewer.
-No later frustum can hold a hit, and every fragment overlapping the ray's depth range is
-examined, so the answer is the walk's. A ray whose whole remaining stretch already lies in one
-fine pixel at its start (a camera ray; a shadow ray aimed at the centre) is answered this way
-before the walk, in a loop of its own (:func:`direct_first`); the walk scans a ray's last pixel
-the same way when it gets there.
+The direct path (``direct``, :func:`direct_first`): a ray whose whole remaining stretch lies
+inside one pixel of the structure's direct grid (:class:`.node_lists.PixelLists`) at its
+start, and reaches its own end there (``tmax``, or the rest lies beyond the centre ball): a
+ray from the centre (a camera ray) or one aimed at it (a shadow ray in a light-centred
+structure). Before the walk, in a loop of its own, each such ray scans that pixel's
+fragments sorted by depth, with the node lists' stop rules: closest hit nearest-first along
+the ray (A when depth grows along it, B when it falls), any hit by the list whose stop rule
+leaves fewer. No other frustum can hold a hit, and every fragment overlapping the ray's
+depth range is examined, so the answer is the walk's. The other rays are walked. (A scan
+of the same kind for the last pixel a walked ray enters was measured and removed: it cost
+the walk's every step more than it saved, 2026-12-18, ``reports/bench_fast.md``.)
 
 State: the loop carries a :class:`FastState`, built of named parts that the branches take
 and give back whole: a :class:`Place` (where the lane is, :class:`.walk.Position` and the
@@ -67,7 +67,10 @@ theirs is done, for evaluated ray batches.
 Counters: ``frusta`` (the first frustum, then one per move: tiles leapt and pixels left;
 a camera ray that stays in its pixel counts 1, as in :mod:`.walk`), ``nodes``,
 ``fragments`` (examined), ``tests``, and ``iterations`` (loop iterations the ray was active
-in: what the time follows).
+in: what the time follows); per phase, ``advances`` (iterations in section 1), ``tree_steps``
+(section 2) and ``direct_steps`` (iterations of the direct path's loop, before the walk's):
+with the packet width (:func:`.variant.packet_width`) they give the active-lane fraction of
+each phase (``experiments/profile_fast.py``).
 """
 from __future__ import annotations
 
@@ -79,6 +82,7 @@ import drjit as dr
 from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
                    pixel_planes, to_face)
 from .occupancy import wanted_bits
+from .packets import fragment
 from .variant import types
 from .triangle import ray_setup
 from .tree_walk import FROM_PARENT, tree_move
@@ -94,8 +98,16 @@ SCAN_ALL, SCAN_BELOW, SCAN_ABOVE = 0, 1, 2
 @dataclass
 class FastCounters(Counters):
     """:class:`.walk.Counters` and ``iterations``, the loop iterations the ray was active in
-    (``FastCounters.zero``: ``frusta`` 1, the others 0)."""
+    (``FastCounters.zero``: ``frusta`` 1, the others 0); per phase (issue 15's per-phase
+    counters), ``advances``: iterations in which the lane took section 1 (move / descend /
+    enter), ``tree_steps``: section 2 (a tree move), ``direct_steps``: iterations of the
+    direct path's own loop (:func:`direct_first`, before the walk's; part of
+    ``iterations``). Fragment reads and triangle tests per phase are ``fragments`` and
+    ``tests``."""
     iterations: object
+    advances: object
+    tree_steps: object
+    direct_steps: object
 
 
 @dataclass
@@ -159,6 +171,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     top = data.occupancy.top if skip else 0
     cap = 12 * n + 16
     half = data.lists.half
+    packed = getattr(data, "packets", None)
 
     def initial(st):
         """The walk's state at the start of each ray of ``st``."""
@@ -268,41 +281,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             loaded = dr.select(leaving, False, dr.select(enter, True, loaded))
             t_out = dr.select(enter, t_exit, t_out)
             m_out = dr.select(enter, m, m_out)
-            tree = enter
-            if direct:
-                # The direct path: the ray's stretch in this pixel reaches its end (past the
-                # centre ball, if it still has to cross it), so no later frustum can hold a
-                # hit; scan the pixel's fragments sorted by depth instead of its tree.
-                def reaches_end(t_leave):
-                    return (t_leave >= best_t) | (pending_jump & (t_leave >= tb0) & (tb1 >= best_t))
-
-                # The pixel of the direct path's finer grid where the stretch starts, and
-                # whether the stretch stays inside it to the end (else: the tree).
-                pl = data.pixel_lists
-                fine, inside, t_fine = direct_pixel(pl.resolution, f, t_in, x0, y0, z0, xd, yd, zd)
-                straight = enter & reaches_end(t_exit) & inside & reaches_end(t_fine)
-                tree = enter & ~straight
-                if any_hit:
-                    # The list whose stop rule leaves fewer fragments to examine: A examines
-                    # those with wmin <= hi, B those with wmax >= lo.
-                    if skip:
-                        plo, phi = tlo, thi
-                    else:
-                        plo = dr.gather(T.Float, data.pixels.wlo, pixel, straight)
-                        phi = dr.gather(T.Float, data.pixels.whi, pixel, straight)
-                    use_b = (phi - lo) < (hi - plo)
-                else:
-                    # Closest hit: nearest fragments first along the ray, so the scan stops
-                    # soon after the first hit.
-                    use_b = zd < 0
-                off = dr.gather(T.UInt32, pl.offset, fine, straight)
-                cnt = dr.gather(T.UInt32, pl.count, fine, straight)
-                b0 = dr.select(use_b, pl.b, pl.a) + off
-                fcur = dr.select(straight, b0, fcur)
-                fend = dr.select(straight, b0 + cnt, fend)
-                mode = dr.select(straight, dr.select(use_b, T.UInt32(SCAN_ABOVE),
-                                                     T.UInt32(SCAN_BELOW)), mode)
-            node = dr.select(tree, dr.gather(T.Int32, data.trees.entry, pixel, tree), node)
+            node = dr.select(enter, dr.gather(T.Int32, data.trees.entry, pixel, enter), node)
             from_ = dr.select(enter, T.UInt32(FROM_PARENT), from_)
             return _part(Cursor, p, lvl=lvl, loaded=loaded, t_out=t_out, m_out=m_out, node=node,
                          from_=from_, fcur=fcur, fend=fend, mode=mode), c0
@@ -310,7 +289,7 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
         def tree_step(node, from_, fcur, fend, mode, lo, hi, c1):
             """One move of the pixel's tree walk (:func:`.tree_walk.tree_move`); on arrival
             at a node, its list and stop rule."""
-            mv = tree_move(data.trees, node, from_, lo, hi)
+            mv = tree_move(data.trees, node, from_, lo, hi, packed)
             b0 = mv.begin
             if sorted_lists:
                 above = lo > mv.disc
@@ -345,17 +324,18 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
 
             # --- 3. Examine one fragment ---
             has = s.active & (s.cand == NONE) & (s.fcur < s.fend)
-            wlo = dr.gather(T.Float, data.frags.wmin, s.fcur, has)
-            whi = dr.gather(T.Float, data.frags.wmax, s.fcur, has)
+            wlo, whi, ftri = _fragment(data, s.fcur, has)
             overlap = has & (wlo <= hi) & (whi >= lo)
             if sorted_lists:
                 stop = has & (((s.mode == SCAN_BELOW) & (wlo > hi)) | ((s.mode == SCAN_ABOVE) & (whi < lo)))
             else:
                 stop = T.Bool(False)
-            s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frags.tri, s.fcur, overlap), s.cand)
+            s.cand = dr.select(overlap, ftri(overlap), s.cand)
             s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
             if counters:
                 s.counters.frusta, s.counters.nodes = c0, c1
+                s.counters.advances = s.counters.advances + dr.select(idle, 1, 0)
+                s.counters.tree_steps = s.counters.tree_steps + dr.select(tstep, 1, 0)
                 s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)
                 s.counters.tests = s.counters.tests + dr.select(overlap, 1, 0)
 
@@ -406,6 +386,19 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
             dr.scatter(first[k], v, rest)
     dr.eval(first)
     return first
+
+
+def _fragment(data, idx, active):
+    """``(wmin, wmax, tri_of)`` of fragment ``idx`` under ``active``: one packet load where
+    the structure has packed records (:mod:`.packets`), else two gathers now and
+    ``tri_of(mask)`` a third, under ``mask`` only."""
+    p = getattr(data, "packets", None)
+    if p is not None:
+        wlo, whi, tri = fragment(p, idx, active)
+        return wlo, whi, lambda mask: tri
+    wlo = dr.gather(T.Float, data.frags.wmin, idx, active)
+    whi = dr.gather(T.Float, data.frags.wmax, idx, active)
+    return wlo, whi, lambda mask: dr.gather(T.UInt32, data.frags.tri, idx, mask)
 
 
 def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
@@ -476,13 +469,13 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     def body(s: ScanState):
         if counters:
             s.counters.iterations = s.counters.iterations + dr.select(s.active, 1, 0)
+            s.counters.direct_steps = s.counters.direct_steps + dr.select(s.active, 1, 0)
         lo, hi = depth_interval(data, t_in, t_fine, s.best_t, z0, zd)
         has = s.active & (s.fcur < s.fend)
-        wlo = dr.gather(T.Float, data.frags.wmin, s.fcur, has)
-        whi = dr.gather(T.Float, data.frags.wmax, s.fcur, has)
+        wlo, whi, ftri = _fragment(data, s.fcur, has)
         stop = has & dr.select(use_b, whi < lo, wlo > hi)
         overlap = has & ~stop & (wlo <= hi) & (whi >= lo)
-        s.cand = dr.select(overlap, dr.gather(T.UInt32, data.frags.tri, s.fcur, overlap), s.cand)
+        s.cand = dr.select(overlap, ftri(overlap), s.cand)
         s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
         if counters:
             s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)

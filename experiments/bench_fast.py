@@ -8,7 +8,8 @@ within a run; the date of each record is kept):
   :mod:`bench_queries`; methods: Mitsuba's Embree (``mitsuba``), the paper's ``pit``, and
   ``fast`` with all its ideas on, with each one off (``fast -skip``: no tile skipping;
   ``fast -lists``: node lists scanned whole), with both off, without the direct path
-  (``fast -direct``: a ray's last pixel walked by its tree), ``fast`` tracing the rays in
+  (``fast -direct``: every ray walked), without packed records (``fast -packets``: one
+  gather per value, :mod:`apit_drjit.packets`), ``fast`` tracing the rays in
   (direction octant, origin pixel) order (``fast +sorted``: ``Accel.intersect(...,
   sort=True)``, the sort's time included), ``fast`` with lane refill (``fast +refill``:
   lanes take the next ray of a shared queue as soon as theirs is done,
@@ -53,6 +54,7 @@ VARIANTS = {  # name -> build arguments (None: Mitsuba's Embree)
     "fast -lists": dict(method="fast", fast=FastOptions(sorted_lists=False)),
     "fast -skip -lists": dict(method="fast", fast=FastOptions(skip=False, sorted_lists=False)),
     "fast -direct": dict(method="fast", fast=FastOptions(direct=False)),
+    "fast -packets": dict(method="fast", fast=FastOptions(packets=False)),
     "fast +sorted": dict(method="fast"),
     "fast +refill": dict(method="fast"),
     # The structure centred on the shadow rays' light (shadow rays only): each ray aims at

@@ -28,6 +28,22 @@ from _study import REPORTS, machine, machine_line
 from bench_queries import RAY_SETS, query_call, timed
 
 
+#: Per-phase counters (``apit_drjit.walk_fast.FastCounters``) -> column title: the fraction
+#: of the packets' lane-iterations in which a lane did that phase's work.
+PHASES = {"advances": "move / descend / enter", "tree_steps": "tree move",
+          "fragments": "fragment read", "tests": "triangle test",
+          "direct_steps": "direct path"}
+
+
+def packet_iterations(cnt: dict, n: int, width: int) -> np.ndarray:
+    """Loop iterations each packet of ``width`` consecutive lanes ran (the first ``n``
+    rays): the direct path's loop and the walk's loop each run until the packet's slowest
+    lane in it is done, so each contributes the packet's maximum."""
+    direct = cnt["direct_steps"][:n].reshape(-1, width)
+    walk = cnt["iterations"][:n].reshape(-1, width) - direct
+    return direct.max(axis=1) + walk.max(axis=1)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--mesh", default="bunny")
@@ -45,7 +61,7 @@ def main(argv=None):
     acc = ad.build(V, F, info["center"], args.resolution, "fast")
     T = ad.types()
     rows = []
-    for rs in ("incoherent", "surface", "shadow"):
+    for rs in ("incoherent", "surface", "shadow", "primary"):
         fam, query = RAY_SETS[rs]
         o, d, tmax = raysets.FAMILIES[fam]((V, F, info), args.rays, 0, args.resolution)
         tm = np.full(len(o), np.inf, np.float32) if tmax is None else tmax
@@ -54,16 +70,19 @@ def main(argv=None):
             if order == "sorted":
                 p = acc.ray_order(O, D)
                 O, D, TM = dr.gather(T.Array3f, O, p), dr.gather(T.Array3f, D, p), dr.gather(T.Float, TM, p)
-            it = np.asarray((acc.occluded_counted(O, D, TM)[1] if query == "occluded" else
-                             acc.intersect(O, D, TM, counters=True).counters)["iterations"],
-                            np.float64)
+            cnt = {k: np.asarray(v, np.float64) for k, v in
+                   (acc.occluded_counted(O, D, TM)[1] if query == "occluded" else
+                    acc.intersect(O, D, TM, counters=True).counters).items()}
+            it = cnt["iterations"]
             n = len(it) // args.width * args.width
-            packet_max = it[:n].reshape(-1, args.width).max(axis=1)
+            packet_max = packet_iterations(cnt, n, args.width)
             _, _, runs = timed(query_call(acc, query, O, D, TM), 3)
             ms = statistics.median(runs)
+            slots = float(packet_max.sum()) * args.width  # lane-iterations the packets ran
             rows.append(dict(ray_set=rs, order=order, mean_iterations=float(it.mean()),
                              packet_max_mean=float(packet_max.mean()),
-                             utilisation=float(it[:n].mean() / packet_max.mean()),
+                             utilisation=float(it[:n].sum() / slots),
+                             phases={k: float(cnt[k][:n].sum() / slots) for k in PHASES},
                              ms=ms, ns_per_packet_iteration_lane=ms * 1e6 / (packet_max.mean() * len(it)),
                              mrays_per_s=len(it) / ms / 1e3))
             print(rows[-1], flush=True)
@@ -79,6 +98,17 @@ def main(argv=None):
         L.append(f"| {r['ray_set']} | {r['order']} | {r['mean_iterations']:.1f} | "
                  f"{r['packet_max_mean']:.1f} | {r['utilisation']:.0%} | {r['ms']:.0f} | "
                  f"{r['ns_per_packet_iteration_lane']:.1f} | {r['mrays_per_s']:.3g} |")
+    L += ["", "## Active lanes per phase", "",
+          "Counted inside the kernel (`FastCounters`: per lane, the iterations in which it did "
+          "each phase's work), divided by the lane-iterations its packets ran (packet width "
+          f"{args.width}; the direct path's loop and the walk's each run to their slowest lane). "
+          "A lane may do several phases in one iteration (a move and a tree step, a fragment "
+          "read and a test), so a row need not sum to the utilisation.", "",
+          "| rays | order | lane utilisation | " + " | ".join(PHASES.values()) + " |",
+          "|---|---|---:|" + "---:|" * len(PHASES)]
+    for r in rows:
+        L.append(f"| {r['ray_set']} | {r['order']} | {r['utilisation']:.0%} | "
+                 + " | ".join(f"{r['phases'][k]:.0%}" for k in PHASES) + " |")
     (REPORTS / "profile_fast.md").write_text("\n".join(L) + "\n")
 
 

@@ -186,6 +186,12 @@ MUTATIONS = [
          "and N7 and intersect and not abuffer and not fast"],
         "test_accel_brute::test_intersect_matches_brute, touching families (their marginal "
         "allowance now bounded, no longer 1.0)"),
+    Mutation(
+        "packed tree node: fragment count read as its first fragment",
+        [("apit_drjit/packets.py", "    return r[0], r[1]\n", "    return r[0], r[0]\n")],
+        ["tests/test_accel_brute.py", "-k", "fast and N7 and intersect and soup"],
+        "test_accel_brute's fast cases against the float64 brute force (the packed records, "
+        "apit_drjit/packets.py, are what the fast walk reads)"),
 ]
 
 

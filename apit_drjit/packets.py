@@ -1,0 +1,93 @@
+"""Packed records of the ``fast`` method (``FastOptions.packets``): what one walk step reads
+of a triangle, a fragment or a tree node, stored contiguously so that Dr.Jit loads it with
+packet loads (``dr.gather`` of a power-of-two group of adjacent values,
+``JitFlag.PacketOps``) instead of one scattered gather per value.
+
+Layouts (all 32-bit words, little-endian as the arrays they copy):
+
+- ``tris``: Float, 12 words per triangle: corner ``c`` at ``[4 (3 t + c), 4 (3 t + c) + 3)``
+  as ``(x, y, z, 0)``; one ``Array4f`` gather per corner (3 per test, against 9 scalar ones).
+- ``frags``: Float, 4 words per fragment (the walk's fragment order): ``(wmin, wmax,
+  bits(tri), 0)``; one ``Array4f`` gather per fragment read (against 2 + 1).
+- ``nodes``: UInt32, 8 words per tree node: ``(bits(disc), left, right, parent, frag_begin,
+  frag_count, 0, 0)``; one ``Array4u`` gather per tree move and one more on arrival at a node
+  (against 4 + 2). ``left``/``right``/``parent`` are Int32 bit patterns (-1: none).
+
+Invariant: the records are copies of :class:`.accel.TriangleArrays`,
+:class:`.accel.FragmentArrays` and :class:`.trees.PitTrees` (built from them at the end of
+the build, never written after), so the walk reads the same values either way; the
+``pit`` and ``abuffer`` methods do not use them. Memory: 48 bytes per triangle, 16 per
+fragment, 32 per node, counted in ``stats["bytes"]``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+
+from .variant import types
+
+T = types()
+
+
+@dataclass(frozen=True)
+class Packets:
+    tris: object
+    frags: object
+    nodes: object
+    nbytes: int
+
+
+def build_packets(tris, frags, trees) -> Packets:
+    """The packed copies of ``tris`` (:class:`.accel.TriangleArrays`: px, py, pz per corner),
+    ``frags`` (:class:`.accel.FragmentArrays`) and ``trees`` (:class:`.trees.PitTrees`)."""
+    nc = dr.width(tris.px)  # corners = 3 x triangles
+    tri_rec = dr.zeros(T.Float, 4 * nc)
+    k = dr.arange(T.UInt32, nc) * 4
+    for c, a in enumerate((tris.px, tris.py, tris.pz)):
+        dr.scatter(tri_rec, a, k + c)
+    nf = dr.width(frags.tri)
+    frag_rec = dr.zeros(T.Float, 4 * nf)
+    k = dr.arange(T.UInt32, nf) * 4
+    dr.scatter(frag_rec, frags.wmin, k)
+    dr.scatter(frag_rec, frags.wmax, k + 1)
+    dr.scatter(frag_rec, dr.reinterpret_array(T.Float, T.UInt32(frags.tri)), k + 2)
+    nn = dr.width(trees.disc)
+    node_rec = dr.zeros(T.UInt32, 8 * nn)
+    k = dr.arange(T.UInt32, nn) * 8
+    for c, a in enumerate((dr.reinterpret_array(T.UInt32, T.Float(trees.disc)),
+                           dr.reinterpret_array(T.UInt32, T.Int32(trees.left)),
+                           dr.reinterpret_array(T.UInt32, T.Int32(trees.right)),
+                           dr.reinterpret_array(T.UInt32, T.Int32(trees.parent)),
+                           T.UInt32(trees.frag_begin), T.UInt32(trees.frag_count))):
+        dr.scatter(node_rec, a, k + c)
+    dr.eval(tri_rec, frag_rec, node_rec)
+    return Packets(tri_rec, frag_rec, node_rec, 16 * nc + 16 * nf + 32 * nn)
+
+
+def tri_vertices(p: Packets, tri, active):
+    """The three corners (Array3f) of triangle ``tri``: three packet loads."""
+    out = []
+    for c in range(3):
+        r = dr.gather(T.Array4f, p.tris, tri * 3 + c, active)
+        out.append(T.Array3f(r[0], r[1], r[2]))
+    return out
+
+
+def fragment(p: Packets, idx, active):
+    """``(wmin, wmax, tri)`` of fragment ``idx``: one packet load."""
+    r = dr.gather(T.Array4f, p.frags, idx, active)
+    return r[0], r[1], dr.reinterpret_array(T.UInt32, r[2])
+
+
+def node_links(p: Packets, node, active):
+    """``(disc, left, right, parent)`` of tree node ``node``: one packet load."""
+    r = dr.gather(T.Array4u, p.nodes, T.UInt32(node) * 2, active)
+    return (dr.reinterpret_array(T.Float, r[0]), dr.reinterpret_array(T.Int32, r[1]),
+            dr.reinterpret_array(T.Int32, r[2]), dr.reinterpret_array(T.Int32, r[3]))
+
+
+def node_range(p: Packets, node, active):
+    """``(frag_begin, frag_count)`` of tree node ``node``: one packet load."""
+    r = dr.gather(T.Array4u, p.nodes, T.UInt32(node) * 2 + 1, active)
+    return r[0], r[1]
