@@ -13,11 +13,15 @@ multiples of the direction vector (directions need not be normalised); a hit cou
 ``0 < t < tmax``; ``prim`` is the row of ``faces`` that was hit (-1 on a miss);
 ``u, v`` are Mitsuba's barycentrics, ``p = (1-u-v) p0 + u p1 + v p2``.
 
-Memory layout (apart from the algorithms that build and query it, as in Embree):
-``px, py, pz``: world-space vertices per triangle corner (9 floats per triangle);
-``frag_tri, frag_wmin, frag_wmax``: fragments, pixel-sorted (``abuffer``) or
-node-sorted (``pit``); ``pix_count, pix_offset``: per pixel (``abuffer``);
-``entry`` and the node arrays of :mod:`.trees` (``pit``); ``near_tris``: the near list.
+Memory layout (apart from the algorithms that build and query it, as in Embree), the typed
+groups below: ``tris`` (:class:`TriangleArrays`: ``px, py, pz``, world-space vertices per
+triangle corner, 9 floats per triangle); ``frags`` (:class:`FragmentArrays`: ``tri, wmin,
+wmax``, pixel-sorted for ``abuffer``, node-sorted for ``pit`` and ``fast``); ``pixels``
+(:class:`PixelArrays`: ``count, offset`` per pixel, and ``wlo, whi`` for ``pit`` / ``fast``);
+``trees`` (:class:`.trees.PitTrees`: ``entry`` and the node arrays; ``pit``, ``fast``);
+``near`` (:class:`NearList`). ``fast`` adds ``lists`` (:class:`.node_lists.NodeLists`),
+``occupancy``, ``pixel_lists`` (the direct grid) and ``packets`` (:mod:`.packets`, copies of
+the triangle, fragment and node records packed for packet loads).
 """
 from __future__ import annotations
 
