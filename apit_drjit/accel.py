@@ -399,6 +399,17 @@ def _validate(vertices, faces, center, resolution, method):
         raise ValueError(f"method={method!r}: expected one of {METHODS}")
     if not isinstance(resolution, (int, np.integer)) or not 1 <= resolution <= MAX_RESOLUTION:
         raise ValueError(f"resolution={resolution!r}: expected an integer in [1, {MAX_RESOLUTION}]")
+    v, f = validate_mesh(vertices, faces)
+    c = np.asarray(center, dtype=np.float32).reshape(-1)
+    if c.shape != (3,) or not np.isfinite(c).all():
+        raise ValueError(f"center: expected 3 finite numbers, got {np.asarray(center).tolist()}")
+    return v, f, c
+
+
+def validate_mesh(vertices, faces):
+    """``(float32 (V, 3) vertices, int64 (F, 3) faces)`` of a triangle mesh, or a
+    ValueError naming the input and the limit it breaks (shape, dtype, an index outside the
+    vertices, more than 2^31 / 3 - 1 triangles)."""
     v = np.asarray(vertices)
     if v.ndim == 1 and v.size % 3 == 0:
         v = v.reshape(-1, 3)
@@ -416,10 +427,7 @@ def _validate(vertices, faces, center, resolution, method):
         raise ValueError(f"faces: row {bad} = {f[bad].tolist()} indexes outside [0, {len(v)}) vertices")
     if len(f) >= 2**31 // 3:
         raise ValueError(f"faces: {len(f)} triangles exceed the limit of {2**31 // 3 - 1}")
-    c = np.asarray(center, dtype=np.float32).reshape(-1)
-    if c.shape != (3,) or not np.isfinite(c).all():
-        raise ValueError(f"center: expected 3 finite numbers, got {np.asarray(center).tolist()}")
-    return v.astype(np.float32), f.astype(np.int64), c
+    return v.astype(np.float32), f.astype(np.int64)
 
 
 def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *,

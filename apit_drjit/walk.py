@@ -184,7 +184,9 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
     best_prim = dr.full(T.UInt32, NONE, dr.width(best_t))
     best_u = dr.zeros(T.Float, dr.width(best_t))
     best_v = dr.zeros(T.Float, dr.width(best_t))
-    active = T.Bool(valid)
+    # Rays with tmax <= 0 (routed elsewhere: mirror images, light buffers) can hit nothing:
+    # they skip the near list as they skip the walk.
+    active = T.Bool(valid) & (best_t > 0)
 
     # --- Near list: triangles reaching within near_radius of the centre ---
     if data.near.count:

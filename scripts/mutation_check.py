@@ -192,6 +192,25 @@ MUTATIONS = [
         ["tests/test_accel_brute.py", "-k", "fast and N7 and intersect and soup"],
         "test_accel_brute's fast cases against the float64 brute force (the packed records, "
         "apit_drjit/packets.py, are what the fast walk reads)"),
+    Mutation(
+        "light buffer leaves a cell's list at the first entry starting behind the ray",
+        [("apit_drjit/parallel.py", "behind = has & (r[1] < lo)", "behind = has & (r[0] < lo)")],
+        ["tests/test_parallel.py", "-k", "brute_force"],
+        "test_parallel::test_light_buffer_answers_as_the_watertight_brute_force: the stop "
+        "rule on wmin drops occluders listed after a triangle that reaches behind the ray"),
+    Mutation(
+        "light buffer answers a ray from its start cell alone",
+        [("apit_drjit/parallel.py", "xe, ye = cell_of(end)", "xe, ye = xs, ys")],
+        ["tests/test_parallel.py", "-k", "brute_force"],
+        "test_parallel::test_light_buffer_answers_as_the_watertight_brute_force: rays in "
+        "random directions cross cells; answered from the first cell, they miss occluders"),
+    Mutation(
+        "light buffer scans only the first of the segment's cells",
+        [("apit_drjit/parallel.py", "move = active & ~hit & done & (k + 1 < ncell)",
+          "move = active & ~hit & done & (k + 1 < 1)")],
+        ["tests/test_parallel.py"],
+        "test_parallel (the brute-force and the Embree tests): shadow rays whose spawn "
+        "offset makes them cross a cell border lose the occluders of the second cell"),
 ]
 
 

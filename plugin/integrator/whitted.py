@@ -532,10 +532,7 @@ class WhittedIntegrator(metaclass=_AnyVariant):
             f = bsdf.eval(ctx, si, si.to_local(ds.d), rough)
             # No shadow ray where nothing would arrive (the BSDF or the light gives 0).
             lit = rough & (ds.pdf > 0) & (dr.max(f * Li) > 0)
-            blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost,
-                                           light if mi.has_flag(light.flags(),
-                                                                mi.EmitterFlags.DeltaPosition)
-                                           else None)
+            blocked, cost = self._occluded(scene, si.spawn_ray_to(ds.p), lit, cost, light)
             if self.hit_signature:
                 sig = sig * 3 + dr.select(lit, dr.select(blocked, mi.UInt32(2), mi.UInt32(1)),
                                           mi.UInt32(0))

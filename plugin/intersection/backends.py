@@ -79,8 +79,9 @@ class IntersectionBackend:
                  light: mi.Emitter | None = None) -> mi.Bool:
         """True where anything is hit in ``(0, ray.maxt)`` (and ``active``). ``light``: the
         emitter the shadow ray goes to, when the caller knows it (the Whitted integrator's
-        rays from ``spawn_ray_to`` a delta light's position); a backend may answer such rays
-        from a structure centred on that light. The answer must not depend on it."""
+        rays from ``spawn_ray_to`` a delta light's sample: a point, spot or projector
+        light's position, a directional light's far point); a backend may answer such rays
+        from a structure of that light's own. The answer must not depend on it."""
         raise NotImplementedError
 
     def intersect_cost(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
@@ -196,6 +197,17 @@ def light_position(emitter: mi.Emitter) -> np.ndarray:
     it = dr.zeros(mi.Interaction3f)
     ds, _ = emitter.sample_direction(it, mi.Point2f(0.5, 0.5))
     return np.array(ds.p, dtype=np.float64).reshape(-1)[:3]
+
+
+def light_toward(emitter: mi.Emitter, scene: mi.Scene) -> np.ndarray:
+    """Unit vector (float64) from the scene towards a directional (delta-direction) emitter,
+    asked of the emitter itself: the direction its ``sample_direction`` returns at the
+    scene's centre (the same at every point)."""
+    it = dr.zeros(mi.Interaction3f)
+    it.p = scene.bbox().center()
+    ds, _ = emitter.sample_direction(it, mi.Point2f(0.5, 0.5))
+    d = np.array(ds.d, dtype=np.float64).reshape(-1)[:3]
+    return d / np.linalg.norm(d)
 
 
 def mirror_plane(part, tris, index: int, rel: float = 1e-6):
@@ -316,7 +328,7 @@ class StructureBackend(IntersectionBackend):
 
     def __init__(self, name: str, build_fn: Callable, resolution: int = 128,
                  center=None, light_resolution: int | None = None,
-                 mirror_centres: bool = False):
+                 mirror_centres: bool = False, parallel_resolution: int | None = None):
         self.name = name
         #: Build a structure around the observer's mirror image in each planar mirror (a
         #: mesh whose BSDF only reflects, deltas only, all of it in one plane): the first
@@ -329,6 +341,11 @@ class StructureBackend(IntersectionBackend):
         #: ray goes to the observer's.
         self.light_resolution = None if light_resolution is None else int(light_resolution)
         self._lights = []   # [(emitter, position, accel, build_ms)]
+        #: Cells per side of the parallel light buffer (:mod:`apit_drjit.parallel`) built for
+        #: each directional light; None: none, those shadow rays go to the observer's.
+        self.parallel_resolution = (None if parallel_resolution is None
+                                    else int(parallel_resolution))
+        self._parallel = []  # [(emitter, toward, ParallelAccel, build_ms)]
         self._build_fn = build_fn
         self.resolution = int(resolution)
         self.center = None if center is None else np.asarray(center, np.float64).reshape(3)
@@ -381,11 +398,12 @@ class StructureBackend(IntersectionBackend):
         self._center_used = np.asarray(center, np.float64)
         # The lights' structures do not depend on the observer: a camera that moved keeps them.
         if accel is _NO_GEOMETRY:
-            self._lights, self._mirrors = [], []
+            self._lights, self._mirrors, self._parallel = [], [], []
         elif self._key is None or self._key[:2] != key[:2] or self._key[3] != key[3]:
             self._build_lights(scene, tris)
         else:
             self._lights = [(e, p, a, 0.0) for e, p, a, _ in self._lights]
+            self._parallel = [(e, w, a, 0.0) for e, w, a, _ in self._parallel]
         if accel is not _NO_GEOMETRY:
             self._build_mirrors(tris, center)
         self._key = key
@@ -399,6 +417,7 @@ class StructureBackend(IntersectionBackend):
         take the ``fast`` walk's direct path (one pixel, its fragments by depth). Built only
         when :attr:`light_resolution` is set and the scene has such lights."""
         self._lights = []
+        self._build_parallel(scene, tris)
         if self.light_resolution is None:
             return
         for emitter in scene.emitters():
@@ -411,6 +430,26 @@ class StructureBackend(IntersectionBackend):
             dr.eval()
             dr.sync_thread()
             self._lights.append((emitter, position, accel, (time.perf_counter() - t0) * 1e3))
+
+    def _build_parallel(self, scene, tris):
+        """One parallel light buffer (:func:`apit_drjit.parallel.build_parallel`) per
+        directional light, for the shadow rays that go to it: all parallel, each answered
+        from one cell's list. Built only when :attr:`parallel_resolution` is set and the
+        scene has such lights."""
+        from apit_drjit.parallel import build_parallel
+        self._parallel = []
+        if self.parallel_resolution is None:
+            return
+        for emitter in scene.emitters():
+            if not mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection):
+                continue
+            toward = light_toward(emitter, scene)
+            t0 = time.perf_counter()
+            accel = build_parallel(tris["vertices"], tris["faces"], toward,
+                                   self.parallel_resolution)
+            dr.eval()
+            dr.sync_thread()
+            self._parallel.append((emitter, toward, accel, (time.perf_counter() - t0) * 1e3))
 
     def _build_mirrors(self, tris, center):
         """One structure around the observer's image in each planar mirror (see
@@ -460,12 +499,24 @@ class StructureBackend(IntersectionBackend):
                     return accel
         return self._accel
 
+    def _parallel_for(self, light):
+        """The parallel light buffer of the directional ``light``, or None."""
+        if light is not None:
+            for emitter, _, accel, _ in self._parallel:
+                if emitter is light or emitter == light:
+                    return accel
+        return None
+
     def _light_key(self, scene) -> tuple:
-        """The delta-position lights' positions (a light that moved gets a new structure)."""
-        if self.light_resolution is None:
-            return ()
-        return tuple(tuple(float(x) for x in light_position(e)) for e in scene.emitters()
-                     if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition))
+        """The delta-position lights' positions and the directional lights' directions (a
+        light that moved or turned gets a new structure)."""
+        pos = () if self.light_resolution is None else tuple(
+            tuple(float(x) for x in light_position(e)) for e in scene.emitters()
+            if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition))
+        par = () if self.parallel_resolution is None else tuple(
+            tuple(float(x) for x in light_toward(e, scene)) for e in scene.emitters()
+            if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaDirection))
+        return pos + par
 
     def _require(self):
         if self._accel is None:
@@ -552,6 +603,14 @@ class StructureBackend(IntersectionBackend):
         o, d, tmax, active = _rays(ray, active)
         if self._accel is _NO_GEOMETRY:
             return mi.Bool(False)
+        par = self._parallel_for(light)
+        if par is not None:
+            # The light buffer answers the rays it takes; the others (not parallel enough,
+            # outside its grid) go to the observer's structure, the taken ones with tmax 0
+            # (no work there).
+            taken, occ = par.occluded(o, d, tmax)
+            rest = self._accel.occluded(o, d, dr.select(taken, 0.0, tmax), **self._query_kw())
+            return active & (occ | (~taken & mi.Bool(rest)))
         accel = self._for_light(light)
         return active & mi.Bool(accel.occluded(o, d, tmax, **self._query_kw()))
 
@@ -562,6 +621,14 @@ class StructureBackend(IntersectionBackend):
         o, d, tmax, active = _rays(ray, active)
         if self._accel is _NO_GEOMETRY:
             return mi.Bool(False), mi.UInt32(0)
+        par = self._parallel_for(light)
+        if par is not None:
+            taken, occ_p, cnt_p = par.occluded_counted(o, d, tmax)
+            occ, cnt = self._accel.occluded_counted(o, d, dr.select(taken, 0.0, tmax),
+                                                    **self._query_kw())
+            cost = dr.select(taken, mi.UInt32(1) + mi.UInt32(cnt_p["fragments"]),
+                             mi.UInt32(cnt["frusta"]) + mi.UInt32(cnt["fragments"]))
+            return active & (occ_p | (~taken & mi.Bool(occ))), dr.select(active, cost, 0)
         accel = self._for_light(light)
         occ, cnt = accel.occluded_counted(o, d, tmax, **self._query_kw())
         cost = mi.UInt32(cnt["frusta"]) + mi.UInt32(cnt["fragments"])
@@ -573,7 +640,7 @@ class StructureBackend(IntersectionBackend):
     def build_ms(self):
         """The last build: the observer's structure, every light's and every mirror image's."""
         return (self._build_ms + sum(b for *_, b in self._lights)
-                + sum(m[2] for m in self._mirrors))
+                + sum(b for *_, b in self._parallel) + sum(m[2] for m in self._mirrors))
 
     @property
     def stats(self):
@@ -593,6 +660,13 @@ class StructureBackend(IntersectionBackend):
                               "fragments": int(accel.stats.get("fragments", 0)),
                               "bytes": int(accel.stats.get("bytes", 0))}
                              for emitter, p, accel, b in self._lights]
+        if self._parallel:
+            out.setdefault("observer_build_ms", float(self._build_ms))
+            out["directional_lights"] = [
+                {"light": emitter.class_name(), "toward": [float(x) for x in w],
+                 "resolution": self.parallel_resolution, "build_ms": float(b),
+                 "entries": int(accel.stats["entries"]), "bytes": int(accel.stats["bytes"])}
+                for emitter, w, accel, b in self._parallel]
         if self._mirrors:
             out["mirror_images"] = [{"position": [float(x) for x in c], "build_ms": float(b),
                                      "fragments": int(accel.stats.get("fragments", 0))}
@@ -642,6 +716,8 @@ def _bruteforce_build(vertices, faces, center, resolution):
 ROUTE_SIN2 = 1e-6
 #: ``apit_fast``'s light-centred structures: pixels per cube-face side.
 LIGHT_RESOLUTION = 128
+#: ``apit_fast``'s parallel light buffers (directional lights): cells per side.
+PARALLEL_RESOLUTION = 512
 
 #: name -> factory(resolution, center) of every backend. Adding a backend is one entry here.
 BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
@@ -652,7 +728,8 @@ BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
         "abuffer", _core_build("abuffer"), resolution, center),
     "apit_fast": lambda resolution=128, center=None: StructureBackend(
         "apit_fast", _core_build("fast"), resolution, center,
-        light_resolution=LIGHT_RESOLUTION, mirror_centres=True),
+        light_resolution=LIGHT_RESOLUTION, mirror_centres=True,
+        parallel_resolution=PARALLEL_RESOLUTION),
     "bruteforce": lambda resolution=128, center=None: StructureBackend(
         "bruteforce", _bruteforce_build, resolution, center),
 }

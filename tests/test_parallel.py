@@ -1,0 +1,228 @@
+"""The parallel light buffer (:mod:`apit_drjit.parallel`, issue 15's directional-light
+candidate) against independent references.
+
+- The structure alone: shadow rays to a directional light, made as Mitsuba's
+  ``spawn_ray_to`` makes them (origin nudged off the receiver, direction normalised towards
+  a point ``2 R`` away along the light's direction, ``tmax`` just short of it), and rays in
+  random directions, against the float32 brute force of the same watertight test over every
+  triangle (what the buffer must reproduce ray by ray on every ray it answers), for light
+  directions along an axis, oblique and within 1e-4 of an axis, on grids of 1, 9 and 64
+  cells per side. The shadow rays must be answered by the buffer itself (not handed on).
+- ``apit_fast`` in a Mitsuba scene with two directional lights: ``occluded(..., light=)``
+  against Embree's ``ray_test``, every difference classified; and a render equal to
+  Embree's.
+- Bad input: errors that name the input and its limit.
+"""
+import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
+
+import numpy as np
+import pytest
+
+import drjit as dr
+import mitsuba as mi
+
+from apit_drjit.parallel import ParallelBudgetError, build_parallel
+from apit_drjit.triangle import intersect_triangle, ray_setup
+from apit_drjit.variant import types
+from apit_mitsuba import scenes
+from apit_mitsuba.comparison import agreement
+from apit_mitsuba.intersection import backends
+from apit_ref import brute, meshes
+
+T = types()
+
+
+@pytest.fixture(scope="module")
+def soup():
+    """A sphere, a random triangle soup (slivers and big ones) and a closed box."""
+    rng = np.random.default_rng(11)
+    v, f = meshes.icosphere(2)
+    v = (0.6 * v + np.array([0.3, -0.2, 0.1])).astype(np.float32)
+    c = rng.uniform(-1.6, 1.6, (40, 1, 3))
+    tri = (c + rng.normal(0, 0.35, (40, 3, 3))).reshape(-1, 3)
+    wv, wf = meshes.box_walls((-2, -2, -2), (2, 2, 2))
+    V = np.concatenate([v, tri, wv]).astype(np.float32)
+    F = np.concatenate([f, len(v) + np.arange(120).reshape(40, 3), wf + len(v) + 120])
+    return V, F
+
+
+def watertight_occluded(v, f, o, d, tmax):
+    """The float32 watertight test (:func:`apit_drjit.triangle.intersect_triangle`) of each
+    ray against every triangle in turn (one loop over the triangles, no structure): True
+    where any triangle is hit with ``0 < t < tmax``."""
+    o_ = T.Array3f(*[T.Float(o[:, k]) for k in range(3)])
+    rs = ray_setup(o_, T.Array3f(*[T.Float(d[:, k]) for k in range(3)]))
+    tri = v[f].reshape(-1, 3)
+    px, py, pz = (T.Float(np.ascontiguousarray(tri[:, k])) for k in range(3))
+    tm = T.Float(tmax)
+    nt = len(f)
+
+    def body(k, hit):
+        p = [T.Array3f(dr.gather(T.Float, px, 3 * k + c), dr.gather(T.Float, py, 3 * k + c),
+                       dr.gather(T.Float, pz, 3 * k + c)) for c in range(3)]
+        h, *_ = intersect_triangle(rs, p[0], p[1], p[2], tm, T.Bool(True))
+        return k + 1, hit | h
+
+    _, hit = dr.while_loop((dr.zeros(T.UInt32, len(o)), dr.zeros(T.Bool, len(o))),
+                           lambda k, h: k < nt, body)
+    return np.asarray(hit)
+
+
+def shadow_rays(v, f, toward, n, seed):
+    """Receivers on the surfaces (hits of random rays from inside the box), each with the
+    shadow ray Mitsuba's ``spawn_ray_to`` makes towards a directional light in ``toward``."""
+    rng = np.random.default_rng(seed)
+    o0 = rng.uniform(-1.8, 1.8, (n, 3)).astype(np.float32)
+    d0 = rng.normal(size=(n, 3)).astype(np.float32)
+    h = brute.intersect(v, f, o0, d0)
+    ok = np.isfinite(h.t)
+    p = (o0 + d0 * h.t[:, None]).astype(np.float32)[ok]
+    w = np.asarray(toward, np.float64) / np.linalg.norm(toward)
+    radius = float(np.linalg.norm(v, axis=1).max())
+    target = (p + w * 2.0 * radius).astype(np.float32)
+    o = (p + 1e-4 * (target - p)).astype(np.float32)
+    d = (target - o).astype(np.float64)
+    dist = np.linalg.norm(d, axis=1)
+    return o, (d / dist[:, None]).astype(np.float32), (dist * (1 - 1e-4)).astype(np.float32)
+
+
+DIRECTIONS = {"+y": (0.0, 1.0, 0.0), "-z": (0.0, 0.0, -1.0), "oblique": (0.3, 0.9, -0.2),
+              "near +x": (1.0, 1e-4, -1e-4)}
+
+
+@pytest.mark.parametrize("grid", [1, 9, 64])
+@pytest.mark.parametrize("toward", sorted(DIRECTIONS))
+def test_light_buffer_answers_as_the_watertight_brute_force(soup, toward, grid):
+    """Guards the buffer's culling (the cells a triangle is listed in, the depth intervals,
+    the scan's stop rule, the rays it takes): on every ray it answers, the answer of the
+    watertight test over every triangle, ray by ray; and it answers the shadow rays itself."""
+    v, f = soup
+    w = DIRECTIONS[toward]
+    acc = build_parallel(v, f, w, grid)
+    o, d, tm = shadow_rays(v, f, w, 3000, seed=grid)
+    taken, occ = (np.asarray(a) for a in acc.occluded(o, d, tm))
+    ref = watertight_occluded(v, f, o, d, tm)
+    assert 0.05 < ref.mean() < 0.95, "the case needs blocked and free shadow rays"
+    assert taken.mean() > 0.999, f"the buffer answered only {taken.mean():.4f} of the shadow rays"
+    bad = np.nonzero(taken & (occ != ref))[0]
+    assert not len(bad), (f"{len(bad)} shadow rays differ from the brute force, e.g. o="
+                          f"{o[bad[0]].tolist()} d={d[bad[0]].tolist()} tmax={tm[bad[0]]}")
+    # Rays in random directions: the buffer may answer only those staying in one cell.
+    rng = np.random.default_rng(5 + grid)
+    o2 = rng.uniform(-1.9, 1.9, (2000, 3)).astype(np.float32)
+    d2 = rng.normal(size=(2000, 3)).astype(np.float32)
+    tm2 = rng.uniform(0.01, 3.0, 2000).astype(np.float32)
+    taken2, occ2 = (np.asarray(a) for a in acc.occluded(o2, d2, tm2))
+    ref2 = watertight_occluded(v, f, o2, d2, tm2)
+    bad2 = np.nonzero(taken2 & (occ2 != ref2))[0]
+    assert not len(bad2), f"{len(bad2)} random rays answered wrongly (taken {taken2.sum()})"
+    if grid >= 9:
+        assert taken2.mean() < 0.5, "rays crossing cells must be handed on"
+    assert not (occ2 & ~taken2).any()
+
+
+def test_counted_scan_reads_at_least_what_it_tests(soup):
+    v, f = soup
+    acc = build_parallel(v, f, DIRECTIONS["oblique"], 32)
+    o, d, tm = shadow_rays(v, f, DIRECTIONS["oblique"], 1000, seed=3)
+    taken, occ, cnt = acc.occluded_counted(o, d, tm)
+    t0, o0 = (np.asarray(a) for a in acc.occluded(o, d, tm))
+    assert np.array_equal(np.asarray(taken), t0) and np.array_equal(np.asarray(occ), o0)
+    read, tests = np.asarray(cnt["fragments"]), np.asarray(cnt["tests"])
+    assert (tests <= read).all() and read[np.asarray(taken)].min() >= 0
+    assert tests[np.asarray(taken) & np.asarray(occ)].min() >= 1
+
+
+def test_bad_input_names_the_input_and_the_limit(soup):
+    v, f = soup
+    with pytest.raises(ValueError, match="toward"):
+        build_parallel(v, f, (0, 0, 0), 8)
+    with pytest.raises(ValueError, match="toward"):
+        build_parallel(v, f, (np.nan, 1, 0), 8)
+    with pytest.raises(ValueError, match=r"resolution=0.*\[1, 4096\]"):
+        build_parallel(v, f, (0, 1, 0), 0)
+    bad = v.copy()
+    bad[f[3, 1]] = np.inf
+    with pytest.raises(ValueError, match=r"vertices: 6 triangle\(s\) have a NaN or infinite vertex"):
+        build_parallel(bad, f, (0, 1, 0), 8)
+    with pytest.raises(ParallelBudgetError, match="entries.*max_bytes"):
+        build_parallel(v, f, (0, 1, 0), 512, max_bytes=1 << 20)
+
+
+def test_degenerate_triangles_are_left_out_and_counted(soup):
+    v, f = soup
+    f2 = np.concatenate([f, [[0, 0, 1]]])
+    acc = build_parallel(v, f2, (0, 1, 0), 8)
+    assert acc.stats["degenerate_triangles"] == 1
+
+
+# --------------------------------------------------------------------------------------
+# In a Mitsuba scene, through apit_fast
+# --------------------------------------------------------------------------------------
+
+def _sun_scene():
+    """The default scene's box, opened (no ceiling, no left wall, no point light), with a
+    glass ball, a hanging panel and two directional lights (one nearly grazing the floor)."""
+    d = scenes.scene_dict("default", 16)
+    for k in ("wall_ceiling", "wall_left", "light"):
+        del d[k]
+    d["glass_ball"] = scenes.glass_ball((-0.35, -0.64, -0.3), 0.36, subdivisions=1)
+    d["panel"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                  "to_world": mi.ScalarTransform4f().translate([0.1, 0.35, 0.0])
+                  @ mi.ScalarTransform4f().rotate([1, 0, 0], 90) @ mi.ScalarTransform4f().scale(0.45)}
+    d["sun"] = {"type": "directional", "direction": [0.2, -1.0, -0.3],
+                "irradiance": {"type": "rgb", "value": 2.0}}
+    d["low_sun"] = {"type": "directional", "direction": [1.0, -0.05, 0.4],
+                    "irradiance": {"type": "rgb", "value": 1.0}}
+    return mi.load_dict(d)
+
+
+def test_directional_shadow_rays_through_apit_fast_match_embree():
+    """Shadow rays from ``spawn_ray_to`` each directional light, through ``apit_fast``'s
+    light buffers: Embree's answers, every difference classified, none unexplained; and
+    the buffer itself answered them (not the observer's structure)."""
+    scene = _sun_scene()
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    suns = [e for e in scene.emitters() if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaDirection)]
+    assert len(suns) == 2 and len(be.stats["directional_lights"]) == 2
+    c = backends.sensor_position(scene)
+    rng = np.random.default_rng(9)
+    dd0 = rng.normal(size=(4096, 3)).astype(np.float32)
+    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*np.repeat(c[None], 4096, 0).T.astype(np.float32)),
+                                      mi.Vector3f(*dd0.T)))
+    for light in suns:
+        ds, _ = light.sample_direction(si, mi.Point2f(0.5, 0.5), si.is_valid())
+        ray = si.spawn_ray_to(ds.p)
+        active = si.is_valid()
+        ref = np.array(scene.ray_test(ray, active))
+        got = np.array(be.occluded(scene, ray, active, light))
+        act = np.array(active, bool)
+        assert 0.02 < ref[act].mean() < 0.98, "the test needs both blocked and free rays"
+        taken, _ = be._parallel_for(light).occluded(ray.o, ray.d, ray.maxt)
+        assert np.asarray(taken)[act].mean() > 0.999
+        o = np.array(ray.o, np.float32).reshape(3, -1).T
+        d = np.array(ray.d, np.float32).reshape(3, -1).T
+        t = np.array(ray.maxt, np.float32)
+        batch = agreement.RayBatch("shadow", o[act], d[act], t[act].copy(),
+                                   np.arange(int(act.sum())), light)
+        r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
+        assert r["differ"] == np.count_nonzero((ref != got)[act])
+        bad = {k: r["classes"][k] for k in ("t_only", "unexplained") if r["classes"][k]}
+        assert not bad, f"unexplained differences {bad}"
+
+
+def test_directional_light_render_equals_embree():
+    """A frame lit by the two suns: ``apit_fast`` gives Embree's image (same seed, same
+    rays)."""
+    from apit_mitsuba.integrator.render import render_progressive
+    scene = _sun_scene()
+    imgs = {}
+    for b in ("mitsuba", "apit_fast"):
+        integ = mi.load_dict({"type": "apit_whitted", "backend": b, "resolution": 16,
+                              "max_depth": 4})
+        imgs[b] = render_progressive(scene, integ, 2, seed=3).image
+    ref = imgs["mitsuba"]
+    assert ref.mean() > 0.05
+    differ = np.abs(imgs["apit_fast"] - ref).max(axis=2) > 1e-4 + 1e-3 * ref.max(axis=2)
+    assert differ.mean() < 0.002, f"{int(differ.sum())} pixels differ"
