@@ -499,6 +499,18 @@ class StructureBackend(IntersectionBackend):
                     return accel
         return self._accel
 
+    def _handed_on(self, o, d, tmax, rest, occ):
+        """``occ``, or'ed with the observer's answer on the lanes ``rest`` (the rays a light
+        buffer did not take), in a branch that SIMD packets without such a lane skip (in
+        the loop forms; a wavefront query evaluates it as Dr.Jit evaluates branches).
+        The taken lanes of a packet that runs it trace with ``tmax = 0`` (no work)."""
+        def walk(occ):
+            tm = dr.select(rest, tmax, 0.0)
+            return (occ | mi.Bool(self._accel.occluded(o, d, tm)),)
+        (occ,) = dr.if_stmt(args=(mi.Bool(occ),), cond=rest, true_fn=walk,
+                            false_fn=lambda occ: (occ,))
+        return occ
+
     def _parallel_for(self, light):
         """The parallel light buffer of the directional ``light``, or None."""
         if light is not None:
@@ -609,8 +621,7 @@ class StructureBackend(IntersectionBackend):
             # outside its grid) go to the observer's structure, the taken ones with tmax 0
             # (no work there).
             taken, occ = par.occluded(o, d, tmax)
-            rest = self._accel.occluded(o, d, dr.select(taken, 0.0, tmax), **self._query_kw())
-            return active & (occ | (~taken & mi.Bool(rest)))
+            return active & self._handed_on(o, d, tmax, active & ~taken, occ)
         accel = self._for_light(light)
         return active & mi.Bool(accel.occluded(o, d, tmax, **self._query_kw()))
 
