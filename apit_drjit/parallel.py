@@ -60,6 +60,15 @@ PAD_REL = 1e-5
 BYTES_PER_ENTRY = 64
 
 
+def suggested_resolution(triangles: int) -> int:
+    """Cells per side for a scene of ``triangles`` triangles: the power of two nearest
+    ``3 sqrt(triangles)``, within [128, 1024] (``reports/bench_parallel.md``, 2026-12-18:
+    of 128-1024, 1024 was fastest on the Armadillo and the Buddha, 69-100 K triangles,
+    256-1024 within 10 % on the 5 K-triangle bunny)."""
+    x = 3.0 * np.sqrt(max(int(triangles), 1))
+    return int(min(max(2 ** int(round(np.log2(x))), 128), 1024))
+
+
 class ParallelBudgetError(MemoryError):
     """The grid's entries would need more memory than ``max_bytes`` allows; nothing was
     allocated for them."""

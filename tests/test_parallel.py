@@ -226,3 +226,9 @@ def test_directional_light_render_equals_embree():
     assert ref.mean() > 0.05
     differ = np.abs(imgs["apit_fast"] - ref).max(axis=2) > 1e-4 + 1e-3 * ref.max(axis=2)
     assert differ.mean() < 0.002, f"{int(differ.sum())} pixels differ"
+
+
+def test_suggested_resolution_is_a_power_of_two_in_range():
+    from apit_drjit.parallel import suggested_resolution
+    got = [suggested_resolution(n) for n in (0, 12, 4968, 69188, 100000, 10**7)]
+    assert got == [128, 128, 256, 1024, 1024, 1024]

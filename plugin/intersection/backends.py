@@ -342,8 +342,9 @@ class StructureBackend(IntersectionBackend):
         self.light_resolution = None if light_resolution is None else int(light_resolution)
         self._lights = []   # [(emitter, position, accel, build_ms)]
         #: Cells per side of the parallel light buffer (:mod:`apit_drjit.parallel`) built for
-        #: each directional light; None: none, those shadow rays go to the observer's.
-        self.parallel_resolution = (None if parallel_resolution is None
+        #: each directional light ("auto": :func:`apit_drjit.parallel.suggested_resolution` of
+        #: the scene's triangle count); None: none, those shadow rays go to the observer's.
+        self.parallel_resolution = (parallel_resolution if parallel_resolution in (None, "auto")
                                     else int(parallel_resolution))
         self._parallel = []  # [(emitter, toward, ParallelAccel, build_ms)]
         self._build_fn = build_fn
@@ -436,17 +437,18 @@ class StructureBackend(IntersectionBackend):
         directional light, for the shadow rays that go to it: all parallel, each answered
         from one cell's list. Built only when :attr:`parallel_resolution` is set and the
         scene has such lights."""
-        from apit_drjit.parallel import build_parallel
+        from apit_drjit.parallel import build_parallel, suggested_resolution
         self._parallel = []
         if self.parallel_resolution is None:
             return
+        res = (suggested_resolution(len(tris["faces"])) if self.parallel_resolution == "auto"
+               else self.parallel_resolution)
         for emitter in scene.emitters():
             if not mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection):
                 continue
             toward = light_toward(emitter, scene)
             t0 = time.perf_counter()
-            accel = build_parallel(tris["vertices"], tris["faces"], toward,
-                                   self.parallel_resolution)
+            accel = build_parallel(tris["vertices"], tris["faces"], toward, res)
             dr.eval()
             dr.sync_thread()
             self._parallel.append((emitter, toward, accel, (time.perf_counter() - t0) * 1e3))
@@ -675,7 +677,7 @@ class StructureBackend(IntersectionBackend):
             out.setdefault("observer_build_ms", float(self._build_ms))
             out["directional_lights"] = [
                 {"light": emitter.class_name(), "toward": [float(x) for x in w],
-                 "resolution": self.parallel_resolution, "build_ms": float(b),
+                 "resolution": accel.resolution, "build_ms": float(b),
                  "entries": int(accel.stats["entries"]), "bytes": int(accel.stats["bytes"])}
                 for emitter, w, accel, b in self._parallel]
         if self._mirrors:
@@ -727,8 +729,9 @@ def _bruteforce_build(vertices, faces, center, resolution):
 ROUTE_SIN2 = 1e-6
 #: ``apit_fast``'s light-centred structures: pixels per cube-face side.
 LIGHT_RESOLUTION = 128
-#: ``apit_fast``'s parallel light buffers (directional lights): cells per side.
-PARALLEL_RESOLUTION = 512
+#: ``apit_fast``'s parallel light buffers (directional lights): cells per side ("auto": from
+#: the scene's triangle count, :func:`apit_drjit.parallel.suggested_resolution`).
+PARALLEL_RESOLUTION = "auto"
 
 #: name -> factory(resolution, center) of every backend. Adding a backend is one entry here.
 BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
