@@ -33,7 +33,7 @@ import drjit as dr
 import numpy as np
 
 from . import fragments as _frag
-from .node_lists import NodeLists, PixelLists, build_node_lists, pixel_sorted
+from .node_lists import ALL_COVER, NodeLists, PixelLists, build_node_lists, pixel_sorted
 from .occupancy import Occupancy, build_occupancy
 from .packets import Packets, build_packets
 from .trees import PitTrees, build_pit
@@ -72,6 +72,10 @@ class FastOptions:
     #: ``packets``, packed records (:mod:`.packets`): a triangle's corners, a fragment and a
     #: tree node each read with packet loads instead of one gather per value.
     packets: bool = True
+    #: ``cover``, coverage masks on the direct path (:func:`.node_lists.cover_mask`): each
+    #: direct-grid fragment carries the 4 x 8 sub-cells of its pixel its clipped polygon may
+    #: touch, each ray those its stretch may; a fragment sharing none is not tested.
+    cover: bool = True
 MAX_RESOLUTION = 16384
 DIRECT_MAX_RESOLUTION = 1024
 
@@ -347,7 +351,8 @@ def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o,
                  max_bytes):
     """The direct path's fragments at ``direct_factor * N`` pixels per side (the same
     exact, padded fragments as the structure's own, at the finer resolution):
-    ``(tri, pixel, wmin, wmax, count, offset, resolution)``, pixel-sorted."""
+    ``(tri, pixel, wmin, wmax, cover, count, offset, resolution)``, pixel-sorted (``cover``:
+    each fragment's coverage mask in its pixel, :func:`.node_lists.cover_mask`)."""
     nd = int(max(n, min(n * max(int(fast.direct_factor), 1), DIRECT_MAX_RESOLUTION)))
     *pairs, _ = _frag.build_pairs(qx, qy, qz, ids, nd, pad_uv, near_o)
     candidates = int(dr.sum(pairs[5])[0]) if dr.width(pairs[5]) else 0
@@ -357,20 +362,25 @@ def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o,
             f"build(resolution={n}, method='fast'): the direct path's lists at {nd} pixels per "
             f"side ({candidates:,} candidate pairs) need about {_gib(need)}, over the budget "
             f"max_bytes={_gib(max_bytes)}; lower direct_factor or raise max_bytes")
-    (tri, pixel, wmin, wmax), _ = _frag.build_candidates(qx, qy, qz, pairs, nd, pad_uv,
-                                                        pad_w_rel, pad_abs_o)
+    (tri, pixel, wmin, wmax, *cover), _ = _frag.build_candidates(
+        qx, qy, qz, pairs, nd, pad_uv, pad_w_rel, pad_abs_o, want_cover=fast.cover)
+    cover = cover[0] if cover else None
     count, offset = _frag.pixel_offsets(pixel, 6 * nd * nd)
-    return tri, pixel, wmin, wmax, count, offset, nd
+    return tri, pixel, wmin, wmax, cover, count, offset, nd
 
 
-def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, count, offset,
-                      nd):
+def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, cover, count,
+                      offset, nd, pad_uv):
     """``frags`` (the node lists) followed by the two pixel lists of
     :class:`.node_lists.PixelLists` (built from the direct grid's pixel-sorted fragments),
-    and their offsets."""
+    and their offsets and coverage masks."""
     n_old, nf = dr.width(frags.tri), dr.width(frag_tri)
     total = n_old + 2 * nf
     out = [dr.zeros(T.UInt32, total), dr.zeros(T.Float, total), dr.zeros(T.Float, total)]
+    srcs = [frag_tri, wmin, wmax]
+    if cover is not None:
+        out.append(dr.full(T.UInt32, ALL_COVER, total))
+        srcs.append(cover)
     dst = dr.arange(T.UInt32, n_old)
     for arr, src in zip(out, (frags.tri, frags.wmin, frags.wmax)):
         dr.scatter(arr, src, dst)
@@ -379,10 +389,12 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
     for base, key in ((a, wmin), (b, -wmax)):
         p = pixel_sorted(frag_pixel, key)
         dst = base + dr.arange(T.UInt32, nf)
-        for arr, src in zip(out, (frag_tri, wmin, wmax)):
+        for arr, src in zip(out, srcs):
             dr.scatter(arr, dr.gather(type(src), src, p), dst)
     dr.eval(*out)
-    return FragmentArrays(*out), PixelLists(a, b, count, offset, nd)
+    return FragmentArrays(*out[:3]), PixelLists(a, b, count, offset, nd,
+                                                out[3] if cover is not None else None,
+                                                float(pad_uv))
 
 
 def _as_array3f(x, name):
@@ -712,7 +724,7 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
     if lists is None:
         lists = NodeLists(frags.tri, frags.wmin, frags.wmax, dr.opaque(T.UInt32, 0))
     if direct_grid is not None:
-        frags, pixel_lists = _with_pixel_lists(frags, *direct_grid)
+        frags, pixel_lists = _with_pixel_lists(frags, *direct_grid, sh.pad_uv)
     else:
         z = dr.opaque(T.UInt32, 0)
         pixel_lists = PixelLists(z, z, dr.zeros(T.UInt32, 1), dr.zeros(T.UInt32, 1), 0)
@@ -727,6 +739,7 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
     if direct_grid is not None:
         nd = pixel_lists.resolution
         nbytes += dr.width(direct_grid[0]) * 24 + 6 * nd * nd * 8
+        nbytes += dr.width(pixel_lists.cover) * 4 if pixel_lists.cover is not None else 0
         sh.stats["direct_resolution"] = nd
         sh.stats["direct_fragments"] = int(dr.width(direct_grid[0]))
     sh.stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,
@@ -738,7 +751,7 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
     if fast.packets:
         # From the final arrays (after the empty-scene padding): copies, never written after.
         t0 = time.perf_counter()
-        acc.packets = build_packets(acc.tris, acc.frags, acc.trees)
+        acc.packets = build_packets(acc.tris, acc.frags, acc.trees, pixel_lists)
         dr.sync_thread()
         ms = (time.perf_counter() - t0) * 1e3
         acc.stats["build_ms"]["packets"] = ms

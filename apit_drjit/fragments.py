@@ -90,16 +90,20 @@ def build_pairs(qx, qy, qz, tri_ids, n: int, pad_uv: float, near_radius: float):
     return (*out, near_tri != 0)
 
 
-def build_candidates(qx, qy, qz, pairs, n: int, pad_uv: float, pad_w_rel: float, pad_w_abs: float):
+def build_candidates(qx, qy, qz, pairs, n: int, pad_uv: float, pad_w_rel: float, pad_w_abs: float,
+                      want_cover: bool = False):
     """Stages 2 and 3. Returns evaluated ``(frag_tri, frag_pixel, wmin, wmax)`` sorted by
-    pixel (stable: triangle index order inside each pixel)."""
+    pixel (stable: triangle index order inside each pixel); with ``want_cover`` a fifth
+    array, each fragment's coverage mask in its pixel (:func:`.node_lists.cover_mask` of
+    its clipped polygon's face-coordinate box)."""
     pair_tri, pair_face, i0, j0, width, count = pairs
     npairs = dr.width(count)
     offsets = dr.prefix_sum(count)  # exclusive
     total = int(dr.sum(count)[0]) if npairs else 0
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
-        return (z, z, dr.zeros(T.Float, 0), dr.zeros(T.Float, 0)), 0
+        empty = (z, z, dr.zeros(T.Float, 0), dr.zeros(T.Float, 0))
+        return (empty + (z,) if want_cover else empty), 0
     # The pair of each lane: every pair has count > 0, so its offset is distinct; a 1 at
     # each pair's offset, summed inclusively, numbers the lanes by pair. (A binary search
     # would bake the pair count into the kernel and compile a new one for every scene.)
@@ -121,19 +125,26 @@ def build_candidates(qx, qy, qz, pairs, n: int, pad_uv: float, pad_w_rel: float,
     V = _face_local(gather_tri(qx, qy, qz, tri), f)
     u0, u1 = pixel_bounds(i, n)
     v0, v1 = pixel_bounds(j, n)
-    r = clip_triangle(V, u0 - pad_uv, u1 + pad_uv, v0 - pad_uv, v1 + pad_uv, want_uv=False)
+    r = clip_triangle(V, u0 - pad_uv, u1 + pad_uv, v0 - pad_uv, v1 + pad_uv,
+                      want_uv=want_cover)
     pad = pad_w_rel * dr.maximum(dr.abs(r["zmin"]), dr.abs(r["zmax"])) + pad_w_abs
     wmin = r["zmin"] - pad
     wmax = r["zmax"] + pad
     pixel = (f * n + j) * n + i
     valid = r["valid"]
-    dr.eval(valid, wmin, wmax, pixel, tri)
+    extra = ()
+    if want_cover:
+        from .node_lists import cover_mask
+        extra = (cover_mask(r["umin"], r["umax"], r["vmin"], r["vmax"], u0, u1, v0, v1,
+                            pad_uv),)
+    dr.eval(valid, wmin, wmax, pixel, tri, *extra)
     keep = dr.compress(valid)
     frag_pixel = dr.gather(T.UInt32, pixel, keep)
     order = dr.argsort(frag_pixel)  # stable (checked in tests): keeps triangle order
     keep = dr.gather(T.UInt32, keep, order)
     out = (dr.gather(T.UInt32, tri, keep), dr.gather(T.UInt32, pixel, keep),
            dr.gather(T.Float, wmin, keep), dr.gather(T.Float, wmax, keep))
+    out += tuple(dr.gather(T.UInt32, e, keep) for e in extra)
     dr.eval(*out)
     return out, total
 

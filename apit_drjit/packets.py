@@ -8,7 +8,13 @@ Layouts (all 32-bit words, little-endian as the arrays they copy):
 - ``tris``: Float, 12 words per triangle: corner ``c`` at ``[4 (3 t + c), 4 (3 t + c) + 3)``
   as ``(x, y, z, 0)``; one ``Array4f`` gather per corner (3 per test, against 9 scalar ones).
 - ``frags``: Float, 4 words per fragment (the walk's fragment order): ``(wmin, wmax,
-  bits(tri), 0)``; one ``Array4f`` gather per fragment read (against 2 + 1).
+  bits(tri), bits(cover))``; one ``Array4f`` gather per fragment read (against 2 + 1 + 1);
+  ``cover`` is the direct path's coverage mask (:func:`.node_lists.cover_mask`), all bits
+  set where there is none.
+- ``pixels`` (the direct grid, :class:`.node_lists.PixelLists`): UInt32, 4 words per fine
+  pixel: ``(offset, count, bits(first wmin of list A), bits(first wmax of list B))``, the
+  pixel's list range and depth range in one ``Array4u`` gather (against 4); ``(0, 0, 0, 0)``
+  without a direct grid.
 - ``nodes``: UInt32, 8 words per tree node: ``(bits(disc), left, right, parent, frag_begin,
   frag_count, 0, 0)``; one ``Array4u`` gather per tree move and one more on arrival at a node
   (against 4 + 2). ``left``/``right``/``parent`` are Int32 bit patterns (-1: none).
@@ -36,11 +42,15 @@ class Packets:
     frags: object
     nodes: object
     nbytes: int
+    pixels: object = None
 
 
-def build_packets(tris, frags, trees) -> Packets:
+def build_packets(tris, frags, trees, pixel_lists=None) -> Packets:
     """The packed copies of ``tris`` (:class:`.accel.TriangleArrays`: px, py, pz per corner),
-    ``frags`` (:class:`.accel.FragmentArrays`) and ``trees`` (:class:`.trees.PitTrees`)."""
+    ``frags`` (:class:`.accel.FragmentArrays`, with the coverage masks of ``pixel_lists``,
+    :class:`.node_lists.PixelLists`, where the structure has a direct grid), ``trees``
+    (:class:`.trees.PitTrees`) and the direct grid's per-pixel records."""
+    cover = None if pixel_lists is None else pixel_lists.cover
     nc = dr.width(tris.px)  # corners = 3 x triangles
     tri_rec = dr.zeros(T.Float, 4 * nc)
     k = dr.arange(T.UInt32, nc) * 4
@@ -52,6 +62,11 @@ def build_packets(tris, frags, trees) -> Packets:
     dr.scatter(frag_rec, frags.wmin, k)
     dr.scatter(frag_rec, frags.wmax, k + 1)
     dr.scatter(frag_rec, dr.reinterpret_array(T.Float, T.UInt32(frags.tri)), k + 2)
+    if cover is not None and dr.width(cover) == nf:
+        dr.scatter(frag_rec, dr.reinterpret_array(T.Float, T.UInt32(cover)), k + 3)
+    else:
+        dr.scatter(frag_rec, dr.reinterpret_array(T.Float, dr.full(T.UInt32, 0xFFFFFFFF, nf)),
+                   k + 3)
     nn = dr.width(trees.disc)
     node_rec = dr.zeros(T.UInt32, 8 * nn)
     k = dr.arange(T.UInt32, nn) * 8
@@ -61,8 +76,27 @@ def build_packets(tris, frags, trees) -> Packets:
                            dr.reinterpret_array(T.UInt32, T.Int32(trees.parent)),
                            T.UInt32(trees.frag_begin), T.UInt32(trees.frag_count))):
         dr.scatter(node_rec, a, k + c)
-    dr.eval(tri_rec, frag_rec, node_rec)
-    return Packets(tri_rec, frag_rec, node_rec, 16 * nc + 16 * nf + 32 * nn)
+    npx = 0 if pixel_lists is None or pixel_lists.resolution == 0 else dr.width(pixel_lists.count)
+    pix_rec = dr.zeros(T.UInt32, 4 * max(npx, 1))
+    if npx:
+        k = dr.arange(T.UInt32, npx) * 4
+        off, cnt = T.UInt32(pixel_lists.offset), T.UInt32(pixel_lists.count)
+        has = cnt > 0
+        first_a = dr.gather(T.Float, frags.wmin, pixel_lists.a + off, has)
+        first_b = dr.gather(T.Float, frags.wmax, pixel_lists.b + off, has)
+        for c, a in enumerate((off, cnt, dr.reinterpret_array(T.UInt32, first_a),
+                               dr.reinterpret_array(T.UInt32, first_b))):
+            dr.scatter(pix_rec, a, k + c)
+    dr.eval(tri_rec, frag_rec, node_rec, pix_rec)
+    return Packets(tri_rec, frag_rec, node_rec, 16 * nc + 16 * nf + 32 * nn + 16 * npx,
+                   pix_rec)
+
+
+def pixel_record(p: Packets, pixel, active):
+    """``(offset, count, first wmin of list A, first wmax of list B)`` of direct-grid pixel
+    ``pixel``: one packet load."""
+    r = dr.gather(T.Array4u, p.pixels, pixel, active)
+    return r[0], r[1], dr.reinterpret_array(T.Float, r[2]), dr.reinterpret_array(T.Float, r[3])
 
 
 def tri_vertices(p: Packets, tri, active):
@@ -78,6 +112,13 @@ def fragment(p: Packets, idx, active):
     """``(wmin, wmax, tri)`` of fragment ``idx``: one packet load."""
     r = dr.gather(T.Array4f, p.frags, idx, active)
     return r[0], r[1], dr.reinterpret_array(T.UInt32, r[2])
+
+
+def fragment_cover(p: Packets, idx, active):
+    """``(wmin, wmax, tri, cover)`` of fragment ``idx``: one packet load."""
+    r = dr.gather(T.Array4f, p.frags, idx, active)
+    return (r[0], r[1], dr.reinterpret_array(T.UInt32, r[2]),
+            dr.reinterpret_array(T.UInt32, r[3]))
 
 
 def node_links(p: Packets, node, active):

@@ -82,7 +82,8 @@ import drjit as dr
 from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
                    pixel_planes, to_face)
 from .occupancy import wanted_bits
-from .packets import fragment
+from .node_lists import cover_mask
+from .packets import fragment, fragment_cover, pixel_record
 from .variant import types
 from .triangle import ray_setup
 from .tree_walk import FROM_PARENT, tree_move
@@ -401,22 +402,56 @@ def _fragment(data, idx, active):
     return wlo, whi, lambda mask: dr.gather(T.UInt32, data.frags.tri, idx, mask)
 
 
+def _fragment_cover(data, idx, active):
+    """As :func:`_fragment`, with the fragment's coverage mask: ``(wmin, wmax, tri_of,
+    cover)``."""
+    p = getattr(data, "packets", None)
+    if p is not None:
+        wlo, whi, tri, cov = fragment_cover(p, idx, active)
+        return wlo, whi, lambda mask: tri, cov
+    wlo, whi, tri_of = _fragment(data, idx, active)
+    return wlo, whi, tri_of, dr.gather(T.UInt32, data.pixel_lists.cover, idx, active)
+
+
 def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
     """The direct grid's pixel (``nd`` per side, global index) holding the ray at ``t_in``
     (face ``f``, the ray in its local coordinates), whether the ray is inside it there by that
     pixel's own planes (and in front of the centre), and the parameter where it leaves it
-    (:func:`.walk.frustum_exit`): the stretch ``[t_in, t_leave)`` lies in that pixel."""
+    (:func:`.walk.frustum_exit`): the stretch ``[t_in, t_leave)`` lies in that pixel. Also
+    the ray's face coordinates ``(u, v)`` at ``t_in`` and the pixel's bounds ``(u0, u1, v0,
+    v1)``."""
     xs, ys, zs = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0), dr.fma(t_in, zd, z0)
     inv_s = dr.rcp(zs)
-    fi = pixel_index_1d(xs * inv_s, nd)
-    fj = pixel_index_1d(ys * inv_s, nd)
+    us, vs = xs * inv_s, ys * inv_s
+    fi = pixel_index_1d(us, nd)
+    fj = pixel_index_1d(vs, nd)
     u0, u1 = pixel_bounds(fi, nd)
     v0, v1 = pixel_bounds(fj, nd)
     inside = zs > 0
     for value in pixel_planes(xs, ys, zs, u0, u1, v0, v1):
         inside = inside & (value >= 0)
     t_leave, _ = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
-    return (f * nd + fj) * nd + fi, inside, t_leave
+    return (f * nd + fj) * nd + fi, inside, t_leave, (us, vs), (u0, u1, v0, v1)
+
+
+def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):
+    """The coverage mask (:func:`.node_lists.cover_mask`) of the ray's stretch ``[t_in,
+    t_end]`` inside its direct-grid pixel: the box of the face coordinates of its two ends
+    (a line projects to a line, so the box holds the whole stretch), the far end at
+    infinity being the direction's own; every bit where an end cannot be projected (at the
+    centre, or receding to infinity)."""
+    fin = dr.isfinite(t_end)
+    t_e = dr.select(fin, t_end, 0.0)
+    xe = dr.select(fin, dr.fma(t_e, xd, x0), xd)
+    ye = dr.select(fin, dr.fma(t_e, yd, y0), yd)
+    ze = dr.select(fin, dr.fma(t_e, zd, z0), zd)
+    inv = dr.rcp(ze)
+    ue, ve = xe * inv, ye * inv
+    us, vs = uv_in
+    mask = cover_mask(dr.minimum(us, ue), dr.maximum(us, ue), dr.minimum(vs, ve),
+                      dr.maximum(vs, ve), *bounds, pl.pad_uv)
+    ok = (ze > 0) & dr.isfinite(ue) & dr.isfinite(ve) & dr.isfinite(us) & dr.isfinite(vs)
+    return dr.select(ok, mask, T.UInt32(0xFFFFFFFF))
 
 
 @dataclass
@@ -445,18 +480,27 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     x0, y0, z0 = to_face(st.q0, f)
     xd, yd, zd = to_face(st.d, f)
     t_in = T.Float(st.t_start)
-    fine, inside, t_fine = direct_pixel(nd, f, t_in, x0, y0, z0, xd, yd, zd)
+    fine, inside, t_fine, uv_in, bounds = direct_pixel(nd, f, t_in, x0, y0, z0, xd, yd, zd)
     reach = (t_fine >= st.best_t) | (st.pending_jump & (t_fine >= st.tb0) & (st.tb1 >= st.best_t))
     taken = st.active & inside & reach
-    off = dr.gather(T.UInt32, pl.offset, fine, taken)
-    cnt = dr.gather(T.UInt32, pl.count, fine, taken)
+    # The sub-cells of the fine pixel the ray's stretch can touch (up to where it could
+    # still hit: its tmax): a fragment whose mask shares none cannot be hit.
+    ray_cover = (stretch_cover(pl, t_in, dr.minimum(t_fine, st.best_t), uv_in, bounds,
+                               x0, y0, z0, xd, yd, zd) if pl.cover is not None else None)
+    packed = getattr(data, "packets", None)
+    if packed is not None:
+        off, cnt, plo, phi = pixel_record(packed, fine, taken)
+    else:
+        off = dr.gather(T.UInt32, pl.offset, fine, taken)
+        cnt = dr.gather(T.UInt32, pl.count, fine, taken)
     lo, hi = depth_interval(data, t_in, t_fine, st.best_t, z0, zd)
     if any_hit:
         # The list whose stop rule leaves fewer fragments (A examines wmin <= hi, B wmax >=
         # lo), from the pixel's depth range: the first entries of A and of B.
-        has = taken & (cnt > 0)
-        plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, has)
-        phi = dr.gather(T.Float, data.frags.wmax, pl.b + off, has)
+        if packed is None:
+            has = taken & (cnt > 0)
+            plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, has)
+            phi = dr.gather(T.Float, data.frags.wmax, pl.b + off, has)
         use_b = (phi - lo) < (hi - plo)
     else:
         use_b = zd < 0
@@ -470,11 +514,20 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         if counters:
             s.counters.iterations = s.counters.iterations + dr.select(s.active, 1, 0)
             s.counters.direct_steps = s.counters.direct_steps + dr.select(s.active, 1, 0)
-        lo, hi = depth_interval(data, t_in, t_fine, s.best_t, z0, zd)
+        if any_hit:
+            # best_t changes only on the hit that ends the lane: the range of the start.
+            lo_s, hi_s = lo, hi
+        else:
+            lo_s, hi_s = depth_interval(data, t_in, t_fine, s.best_t, z0, zd)
         has = s.active & (s.fcur < s.fend)
-        wlo, whi, ftri = _fragment(data, s.fcur, has)
-        stop = has & dr.select(use_b, whi < lo, wlo > hi)
-        overlap = has & ~stop & (wlo <= hi) & (whi >= lo)
+        if ray_cover is not None:
+            wlo, whi, ftri, fcov = _fragment_cover(data, s.fcur, has)
+        else:
+            wlo, whi, ftri = _fragment(data, s.fcur, has)
+        stop = has & dr.select(use_b, whi < lo_s, wlo > hi_s)
+        overlap = has & ~stop & (wlo <= hi_s) & (whi >= lo_s)
+        if ray_cover is not None:
+            overlap = overlap & ((fcov & ray_cover) != 0)
         s.cand = dr.select(overlap, ftri(overlap), s.cand)
         s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
         if counters:

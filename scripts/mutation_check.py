@@ -211,6 +211,26 @@ MUTATIONS = [
         ["tests/test_parallel.py"],
         "test_parallel (the brute-force and the Embree tests): shadow rays whose spawn "
         "offset makes them cross a cell border lose the occluders of the second cell"),
+    Mutation(
+        "direct path's coverage masks without their padding",
+        [("apit_drjit/node_lists.py", "    a0, a1 = cell(ulo - pad, u0, su, COVER_U), cell(uhi + pad, u0, su, COVER_U)\n"
+          "    b0, b1 = cell(vlo - pad, v0, sv, COVER_V), cell(vhi + pad, v0, sv, COVER_V)",
+          "    a0, a1 = cell(ulo, u0, su, COVER_U), cell(uhi, u0, su, COVER_U)\n"
+          "    b0, b1 = cell(vlo, v0, sv, COVER_V), cell(vhi, v0, sv, COVER_V)")],
+        ["tests/test_cover_masks.py", "-k", "padded"],
+        "test_cover_masks::test_cover_mask_is_the_padded_box_on_the_sub_grid: the mask's "
+        "contract against a float64 box; no render-level case was found where the padding "
+        "decides (400,000 rays along a fan's sub-cell borders agree without it): it is kept "
+        "because build (clipped polygon vertices) and query (the ray's points) project "
+        "differently, so the exactness argument needs a margin"),
+    Mutation(
+        "ray's coverage mask from the start of its stretch only",
+        [("apit_drjit/walk_fast.py", "    mask = cover_mask(dr.minimum(us, ue), dr.maximum(us, ue), dr.minimum(vs, ve),\n"
+          "                      dr.maximum(vs, ve), *bounds, pl.pad_uv)",
+          "    mask = cover_mask(us, us, vs, vs, *bounds, pl.pad_uv)")],
+        ["tests/test_cover_masks.py"],
+        "test_cover_masks: shadow rays aimed at the centre cross sub-cells; the start's "
+        "sub-cell alone misses occluders under the rest of the stretch"),
 ]
 
 
