@@ -33,7 +33,8 @@ import drjit as dr
 import numpy as np
 
 from . import fragments as _frag
-from .node_lists import ALL_COVER, NodeLists, PixelLists, build_node_lists, pixel_sorted
+from .node_lists import (ALL_COVER, SUB_SLOTS, NodeLists, PixelLists, build_node_lists,
+                         build_sub_lists, pixel_sorted)
 from .occupancy import Occupancy, build_occupancy
 from .packets import Packets, build_packets
 from .trees import PitTrees, build_pit
@@ -76,6 +77,11 @@ class FastOptions:
     #: direct-grid fragment carries the 4 x 8 sub-cells of its pixel its clipped polygon may
     #: touch, each ray those its stretch may; a fragment sharing none is not tested.
     cover: bool = True
+    #: ``sub_lists`` (with ``cover``): a direct-grid pixel with more than
+    #: :data:`.node_lists.SUB_LIST_MIN` fragments also keeps one list per sub-cell
+    #: (:func:`.node_lists.build_sub_lists`); a ray whose stretch's mask is one sub-cell scans
+    #: that list, not the pixel's.
+    sub_lists: bool = True
 MAX_RESOLUTION = 16384
 DIRECT_MAX_RESOLUTION = 1024
 
@@ -370,12 +376,20 @@ def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o,
 
 
 def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, cover, count,
-                      offset, nd, pad_uv):
+                      offset, nd, pad_uv, est, max_bytes, sub_lists: bool = True):
     """``frags`` (the node lists) followed by the two pixel lists of
     :class:`.node_lists.PixelLists` (built from the direct grid's pixel-sorted fragments),
     and their offsets and coverage masks."""
     n_old, nf = dr.width(frags.tri), dr.width(frag_tri)
-    total = n_old + 2 * nf
+    orders = [pixel_sorted(frag_pixel, wmin), pixel_sorted(frag_pixel, -wmax)]  # A, B
+    sub = None
+    if cover is not None and nf and sub_lists:
+        # Each sub-list entry: two copies of a fragment (A and B order), 12 + 4 + 16 bytes
+        # each with its packed record, and the build's temporaries: about 96 bytes.
+        sub = build_sub_lists(frag_pixel, cover, orders[0], orders[1], count, offset,
+                              max_entries=max(max_bytes - est, 0) // 96)
+    nsub = dr.width(sub[0]) if sub is not None else 0
+    total = n_old + 2 * nf + 2 * nsub
     out = [dr.zeros(T.UInt32, total), dr.zeros(T.Float, total), dr.zeros(T.Float, total)]
     srcs = [frag_tri, wmin, wmax]
     if cover is not None:
@@ -386,15 +400,21 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
         dr.scatter(arr, src, dst)
     # Opaque offsets: literal sizes would compile new kernels for every scene.
     a, b = dr.opaque(T.UInt32, n_old), dr.opaque(T.UInt32, n_old + nf)
-    for base, key in ((a, wmin), (b, -wmax)):
-        p = pixel_sorted(frag_pixel, key)
-        dst = base + dr.arange(T.UInt32, nf)
+    sa, sb = dr.opaque(T.UInt32, n_old + 2 * nf), dr.opaque(T.UInt32, n_old + 2 * nf + nsub)
+    parts = [(a, orders[0]), (b, orders[1])]
+    if sub is not None:
+        parts += [(sa, sub[0]), (sb, sub[1])]
+    for base, p in parts:
+        dst = base + dr.arange(T.UInt32, dr.width(p))
         for arr, src in zip(out, srcs):
             dr.scatter(arr, dr.gather(type(src), src, p), dst)
     dr.eval(*out)
+    extra = {}
+    if sub is not None:
+        extra = dict(sub_table=sub[2], crowd=sub[3], sub_a=sa, sub_b=sb)
     return FragmentArrays(*out[:3]), PixelLists(a, b, count, offset, nd,
                                                 out[3] if cover is not None else None,
-                                                float(pad_uv))
+                                                float(pad_uv), **extra)
 
 
 def _as_array3f(x, name):
@@ -724,7 +744,8 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
     if lists is None:
         lists = NodeLists(frags.tri, frags.wmin, frags.wmax, dr.opaque(T.UInt32, 0))
     if direct_grid is not None:
-        frags, pixel_lists = _with_pixel_lists(frags, *direct_grid, sh.pad_uv)
+        frags, pixel_lists = _with_pixel_lists(frags, *direct_grid, sh.pad_uv, sh.est,
+                                               sh.max_bytes, fast.sub_lists)
     else:
         z = dr.opaque(T.UInt32, 0)
         pixel_lists = PixelLists(z, z, dr.zeros(T.UInt32, 1), dr.zeros(T.UInt32, 1), 0)
@@ -740,6 +761,9 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
         nd = pixel_lists.resolution
         nbytes += dr.width(direct_grid[0]) * 24 + 6 * nd * nd * 8
         nbytes += dr.width(pixel_lists.cover) * 4 if pixel_lists.cover is not None else 0
+        if pixel_lists.sub_table is not None:
+            nbytes += dr.width(pixel_lists.sub_table) * 4 + dr.width(pixel_lists.crowd) * 4
+            sh.stats["crowded_pixels"] = dr.width(pixel_lists.sub_table) // (2 * SUB_SLOTS)
         sh.stats["direct_resolution"] = nd
         sh.stats["direct_fragments"] = int(dr.width(direct_grid[0]))
     sh.stats.update(fast=dict(skip=fast.skip, sorted_lists=fast.sorted_lists,

@@ -93,6 +93,14 @@ class PixelLists:
     cover: object = None
     #: The face-coordinate padding the masks were built with (the fragments' ``pad_uv``).
     pad_uv: float = 0.0
+    #: Sub-cell lists of the crowded pixels (:func:`build_sub_lists`; None without them):
+    #: per fine pixel its crowded rank (NONE: not crowded), the table of ``SUB_SLOTS``
+    #: ``(offset, count)`` pairs per crowded pixel, and the bases of the sub-lists' entries
+    #: in the fragment arrays, in list A and list B order (opaque UInt32).
+    crowd: object = None
+    sub_table: object = None
+    sub_a: object = None
+    sub_b: object = None
 
 
 #: A coverage mask's sub-grid: ``COVER_U`` columns by ``COVER_V`` rows of each fine pixel,
@@ -127,6 +135,90 @@ def cover_mask(ulo, uhi, vlo, vhi, u0, u1, v0, v1, pad):
     for row in range(COVER_V):
         mask = mask | dr.select((b0 <= row) & (row <= b1), cols << (COVER_U * row), 0)
     return mask
+
+
+#: A fine pixel with more fragments than this gets sub-cell lists (:func:`build_sub_lists`).
+SUB_LIST_MIN = 8
+#: Slots per crowded pixel in the sub-list table: one per sub-cell, and the whole pixel.
+SUB_SLOTS = COVER_U * COVER_V + 1
+NONE32 = 0xFFFFFFFF
+
+
+def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entries: int):
+    """Sub-cell lists of the crowded fine pixels (more than :data:`SUB_LIST_MIN`
+    fragments): for each sub-cell ``b`` of such a pixel, the pixel's fragments whose
+    coverage mask has bit ``b``, in list A's order (``order_a``: the pixel-sorted
+    fragments' permutation, ``wmin`` ascending in each pixel) and in list B's, so that the
+    stop rules hold unchanged. A ray whose stretch's mask is the one bit ``b`` can hit no
+    other fragment of the pixel (:func:`cover_mask`), so it scans that sub-list instead of
+    the pixel's.
+
+    Returns None where no pixel is crowded, or where the sub-lists would hold more than
+    ``max_entries`` entries (the caller's memory budget; they are an economy, never needed
+    for an answer), else ``(src_a, src_b, table, crowd)``:
+    ``src_a`` / ``src_b`` the sub-lists' entries as indices into the pixel-sorted
+    fragments (sub-list ``(rank, b)`` contiguous, ranks and bits in order); ``table``,
+    UInt32, ``2 SUB_SLOTS`` words per crowded pixel, slot ``b < 32``: the sub-list's
+    ``(offset from the sub-lists' base, count)``, slot 32: the pixel's own ``(offset,
+    count)``; ``crowd``, per fine pixel, its rank among the crowded ones or NONE."""
+    crowded = count > SUB_LIST_MIN
+    ncrowd = int(dr.count(crowded)[0]) if dr.width(count) else 0
+    if ncrowd == 0:
+        return None
+    rank = dr.prefix_sum(T.UInt32(crowded))
+    crowd = dr.select(crowded, rank, T.UInt32(NONE32))
+    nsub = COVER_U * COVER_V
+
+    def expand(order):
+        pix = dr.gather(T.UInt32, frag_pixel, order)
+        cov = dr.gather(T.UInt32, cover, order)
+        r = dr.gather(T.UInt32, crowd, pix)
+        nb = dr.select(r != NONE32, dr.popcnt(cov), 0)
+        dr.eval(nb)
+        total = int(dr.sum(nb)[0])
+        if total > max_entries:
+            return None
+        # The entries with sub-list copies (every one of them has nb > 0, so their offsets
+        # are distinct): a 1 at each one's offset, summed, numbers the copies by entry.
+        nz = dr.compress(nb > 0)
+        nbz = dr.gather(T.UInt32, nb, nz)
+        offs = dr.prefix_sum(nbz)
+        starts = dr.zeros(T.UInt32, total)
+        dr.scatter(starts, T.UInt32(1), offs)
+        ez = dr.cumsum(starts) - 1
+        dr.eval(ez)
+        j = dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offs, ez)
+        e = dr.gather(T.UInt32, nz, ez)
+        bits = dr.gather(T.UInt32, cov, e)
+        # the j-th set bit of the entry's mask
+        bits, j = dr.while_loop((bits, j), lambda b, k: k > 0,
+                                lambda b, k: (b & (b - 1), k - 1))
+        key = dr.gather(T.UInt32, r, e) * nsub + dr.tzcnt(bits)
+        dr.eval(key)
+        srt = dr.argsort(key)  # stable: each sub-list keeps the list's order
+        src = dr.gather(T.UInt32, order, dr.gather(T.UInt32, e, srt))
+        return src, dr.gather(T.UInt32, key, srt)
+
+    first = expand(order_a)
+    if first is None:
+        return None
+    src_a, key_a = first
+    src_b, _ = expand(order_b)
+    sub_count = dr.zeros(T.UInt32, ncrowd * nsub)
+    dr.scatter_reduce(dr.ReduceOp.Add, sub_count, T.UInt32(1), key_a)
+    sub_off = dr.prefix_sum(sub_count)
+    table = dr.zeros(T.UInt32, 2 * SUB_SLOTS * ncrowd)
+    slot = dr.arange(T.UInt32, ncrowd * nsub)
+    row = slot // nsub
+    at = 2 * (row * SUB_SLOTS + (slot - row * nsub))
+    dr.scatter(table, sub_off, at)
+    dr.scatter(table, sub_count, at + 1)
+    which = dr.compress(crowded)
+    at = 2 * (dr.arange(T.UInt32, ncrowd) * SUB_SLOTS + nsub)
+    dr.scatter(table, dr.gather(T.UInt32, offset, which), at)
+    dr.scatter(table, dr.gather(T.UInt32, count, which), at + 1)
+    dr.eval(src_a, src_b, table, crowd)
+    return src_a, src_b, table, crowd
 
 
 def pixel_sorted(frag_pixel, key):

@@ -82,8 +82,8 @@ import drjit as dr
 from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
                    pixel_planes, to_face)
 from .occupancy import wanted_bits
-from .node_lists import cover_mask
-from .packets import fragment, fragment_cover, pixel_record
+from .node_lists import NONE32, SUB_SLOTS, cover_mask
+from .packets import CROWDED, fragment, fragment_cover, pixel_record
 from .variant import types
 from .triangle import ray_setup
 from .tree_walk import FROM_PARENT, tree_move
@@ -494,6 +494,9 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         off = dr.gather(T.UInt32, pl.offset, fine, taken)
         cnt = dr.gather(T.UInt32, pl.count, fine, taken)
     lo, hi = depth_interval(data, t_in, t_fine, st.best_t, z0, zd)
+    if packed is not None and pl.sub_table is not None:
+        crowded = taken & ((cnt & CROWDED) != 0)
+        rank, cnt = off, cnt & ~T.UInt32(CROWDED)
     if any_hit:
         # The list whose stop rule leaves fewer fragments (A examines wmin <= hi, B wmax >=
         # lo), from the pixel's depth range: the first entries of A and of B.
@@ -504,7 +507,23 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         use_b = (phi - lo) < (hi - plo)
     else:
         use_b = zd < 0
-    b0 = dr.select(use_b, pl.b, pl.a) + off
+    base_a, base_b = T.UInt32(pl.a), T.UInt32(pl.b)
+    if pl.sub_table is not None:
+        # A crowded pixel: a ray whose stretch's mask is one sub-cell scans that sub-cell's
+        # list (the pixel's fragments that may cover it, in the same orders); the others
+        # the pixel's own, from the table's last slot.
+        if packed is None:
+            rank = dr.gather(T.UInt32, pl.crowd, fine, taken)
+            crowded = taken & (rank != NONE32)
+        single = dr.popcnt(ray_cover) == 1
+        slot = dr.select(single, dr.tzcnt(ray_cover), T.UInt32(SUB_SLOTS - 1))
+        rec = dr.gather(T.Array2u, pl.sub_table, rank * SUB_SLOTS + slot, crowded)
+        off = dr.select(crowded, rec[0], off)
+        cnt = dr.select(crowded, rec[1], cnt)
+        use_sub = crowded & single
+        base_a = dr.select(use_sub, T.UInt32(pl.sub_a), base_a)
+        base_b = dr.select(use_sub, T.UInt32(pl.sub_b), base_b)
+    b0 = dr.select(use_b, base_b, base_a) + off
     cnt_c = FastCounters.zero(width) if counters else None
     s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt, cand=dr.full(T.UInt32, NONE, width),
                    best_t=T.Float(st.best_t), best_prim=T.UInt32(st.best_prim),

@@ -231,6 +231,14 @@ MUTATIONS = [
         ["tests/test_cover_masks.py"],
         "test_cover_masks: shadow rays aimed at the centre cross sub-cells; the start's "
         "sub-cell alone misses occluders under the rest of the stretch"),
+    Mutation(
+        "sub-cell lists hold each fragment in its first sub-cell only",
+        [("apit_drjit/node_lists.py", "nb = dr.select(r != NONE32, dr.popcnt(cov), 0)",
+          "nb = dr.select(r != NONE32, 1, 0)")],
+        ["tests/test_cover_masks.py", "tests/test_centre_rays.py", "-k", "segments or direct_path"],
+        "test_cover_masks::test_segments_crossing_sub_cells_inside_one_pixel and the direct "
+        "path's brute-force tests: rays scanning a crowded pixel's sub-cell list miss the "
+        "fragments that cover it but were listed only under an earlier sub-cell"),
 ]
 
 
