@@ -15,8 +15,8 @@ Layouts (all 32-bit words, little-endian as the arrays they copy):
   pixel: ``(offset, count, bits(first wmin of list A), bits(first wmax of list B))``, the
   pixel's list range and depth range in one ``Array4u`` gather (against 4); ``(0, 0, 0, 0)``
   without a direct grid. A crowded pixel (one with sub-cell lists,
-  :func:`.node_lists.build_sub_lists`) has its rank among them in place of the offset and
-  :data:`CROWDED` set in the count.
+  :func:`.node_lists.build_sub_lists`) has :data:`CROWDED` set in the count and its rank
+  among the crowded pixels in place of list B's first wmax.
 - ``nodes``: UInt32, 8 words per tree node: ``(bits(disc), left, right, parent, frag_begin,
   frag_count, 0, 0)``; one ``Array4u`` gather per tree move and one more on arrival at a node
   (against 4 + 2). ``left``/``right``/``parent`` are Int32 bit patterns (-1: none).
@@ -90,12 +90,12 @@ def build_packets(tris, frags, trees, pixel_lists=None) -> Packets:
         has = cnt > 0
         first_a = dr.gather(T.Float, frags.wmin, pixel_lists.a + off, has)
         first_b = dr.gather(T.Float, frags.wmax, pixel_lists.b + off, has)
+        fourth = dr.reinterpret_array(T.UInt32, first_b)
         if pixel_lists.crowd is not None:
             crowded = pixel_lists.crowd != 0xFFFFFFFF
-            off = dr.select(crowded, pixel_lists.crowd, off)
+            fourth = dr.select(crowded, pixel_lists.crowd, fourth)
             cnt = dr.select(crowded, cnt | CROWDED, cnt)
-        for c, a in enumerate((off, cnt, dr.reinterpret_array(T.UInt32, first_a),
-                               dr.reinterpret_array(T.UInt32, first_b))):
+        for c, a in enumerate((off, cnt, dr.reinterpret_array(T.UInt32, first_a), fourth)):
             dr.scatter(pix_rec, a, k + c)
     dr.eval(tri_rec, frag_rec, node_rec, pix_rec)
     return Packets(tri_rec, frag_rec, node_rec, 16 * nc + 16 * nf + 32 * nn + 16 * npx,

@@ -82,7 +82,7 @@ import drjit as dr
 from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
                    pixel_planes, to_face)
 from .occupancy import wanted_bits
-from .node_lists import NONE32, SUB_SLOTS, cover_mask
+from .node_lists import NONE32, SUB_LIST_MIN, SUB_SLOTS, cover_mask
 from .packets import CROWDED, fragment, fragment_cover, pixel_record
 from .variant import types
 from .triangle import ray_setup
@@ -434,24 +434,64 @@ def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
     return (f * nd + fj) * nd + fi, inside, t_leave, (us, vs), (u0, u1, v0, v1)
 
 
+#: The coverage masks' allowance for float32 rounding of a ray's projected point, in units
+#: of ``2^-24 (|q0| + t |d|) / |q(t)|`` (``q``: the point relative to the centre): 2 for
+#: the point itself, 4 for the watertight test's reach beyond its triangle, times 3.5 for
+#: the projection on the dominant face (``|z| >= |q| / sqrt 3``), doubled.
+COVER_ROUNDING = 32.0 * 2.0 ** -24
+#: A ray heading for the centre (a shadow ray to a light-centred structure) ends where its
+#: projection is ill-conditioned (its distance to the centre goes to 0); its mask covers only
+#: the part of its stretch deeper than this fraction of its start's depth, and fragments
+#: starting nearer than that are tested whatever their masks.
+COVER_SPLIT = 0.05
+
+
 def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):
-    """The coverage mask (:func:`.node_lists.cover_mask`) of the ray's stretch ``[t_in,
-    t_end]`` inside its direct-grid pixel: the box of the face coordinates of its two ends
-    (a line projects to a line, so the box holds the whole stretch), the far end at
-    infinity being the direction's own; every bit where an end cannot be projected (at the
-    centre, or receding to infinity)."""
-    fin = dr.isfinite(t_end)
-    t_e = dr.select(fin, t_end, 0.0)
+    """``(mask, w_bypass)``: the coverage mask (:func:`.node_lists.cover_mask`) of the
+    ray's stretch ``[t_in, t_end]`` inside its direct-grid pixel, and the depth below which
+    a fragment is tested whatever its mask (-inf: none).
+
+    The mask is the box of the face coordinates of the stretch's two ends (a segment in the
+    pixel's cone projects to the segment between its ends' projections; the far end at
+    infinity is the direction's own), widened by ``pad_uv`` and by the float32 rounding of
+    those projections (:data:`COVER_ROUNDING` over the ends' and the closest approach's
+    distance to the centre). A ray heading for the centre keeps only the part deeper than
+    :data:`COVER_SPLIT` of its start's depth (``w_bypass`` is that depth). Every bit where
+    an end cannot be projected."""
+    q0n = dr.sqrt(dr.fma(x0, x0, dr.fma(y0, y0, z0 * z0)))
+    dn = dr.sqrt(dr.fma(xd, xd, dr.fma(yd, yd, zd * zd)))
+    z_in = dr.fma(t_in, zd, z0)
+    w_s = COVER_SPLIT * z_in
+    t_s = (w_s - z0) / dr.select(zd < 0, zd, -1.0)
+    cut = (zd < 0) & (t_end > t_s)
+    t_b = dr.select(cut, t_s, t_end)
+    w_bypass = dr.select(cut, w_s, -INF)
+    fin = dr.isfinite(t_b)
+    t_e = dr.select(fin, t_b, 0.0)
     xe = dr.select(fin, dr.fma(t_e, xd, x0), xd)
     ye = dr.select(fin, dr.fma(t_e, yd, y0), yd)
     ze = dr.select(fin, dr.fma(t_e, zd, z0), zd)
     inv = dr.rcp(ze)
     ue, ve = xe * inv, ye * inv
     us, vs = uv_in
+
+    def reach(t, q):
+        return COVER_ROUNDING * (q0n + t * dn) / q
+
+    xs, ys = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0)
+    err = reach(t_in, dr.sqrt(dr.fma(xs, xs, dr.fma(ys, ys, z_in * z_in))))
+    qe = dr.sqrt(dr.fma(xe, xe, dr.fma(ye, ye, ze * ze)))
+    err = dr.maximum(err, dr.select(fin, reach(t_e, qe), COVER_ROUNDING))
+    # the closest approach to the centre, where it lies inside the stretch
+    t_c = -dr.fma(x0, xd, dr.fma(y0, yd, z0 * zd)) / (dn * dn)
+    inner = (t_c > t_in) & (t_c < t_b)
+    pc = dr.sqrt(dr.maximum(q0n * q0n - t_c * t_c * dn * dn, 0.0))
+    err = dr.select(inner, dr.maximum(err, reach(t_c, pc)), err)
     mask = cover_mask(dr.minimum(us, ue), dr.maximum(us, ue), dr.minimum(vs, ve),
-                      dr.maximum(vs, ve), *bounds, pl.pad_uv)
-    ok = (ze > 0) & dr.isfinite(ue) & dr.isfinite(ve) & dr.isfinite(us) & dr.isfinite(vs)
-    return dr.select(ok, mask, T.UInt32(0xFFFFFFFF))
+                      dr.maximum(vs, ve), *bounds, pl.pad_uv + err)
+    ok = ((ze > 0) & dr.isfinite(ue) & dr.isfinite(ve) & dr.isfinite(us) & dr.isfinite(vs)
+          & dr.isfinite(err))
+    return dr.select(ok, mask, T.UInt32(0xFFFFFFFF)), w_bypass
 
 
 @dataclass
@@ -483,10 +523,6 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     fine, inside, t_fine, uv_in, bounds = direct_pixel(nd, f, t_in, x0, y0, z0, xd, yd, zd)
     reach = (t_fine >= st.best_t) | (st.pending_jump & (t_fine >= st.tb0) & (st.tb1 >= st.best_t))
     taken = st.active & inside & reach
-    # The sub-cells of the fine pixel the ray's stretch can touch (up to where it could
-    # still hit: its tmax): a fragment whose mask shares none cannot be hit.
-    ray_cover = (stretch_cover(pl, t_in, dr.minimum(t_fine, st.best_t), uv_in, bounds,
-                               x0, y0, z0, xd, yd, zd) if pl.cover is not None else None)
     packed = getattr(data, "packets", None)
     if packed is not None:
         off, cnt, plo, phi = pixel_record(packed, fine, taken)
@@ -495,8 +531,10 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         cnt = dr.gather(T.UInt32, pl.count, fine, taken)
     lo, hi = depth_interval(data, t_in, t_fine, st.best_t, z0, zd)
     if packed is not None and pl.sub_table is not None:
+        # a crowded pixel's record holds its rank where list B's first wmax would be
         crowded = taken & ((cnt & CROWDED) != 0)
-        rank, cnt = off, cnt & ~T.UInt32(CROWDED)
+        rank, cnt = dr.reinterpret_array(T.UInt32, phi), cnt & ~T.UInt32(CROWDED)
+        phi = dr.select(crowded, INF, phi)
     if any_hit:
         # The list whose stop rule leaves fewer fragments (A examines wmin <= hi, B wmax >=
         # lo), from the pixel's depth range: the first entries of A and of B.
@@ -508,21 +546,38 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     else:
         use_b = zd < 0
     base_a, base_b = T.UInt32(pl.a), T.UInt32(pl.b)
-    if pl.sub_table is not None:
-        # A crowded pixel: a ray whose stretch's mask is one sub-cell scans that sub-cell's
-        # list (the pixel's fragments that may cover it, in the same orders); the others
-        # the pixel's own, from the table's last slot.
-        if packed is None:
+    # Crowded pixels only (elsewhere the scan is short, and the masks' own cost was measured
+    # to exceed what they save), in a branch that packets without such a ray skip: the
+    # sub-cells of the fine pixel the ray's stretch can touch (up to where it could still
+    # hit: its tmax), so that a fragment whose mask shares none is not tested; and where the
+    # pixel has sub-cell lists and the stretch's mask is one sub-cell, that sub-cell's list
+    # (the pixel's fragments that may cover it, in the same orders) instead of the pixel's.
+    ray_cover = w_bypass = None
+    if pl.cover is not None:
+        if pl.sub_table is not None and packed is None:
             rank = dr.gather(T.UInt32, pl.crowd, fine, taken)
             crowded = taken & (rank != NONE32)
-        single = dr.popcnt(ray_cover) == 1
-        slot = dr.select(single, dr.tzcnt(ray_cover), T.UInt32(SUB_SLOTS - 1))
-        rec = dr.gather(T.Array2u, pl.sub_table, rank * SUB_SLOTS + slot, crowded)
-        off = dr.select(crowded, rec[0], off)
-        cnt = dr.select(crowded, rec[1], cnt)
-        use_sub = crowded & single
-        base_a = dr.select(use_sub, T.UInt32(pl.sub_a), base_a)
-        base_b = dr.select(use_sub, T.UInt32(pl.sub_b), base_b)
+            if not any_hit:
+                plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, taken & (cnt > 0))
+
+        def crowded_pixel(mask, w, off, cnt, base_a, base_b):
+            mask, w = stretch_cover(pl, t_in, dr.minimum(t_fine, st.best_t), uv_in, bounds,
+                                    x0, y0, z0, xd, yd, zd)
+            if pl.sub_table is not None:
+                # (a sub-list leaves out fragments the mask rules out: none may start above
+                # the depth where the mask stops holding)
+                use_sub = crowded & (dr.popcnt(mask) == 1) & (plo >= w)
+                at = 2 * (rank * SUB_SLOTS + dr.tzcnt(mask))
+                off = dr.select(use_sub, dr.gather(T.UInt32, pl.sub_table, at, use_sub), off)
+                cnt = dr.select(use_sub, dr.gather(T.UInt32, pl.sub_table, at + 1, use_sub),
+                                cnt)
+                base_a = dr.select(use_sub, T.UInt32(pl.sub_a), base_a)
+                base_b = dr.select(use_sub, T.UInt32(pl.sub_b), base_b)
+            return mask, w, off, cnt, base_a, base_b
+
+        ray_cover, w_bypass, off, cnt, base_a, base_b = if_(
+            taken & (cnt > SUB_LIST_MIN), crowded_pixel, dr.full(T.UInt32, 0xFFFFFFFF, width),
+            dr.full(T.Float, -INF, width), off, cnt, base_a, base_b)
     b0 = dr.select(use_b, base_b, base_a) + off
     cnt_c = FastCounters.zero(width) if counters else None
     s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt, cand=dr.full(T.UInt32, NONE, width),
@@ -546,7 +601,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         stop = has & dr.select(use_b, whi < lo_s, wlo > hi_s)
         overlap = has & ~stop & (wlo <= hi_s) & (whi >= lo_s)
         if ray_cover is not None:
-            overlap = overlap & ((fcov & ray_cover) != 0)
+            overlap = overlap & (((fcov & ray_cover) != 0) | (wlo < w_bypass))
         s.cand = dr.select(overlap, ftri(overlap), s.cand)
         s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
         if counters:

@@ -187,3 +187,48 @@ def test_cover_mask_is_the_padded_box_on_the_sub_grid():
     bad = np.nonzero((got.astype(np.uint64) != want) & ~near)[0]
     assert not len(bad), f"{len(bad)} masks differ, e.g. box u {bu[bad[0]]} v {bv[bad[0]]}: " \
                          f"{got[bad[0]]:#010x} vs {int(want[bad[0]]):#010x}"
+
+
+@pytest.mark.parametrize("n_pix, factor", [(4, 2), (64, 4)])
+def test_shadow_rays_to_the_centre_past_triangles_near_it(n_pix, factor):
+    """Rays aimed at the centre from far receivers, ending 1e-3 of their length short of it
+    (as ``spawn_ray_to`` a light ends them), past small triangles close to the centre
+    (4e-3 to 1e-1 of the rays' length, beyond the near list), on a coarse and a fine direct
+    grid: where a ray's projection is ill-conditioned (near the centre) its mask must still
+    hold them. Any hit equals the float32 watertight brute force."""
+    rng = np.random.default_rng(21)
+    nd = n_pix * factor
+    step = 2.0 / nd
+    k = nd // 2 + 1
+    lo_u, lo_v = -1.0 + k * step, -1.0 + (k - 1) * step
+    tris = []
+    for _ in range(400):
+        z = 10 ** rng.uniform(np.log10(0.004), np.log10(0.1))
+        c = _face_point(rng.uniform(lo_u, lo_u + step), rng.uniform(lo_v, lo_v + step), z)
+        tris.append(c + rng.normal(0, 0.05 * step * z, (3, 3)))
+    # A centre off the origin, as a light's is: o - c then rounds, and so the end of each
+    # ray near the centre is known only to ~1e-3 of its length's rounding.
+    c = np.array([0.31, 0.17, -0.23], np.float32)
+    wv, wf = meshes.box_walls((-2, -2, -2), (2, 2, 2))
+    V = np.concatenate([np.array(tris).reshape(-1, 3) + c, wv + c]).astype(np.float32)
+    F = np.concatenate([np.arange(1200).reshape(400, 3), wf + 1200])
+    acc = ad.build(V, F, c, n_pix, "fast", fast=FastOptions(direct_factor=factor))
+    assert acc.stats["direct_resolution"] == nd
+    assert acc.stats.get("near_triangles", 0) == 0
+    n = 20000
+    # receivers on the far wall (z = 2) seen through that pixel
+    u = rng.uniform(lo_u, lo_u + step, n)
+    v = rng.uniform(lo_v, lo_v + step, n)
+    p = (np.stack([u * 2.0, v * 2.0, np.full(n, 2.0)], 1) + c).astype(np.float32)
+    o = (p - 1e-4 * (p - c)).astype(np.float32)
+    to = c.astype(np.float64) - o
+    dist = np.linalg.norm(to, axis=1)
+    d = (to / dist[:, None]).astype(np.float32)
+    tm = (dist * (1 - 1e-3)).astype(np.float32)
+    ref = watertight_occluded(V, F, o, d, tm)
+    assert 0.1 < ref.mean() < 0.95
+    cnt = acc.occluded_counted(o, d, tm)[1]
+    assert (np.asarray(cnt["nodes"]) == 0).mean() > 0.9, "the direct path must answer them"
+    occ = np.asarray(acc.occluded(o, d, tm))
+    bad = np.nonzero(occ != ref)[0]
+    assert not len(bad), f"{len(bad)} of {n} answers differ from the brute force"
