@@ -146,7 +146,8 @@ NONE32 = 0xFFFFFFFF
 
 def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entries: int):
     """Sub-cell lists of the crowded fine pixels (more than :data:`SUB_LIST_MIN`
-    fragments): for each sub-cell ``b`` of such a pixel, the pixel's fragments whose
+    fragments, whose sub-cell lists would be at most half as long as the pixel's on
+    average): for each sub-cell ``b`` of such a pixel, the pixel's fragments whose
     coverage mask has bit ``b``, in list A's order (``order_a``: the pixel-sorted
     fragments' permutation, ``wmin`` ascending in each pixel) and in list B's, so that the
     stop rules hold unchanged. A ray whose stretch's mask is the one bit ``b`` can hit no
@@ -161,7 +162,12 @@ def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entr
     UInt32, ``2 SUB_SLOTS`` words per crowded pixel, slot ``b < 32``: the sub-list's
     ``(offset from the sub-lists' base, count)``, slot 32: the pixel's own ``(offset,
     count)``; ``crowd``, per fine pixel, its rank among the crowded ones or NONE."""
-    crowded = count > SUB_LIST_MIN
+    # Crowded: more than SUB_LIST_MIN fragments, and a sub-cell's list at most half the
+    # pixel's on average (sum of the masks' bits <= 16 x count): a pixel whose fragments
+    # mostly cover it whole (walls) gains little and would copy each of them 32 times.
+    bits = dr.zeros(T.UInt32, dr.width(count))
+    dr.scatter_reduce(dr.ReduceOp.Add, bits, dr.popcnt(cover), frag_pixel)
+    crowded = (count > SUB_LIST_MIN) & (2 * bits <= COVER_U * COVER_V * count)
     ncrowd = int(dr.count(crowded)[0]) if dr.width(count) else 0
     if ncrowd == 0:
         return None

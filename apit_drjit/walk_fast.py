@@ -442,8 +442,10 @@ COVER_ROUNDING = 32.0 * 2.0 ** -24
 #: A ray heading for the centre (a shadow ray to a light-centred structure) ends where its
 #: projection is ill-conditioned (its distance to the centre goes to 0); its mask covers only
 #: the part of its stretch deeper than this fraction of its start's depth, and fragments
-#: starting nearer than that are tested whatever their masks.
-COVER_SPLIT = 0.05
+#: starting nearer than that are tested whatever their masks. 0.25: shadow rays of the
+#: Armadillo and Buddha frames ran 1.09-1.13x faster than at 0.05 and 1.07-1.09x than at 0.5
+#: (2026-12-18, AMD, kernel times, scratch runs).
+COVER_SPLIT = 0.25
 
 
 def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):

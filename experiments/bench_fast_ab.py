@@ -12,7 +12,8 @@ times, its ratio against Embree (``mitsuba``) taken in the same rounds.
 Variants: ``mitsuba`` (Embree), ``fast`` (as shipped), ``fast -packets`` (one gather per
 value instead of the packed records, :mod:`apit_drjit.packets`), ``fast -direct`` (every
 ray walked, no direct path), ``fast direct x4`` and ``fast direct x1`` (the direct grid at
-4 and 1 times N instead of 2). Scenes: the paper's meshes in their closed boxes
+4 and 1 times N instead of 2), ``fast -sub`` (no sub-cell lists in crowded direct-grid
+pixels) and ``fast -cover`` (no coverage masks either, :func:`apit_drjit.node_lists.cover_mask`). Scenes: the paper's meshes in their closed boxes
 (:func:`bench_queries.meshes_in_boxes`), N = ``--resolution``, the ray sets of
 :mod:`bench_queries`. Results: ``reports/bench_fast_ab.json`` (one record per scene, written
 as measured; a rerun skips scenes already there, ``--fresh`` starts over) and
@@ -42,6 +43,8 @@ VARIANTS = {  # name -> FastOptions arguments (None: Mitsuba's Embree)
     "fast -direct": dict(direct=False),
     "fast direct x4": dict(direct_factor=4),
     "fast direct x1": dict(direct_factor=1),
+    "fast -sub": dict(sub_lists=False),
+    "fast -cover": dict(cover=False),
 }
 SETS = ("incoherent", "surface", "shadow", "primary")
 
