@@ -75,7 +75,8 @@ class FastOptions:
     packets: bool = True
     #: ``cover``, coverage masks on the direct path (:func:`.node_lists.cover_mask`): each
     #: direct-grid fragment carries the 4 x 8 sub-cells of its pixel its clipped polygon may
-    #: touch, each ray those its stretch may; a fragment sharing none is not tested.
+    #: touch, each closest-hit ray in a crowded pixel those its stretch may; a fragment
+    #: sharing none is not tested (any-hit rays do not use them: measured slower there).
     cover: bool = True
     #: ``sub_lists`` (with ``cover``): a direct-grid pixel with more than
     #: :data:`.node_lists.SUB_LIST_MIN` fragments also keeps one list per sub-cell

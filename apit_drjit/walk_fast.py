@@ -435,16 +435,18 @@ def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
 
 
 #: The coverage masks' allowance for float32 rounding of a ray's projected point, in units
-#: of ``2^-24 (|q0| + t |d|) / |q(t)|`` (``q``: the point relative to the centre): 2 for
-#: the point itself, 4 for the watertight test's reach beyond its triangle, times 3.5 for
-#: the projection on the dominant face (``|z| >= |q| / sqrt 3``), doubled.
+#: of ``2^-24 (|q0|_1 + t |d|_1) / z`` (``q0``: the origin relative to the centre, ``z``: the
+#: point's depth on its face, ``|q| <= |q|_1``, ``z <= |q|``): 2 for the point itself, 4 for
+#: the watertight test's reach beyond its triangle, 2 for the projection ``x / z`` with
+#: ``|u| <= 1``, doubled and rounded up.
 COVER_ROUNDING = 32.0 * 2.0 ** -24
 #: A ray heading for the centre (a shadow ray to a light-centred structure) ends where its
 #: projection is ill-conditioned (its distance to the centre goes to 0); its mask covers only
 #: the part of its stretch deeper than this fraction of its start's depth, and fragments
 #: starting nearer than that are tested whatever their masks. 0.25: shadow rays of the
 #: Armadillo and Buddha frames ran 1.09-1.13x faster than at 0.05 and 1.07-1.09x than at 0.5
-#: (2026-12-18, AMD, kernel times, scratch runs).
+#: (2026-12-18, AMD, kernel times, scratch runs, while the masks still served any-hit rays;
+#: now they serve closest-hit rays only, and this matters to those aimed at a centre).
 COVER_SPLIT = 0.25
 
 
@@ -456,12 +458,11 @@ def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):
     The mask is the box of the face coordinates of the stretch's two ends (a segment in the
     pixel's cone projects to the segment between its ends' projections; the far end at
     infinity is the direction's own), widened by ``pad_uv`` and by the float32 rounding of
-    those projections (:data:`COVER_ROUNDING` over the ends' and the closest approach's
-    distance to the centre). A ray heading for the centre keeps only the part deeper than
+    those projections (:data:`COVER_ROUNDING` over the stretch's shallowest depth). A ray heading for the centre keeps only the part deeper than
     :data:`COVER_SPLIT` of its start's depth (``w_bypass`` is that depth). Every bit where
     an end cannot be projected."""
-    q0n = dr.sqrt(dr.fma(x0, x0, dr.fma(y0, y0, z0 * z0)))
-    dn = dr.sqrt(dr.fma(xd, xd, dr.fma(yd, yd, zd * zd)))
+    q0n = dr.abs(x0) + dr.abs(y0) + dr.abs(z0)
+    dn = dr.abs(xd) + dr.abs(yd) + dr.abs(zd)
     z_in = dr.fma(t_in, zd, z0)
     w_s = COVER_SPLIT * z_in
     t_s = (w_s - z0) / dr.select(zd < 0, zd, -1.0)
@@ -477,18 +478,10 @@ def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):
     ue, ve = xe * inv, ye * inv
     us, vs = uv_in
 
-    def reach(t, q):
-        return COVER_ROUNDING * (q0n + t * dn) / q
-
-    xs, ys = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0)
-    err = reach(t_in, dr.sqrt(dr.fma(xs, xs, dr.fma(ys, ys, z_in * z_in))))
-    qe = dr.sqrt(dr.fma(xe, xe, dr.fma(ye, ye, ze * ze)))
-    err = dr.maximum(err, dr.select(fin, reach(t_e, qe), COVER_ROUNDING))
-    # the closest approach to the centre, where it lies inside the stretch
-    t_c = -dr.fma(x0, xd, dr.fma(y0, yd, z0 * zd)) / (dn * dn)
-    inner = (t_c > t_in) & (t_c < t_b)
-    pc = dr.sqrt(dr.maximum(q0n * q0n - t_c * t_c * dn * dn, 0.0))
-    err = dr.select(inner, dr.maximum(err, reach(t_c, pc)), err)
+    # (q0n + t dn) / z(t) is a ratio of linear functions of t, monotone: its largest value
+    # on the stretch is at one of its ends (at infinity: dn / zd).
+    err = COVER_ROUNDING * dr.maximum((q0n + t_in * dn) / z_in,
+                                      dr.select(fin, (q0n + t_e * dn) / ze, dn / zd))
     mask = cover_mask(dr.minimum(us, ue), dr.maximum(us, ue), dr.minimum(vs, ve),
                       dr.maximum(vs, ve), *bounds, pl.pad_uv + err)
     ok = ((ze > 0) & dr.isfinite(ue) & dr.isfinite(ve) & dr.isfinite(us) & dr.isfinite(vs)
@@ -554,8 +547,12 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     # hit: its tmax), so that a fragment whose mask shares none is not tested; and where the
     # pixel has sub-cell lists and the stretch's mask is one sub-cell, that sub-cell's list
     # (the pixel's fragments that may cover it, in the same orders) instead of the pixel's.
+    # Closest hit only: on any-hit rays (shadow rays to a light's structure) the masks and
+    # sub-lists ran 0.78-1.07x as fast as without (2026-12-18, the four scenes of
+    # bench_centre.py, interleaved scratch runs): a lit ray must read its pixel's fragments
+    # up to the receiver anyway, and an occluded one stops early without them.
     ray_cover = w_bypass = None
-    if pl.cover is not None:
+    if pl.cover is not None and not any_hit:
         if pl.sub_table is not None and packed is None:
             rank = dr.gather(T.UInt32, pl.crowd, fine, taken)
             crowded = taken & (rank != NONE32)

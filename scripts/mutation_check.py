@@ -226,11 +226,11 @@ MUTATIONS = [
     Mutation(
         "ray's coverage mask from the start of its stretch only",
         [("apit_drjit/walk_fast.py", "    mask = cover_mask(dr.minimum(us, ue), dr.maximum(us, ue), dr.minimum(vs, ve),\n"
-          "                      dr.maximum(vs, ve), *bounds, pl.pad_uv)",
-          "    mask = cover_mask(us, us, vs, vs, *bounds, pl.pad_uv)")],
+          "                      dr.maximum(vs, ve), *bounds, pl.pad_uv + err)",
+          "    mask = cover_mask(us, us, vs, vs, *bounds, pl.pad_uv + err)")],
         ["tests/test_cover_masks.py"],
-        "test_cover_masks: shadow rays aimed at the centre cross sub-cells; the start's "
-        "sub-cell alone misses occluders under the rest of the stretch"),
+        "test_cover_masks: segments inside one pixel cross sub-cells (closest hits); the "
+        "start's sub-cell alone misses triangles under the rest of the stretch"),
     Mutation(
         "sub-cell lists hold each fragment in its first sub-cell only",
         [("apit_drjit/node_lists.py", "nb = dr.select(r != NONE32, dr.popcnt(cov), 0)",

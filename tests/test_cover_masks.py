@@ -24,6 +24,43 @@ from apit_ref import hit_compare, meshes
 
 from test_parallel import watertight_occluded
 
+
+def watertight_closest(v, f, o, d, tmax):
+    """The float32 watertight test of each ray against every triangle in turn (one loop over
+    the triangles): the nearest ``t`` in ``(0, tmax)``, inf on a miss."""
+    import drjit as dr
+    from apit_drjit.triangle import intersect_triangle, ray_setup
+    from apit_drjit.variant import types
+    T = types()
+    rs = ray_setup(T.Array3f(*[T.Float(o[:, k]) for k in range(3)]),
+                   T.Array3f(*[T.Float(d[:, k]) for k in range(3)]))
+    tri = v[f].reshape(-1, 3)
+    px, py, pz = (T.Float(np.ascontiguousarray(tri[:, k])) for k in range(3))
+    nt = len(f)
+
+    def body(k, best):
+        p = [T.Array3f(dr.gather(T.Float, px, 3 * k + c), dr.gather(T.Float, py, 3 * k + c),
+                       dr.gather(T.Float, pz, 3 * k + c)) for c in range(3)]
+        h, t, _, _ = intersect_triangle(rs, p[0], p[1], p[2], best, T.Bool(True))
+        return k + 1, dr.select(h, t, best)
+
+    _, best = dr.while_loop((dr.zeros(T.UInt32, len(o)), T.Float(tmax)), lambda k, b: k < nt,
+                            body)
+    best = np.asarray(best, np.float64)
+    return np.where(best < tmax, best, np.inf)
+
+
+def check_closest(acc, V, F, o, d, tm):
+    """Closest hits (the masks and sub-lists serve closest-hit rays) against the float32
+    watertight brute force: the same hit / miss and the same t on every ray."""
+    t32 = watertight_closest(V, F, o, d, tm)
+    h = acc.intersect(o, d, tm)
+    t = np.asarray(h.t, np.float64)
+    bad = np.nonzero(np.isfinite(t) != np.isfinite(t32))[0]
+    assert not len(bad), f"{len(bad)} of {len(o)} closest hits differ in hit / miss, e.g. ray {bad[0]}"
+    both = np.isfinite(t)
+    assert np.array_equal(t[both], t32[both]), "closest hits at a different t"
+
 CENTRE = np.zeros(3, np.float32)
 N, FACTOR = 4, 2          # direct grid: 8 pixels per face side
 ND = N * FACTOR
@@ -134,6 +171,7 @@ def test_segments_crossing_sub_cells_inside_one_pixel(pixel_soup):
     occ = np.asarray(acc.occluded(o, d, tm))
     bad = np.nonzero(occ != ref)[0]
     assert not len(bad), f"{len(bad)} any-hit answers differ from the brute force"
+    check_closest(acc, V, F, o, d, tm)
     no = ad.build(V, F, CENTRE, N, "fast", fast=FastOptions(direct_factor=FACTOR, cover=False))
     got = hit_compare.as_hits(acc.intersect(o, d, tm))
     ref_h = hit_compare.as_hits(no.intersect(o, d, tm))
@@ -232,3 +270,4 @@ def test_shadow_rays_to_the_centre_past_triangles_near_it(n_pix, factor):
     occ = np.asarray(acc.occluded(o, d, tm))
     bad = np.nonzero(occ != ref)[0]
     assert not len(bad), f"{len(bad)} of {n} answers differ from the brute force"
+    check_closest(acc, V, F, o, d, tm)
