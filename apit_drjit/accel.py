@@ -210,15 +210,7 @@ class Accel:
 
     # --- queries -------------------------------------------------------------
     def _rays(self, origins, directions, tmax):
-        o = _as_array3f(origins, "origins")
-        d = _as_array3f(directions, "directions")
-        if dr.width(o) != dr.width(d):
-            raise ValueError(f"origins has {dr.width(o)} rays but directions has {dr.width(d)}")
-        if isinstance(tmax, (int, float)):
-            tm = dr.opaque(T.Float, float(tmax), dr.width(o))
-        else:
-            tm = T.Float(np.asarray(tmax, dtype=np.float32)) if isinstance(tmax, np.ndarray) else T.Float(tmax)
-        return o, d, tm
+        return as_rays(origins, directions, tmax)
 
     def intersect(self, origins, directions, tmax=float("inf"), counters: bool = False,
                   sort: bool = False, refill: bool = False) -> Hits:
@@ -416,6 +408,21 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
     return FragmentArrays(*out[:3]), PixelLists(a, b, count, offset, nd,
                                                 out[3] if cover is not None else None,
                                                 float(pad_uv), **extra)
+
+
+def as_rays(origins, directions, tmax):
+    """``(o, d, tmax)`` as Dr.Jit arrays from NumPy (R, 3) arrays or Dr.Jit ``Array3f`` and
+    a number or an (R,) array; a ValueError names the input whose shape or ray count is
+    wrong. Every structure's queries take their rays through this."""
+    o = _as_array3f(origins, "origins")
+    d = _as_array3f(directions, "directions")
+    if dr.width(o) != dr.width(d):
+        raise ValueError(f"origins has {dr.width(o)} rays but directions has {dr.width(d)}")
+    if isinstance(tmax, (int, float)):
+        tm = dr.opaque(T.Float, float(tmax), dr.width(o))
+    else:
+        tm = T.Float(np.asarray(tmax, dtype=np.float32)) if isinstance(tmax, np.ndarray) else T.Float(tmax)
+    return o, d, tm
 
 
 def _as_array3f(x, name):

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import drjit as dr
 import numpy as np
 
+from .accel import as_rays, default_max_bytes, validate_mesh
 from .triangle import intersect_triangle, ray_setup
 from .variant import backend, types
 
@@ -114,13 +115,13 @@ class ParallelAccel:
         """``(taken, occluded)`` (Bool arrays) for rays ``origins + t directions``, ``0 < t <
         tmax``: ``taken`` where this grid answers the ray, ``occluded`` its answer there
         (False elsewhere: such rays must be traced by another structure)."""
-        taken, occ, _ = self._scan(*_rays(origins, directions, tmax), counters=False)
+        taken, occ, _ = self._scan(*as_rays(origins, directions, tmax), counters=False)
         return taken, occ
 
     def occluded_counted(self, origins, directions, tmax):
         """:meth:`occluded` and the per-ray counters ``{fragments, tests, iterations}``
         (entries read, triangle tests, loop iterations; 0 on rays not taken)."""
-        return self._scan(*_rays(origins, directions, tmax), counters=True)
+        return self._scan(*as_rays(origins, directions, tmax), counters=True)
 
     def _scan(self, o, d, tm, counters: bool):
         U, V, W = (T.Array3f(*self.axes[3 * k:3 * k + 3]) for k in range(3))
@@ -205,21 +206,6 @@ class ParallelAccel:
                 f"entries={s.get('entries')}, bytes={s.get('bytes')})")
 
 
-def _rays(origins, directions, tmax):
-    from .accel import _as_array3f
-    o = _as_array3f(origins, "origins")
-    d = _as_array3f(directions, "directions")
-    if dr.width(o) != dr.width(d):
-        raise ValueError(f"origins has {dr.width(o)} rays but directions has {dr.width(d)}")
-    if isinstance(tmax, (int, float)):
-        tm = dr.opaque(T.Float, float(tmax), dr.width(o))
-    elif isinstance(tmax, np.ndarray):
-        tm = T.Float(np.asarray(tmax, np.float32))
-    else:
-        tm = T.Float(tmax)
-    return o, d, tm
-
-
 def build_parallel(vertices, faces, toward, resolution: int = 512, *,
                    max_bytes: int | None = None) -> ParallelAccel:
     """The parallel light buffer of the light seen in direction ``toward`` (a 3-vector
@@ -232,7 +218,6 @@ def build_parallel(vertices, faces, toward, resolution: int = 512, *,
     :func:`.accel.default_max_bytes`); a grid over it raises :class:`ParallelBudgetError`
     naming the entry count before allocating them.
     """
-    from .accel import default_max_bytes, validate_mesh
     t_all = time.perf_counter()
     if not isinstance(resolution, (int, np.integer)) or not 1 <= resolution <= MAX_RESOLUTION:
         raise ValueError(f"resolution={resolution!r}: expected an integer in "
