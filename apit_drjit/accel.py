@@ -33,7 +33,8 @@ import drjit as dr
 import numpy as np
 
 from . import fragments as _frag
-from .node_lists import (ALL_COVER, SUB_SLOTS, NodeLists, PixelLists, build_node_lists,
+from .cover import ALL_COVER
+from .node_lists import (SUB_SLOTS, NodeLists, PixelLists, build_node_lists,
                          build_sub_lists, pixel_sorted)
 from .occupancy import Occupancy, build_occupancy
 from .packets import Packets, build_packets
@@ -73,7 +74,7 @@ class FastOptions:
     #: ``packets``, packed records (:mod:`.packets`): a triangle's corners, a fragment and a
     #: tree node each read with packet loads instead of one gather per value.
     packets: bool = True
-    #: ``cover``, coverage masks on the direct path (:func:`.node_lists.cover_mask`): each
+    #: ``cover``, coverage masks on the direct path (:func:`.cover.cover_mask`): each
     #: direct-grid fragment carries the 4 x 8 sub-cells of its pixel its clipped polygon may
     #: touch, each closest-hit ray in a crowded pixel those its stretch may; a fragment
     #: sharing none is not tested (any-hit rays do not use them: measured slower there).
@@ -351,7 +352,7 @@ def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o,
     """The direct path's fragments at ``direct_factor * N`` pixels per side (the same
     exact, padded fragments as the structure's own, at the finer resolution):
     ``(tri, pixel, wmin, wmax, cover, count, offset, resolution)``, pixel-sorted (``cover``:
-    each fragment's coverage mask in its pixel, :func:`.node_lists.cover_mask`)."""
+    each fragment's coverage mask in its pixel, :func:`.cover.cover_mask`)."""
     nd = int(max(n, min(n * max(int(fast.direct_factor), 1), DIRECT_MAX_RESOLUTION)))
     *pairs, _ = _frag.build_pairs(qx, qy, qz, ids, nd, pad_uv, near_o)
     candidates = int(dr.sum(pairs[5])[0]) if dr.width(pairs[5]) else 0

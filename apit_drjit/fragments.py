@@ -8,8 +8,8 @@ fragments):
    rectangle of candidate pixels, and its nearest depth there. A triangle whose clipped
    depth comes within ``near_radius`` of the centre has no usable projection: it goes to
    the *near list* (tested by every ray) instead of producing fragments.
-2. **candidates**: one lane per (pair, pixel of its rectangle), found from the prefix sum
-   of the rectangle sizes by binary search. Each lane clips the triangle exactly to the
+2. **candidates**: one lane per (pair, pixel of its rectangle), numbered from the prefix
+   sum of the rectangle sizes (:func:`lanes_of`). Each lane clips the triangle exactly to the
    padded pixel frustum (:func:`.clip.clip_triangle`); a non-empty result is a fragment
    ``(tri, wmin, wmax)``, its depth interval padded.
 3. **fill**: valid candidates are compacted (triangle-major order) and stably sorted by
@@ -25,6 +25,7 @@ from __future__ import annotations
 import drjit as dr
 
 from .clip import clip_triangle
+from .cover import cover_mask
 from .cube import face_axes, comp, pixel_bounds
 from .variant import types
 
@@ -33,6 +34,31 @@ T = types()
 #: Bytes per candidate lane at the peak of stages 2-3 (outputs, compaction, sort copies,
 #: and the tree build's per-fragment state), used for the estimate before allocating.
 BYTES_PER_CANDIDATE = 96
+
+
+def lanes_of(count, total: int):
+    """``(owner, local)`` of each of the ``total`` (= the sum of ``count``) lanes that a
+    per-owner ``count`` (UInt32, zeros allowed) asks for: owner-major, owners in order,
+    ``local`` in ``[0, count[owner])``; evaluated. Used wherever one lane per item of a
+    variable-length range is made (candidate pixels, sub-cell list copies, light-buffer
+    cells).
+
+    The owners with a count are compacted, so their exclusive offsets are distinct; a 1 at
+    each one's offset, summed inclusively, numbers the lanes by owner. (A binary search
+    would bake the owner count into the kernel and compile a new one for every scene.)"""
+    if total == 0:
+        z = dr.zeros(T.UInt32, 0)
+        return z, z
+    nz = dr.compress(count > 0)
+    offs = dr.prefix_sum(dr.gather(T.UInt32, count, nz))
+    starts = dr.zeros(T.UInt32, total)
+    dr.scatter(starts, T.UInt32(1), offs)
+    k = dr.cumsum(starts) - 1
+    dr.eval(k)
+    local = dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offs, k)
+    owner = dr.gather(T.UInt32, nz, k)
+    dr.eval(owner, local)
+    return owner, local
 BYTES_PER_PAIR = 48
 
 
@@ -94,25 +120,16 @@ def build_candidates(qx, qy, qz, pairs, n: int, pad_uv: float, pad_w_rel: float,
                       want_cover: bool = False):
     """Stages 2 and 3. Returns evaluated ``(frag_tri, frag_pixel, wmin, wmax)`` sorted by
     pixel (stable: triangle index order inside each pixel); with ``want_cover`` a fifth
-    array, each fragment's coverage mask in its pixel (:func:`.node_lists.cover_mask` of
+    array, each fragment's coverage mask in its pixel (:func:`.cover.cover_mask` of
     its clipped polygon's face-coordinate box)."""
     pair_tri, pair_face, i0, j0, width, count = pairs
     npairs = dr.width(count)
-    offsets = dr.prefix_sum(count)  # exclusive
     total = int(dr.sum(count)[0]) if npairs else 0
     if total == 0:
         z = dr.zeros(T.UInt32, 0)
         empty = (z, z, dr.zeros(T.Float, 0), dr.zeros(T.Float, 0))
         return (empty + (z,) if want_cover else empty), 0
-    # The pair of each lane: every pair has count > 0, so its offset is distinct; a 1 at
-    # each pair's offset, summed inclusively, numbers the lanes by pair. (A binary search
-    # would bake the pair count into the kernel and compile a new one for every scene.)
-    starts = dr.zeros(T.UInt32, total)
-    dr.scatter(starts, T.UInt32(1), offsets)
-    p = dr.cumsum(starts) - 1
-    dr.eval(p)
-    lane = dr.arange(T.UInt32, total)
-    local = lane - dr.gather(T.UInt32, offsets, p)
+    p, local = lanes_of(count, total)  # the pair of each lane, and its pixel's rank in it
     # max(., 1): masked tail lanes of a SIMD packet gather 0, and integer division by
     # zero traps (SIGFPE) even in lanes whose result is discarded.
     wdt = dr.maximum(dr.gather(T.UInt32, width, p), 1)
@@ -134,7 +151,6 @@ def build_candidates(qx, qy, qz, pairs, n: int, pad_uv: float, pad_w_rel: float,
     valid = r["valid"]
     extra = ()
     if want_cover:
-        from .node_lists import cover_mask
         extra = (cover_mask(r["umin"], r["umax"], r["vmin"], r["vmax"], u0, u1, v0, v1,
                             pad_uv),)
     dr.eval(valid, wmin, wmax, pixel, tri, *extra)

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import drjit as dr
 
+from .cover import COVER_U, COVER_V
+from .fragments import lanes_of
 from .variant import types
 
 T = types()
@@ -88,7 +90,7 @@ class PixelLists:
     offset: object
     resolution: int
     #: Per entry of the structure's fragment arrays (UInt32): the fragment's coverage mask
-    #: in its fine pixel (:func:`cover_mask`; every bit set on the node lists' entries, which
+    #: in its fine pixel (:func:`.cover.cover_mask`; every bit set on the node lists' entries, which
     #: the direct path never reads); None without a direct grid.
     cover: object = None
     #: The face-coordinate padding the masks were built with (the fragments' ``pad_uv``).
@@ -101,40 +103,6 @@ class PixelLists:
     sub_table: object = None
     sub_a: object = None
     sub_b: object = None
-
-
-#: A coverage mask's sub-grid: ``COVER_U`` columns by ``COVER_V`` rows of each fine pixel,
-#: bit ``COVER_U * row + column`` (a 32-bit word: Carpenter's A-buffer masks, 1984, were
-#: 4 x 8 too).
-COVER_U, COVER_V = 8, 4
-ALL_COVER = 0xFFFFFFFF
-
-
-def cover_mask(ulo, uhi, vlo, vhi, u0, u1, v0, v1, pad):
-    """The bits of the sub-cells of pixel ``[u0, u1] x [v0, v1]`` (face coordinates) that the
-    box ``[ulo, uhi] x [vlo, vhi]``, widened by ``pad`` on each side, touches (clamped to the
-    pixel's sub-grid). Build (a fragment's clipped polygon) and query (a ray's projected
-    stretch) use this one function, so both place a coordinate alike; the widening covers
-    the float32 rounding of either projection (``pad`` = the fragments' ``pad_uv``, 2e-5 of
-    a face, about 100 times it).
-
-    Exactness: a triangle the ray's stretch hits, at a point inside the pixel, has that
-    point in its clipped polygon and on the stretch, so the two boxes share its sub-cell,
-    and the masks share its bit: a fragment whose mask shares no bit with the ray's cannot
-    be hit by the ray and need not be tested."""
-    su = COVER_U / (u1 - u0)
-    sv = COVER_V / (v1 - v0)
-
-    def cell(x, lo, s, n):
-        return T.UInt32(dr.clip(dr.floor((x - lo) * s), 0.0, n - 1.0))
-
-    a0, a1 = cell(ulo - pad, u0, su, COVER_U), cell(uhi + pad, u0, su, COVER_U)
-    b0, b1 = cell(vlo - pad, v0, sv, COVER_V), cell(vhi + pad, v0, sv, COVER_V)
-    cols = (T.UInt32(2) << a1) - (T.UInt32(1) << a0)
-    mask = T.UInt32(0)
-    for row in range(COVER_V):
-        mask = mask | dr.select((b0 <= row) & (row <= b1), cols << (COVER_U * row), 0)
-    return mask
 
 
 #: A fine pixel with more fragments than this gets sub-cell lists (:func:`build_sub_lists`).
@@ -151,7 +119,7 @@ def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entr
     coverage mask has bit ``b``, in list A's order (``order_a``: the pixel-sorted
     fragments' permutation, ``wmin`` ascending in each pixel) and in list B's, so that the
     stop rules hold unchanged. A ray whose stretch's mask is the one bit ``b`` can hit no
-    other fragment of the pixel (:func:`cover_mask`), so it scans that sub-list instead of
+    other fragment of the pixel (:func:`.cover.cover_mask`), so it scans that sub-list instead of
     the pixel's.
 
     Returns None where no pixel is crowded, or where the sub-lists would hold more than
@@ -184,17 +152,7 @@ def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entr
         total = int(dr.sum(nb)[0])
         if total > max_entries:
             return None
-        # The entries with sub-list copies (every one of them has nb > 0, so their offsets
-        # are distinct): a 1 at each one's offset, summed, numbers the copies by entry.
-        nz = dr.compress(nb > 0)
-        nbz = dr.gather(T.UInt32, nb, nz)
-        offs = dr.prefix_sum(nbz)
-        starts = dr.zeros(T.UInt32, total)
-        dr.scatter(starts, T.UInt32(1), offs)
-        ez = dr.cumsum(starts) - 1
-        dr.eval(ez)
-        j = dr.arange(T.UInt32, total) - dr.gather(T.UInt32, offs, ez)
-        e = dr.gather(T.UInt32, nz, ez)
+        e, j = lanes_of(nb, total)  # the entry of each copy, and which of its bits
         bits = dr.gather(T.UInt32, cov, e)
         # the j-th set bit of the entry's mask
         bits, j = dr.while_loop((bits, j), lambda b, k: k > 0,

@@ -9,7 +9,7 @@ Layouts (all 32-bit words, little-endian as the arrays they copy):
   as ``(x, y, z, 0)``; one ``Array4f`` gather per corner (3 per test, against 9 scalar ones).
 - ``frags``: Float, 4 words per fragment (the walk's fragment order): ``(wmin, wmax,
   bits(tri), bits(cover))``; one ``Array4f`` gather per fragment read (against 2 + 1 + 1);
-  ``cover`` is the direct path's coverage mask (:func:`.node_lists.cover_mask`), all bits
+  ``cover`` is the direct path's coverage mask (:func:`.cover.cover_mask`), all bits
   set where there is none.
 - ``pixels`` (the direct grid, :class:`.node_lists.PixelLists`): UInt32, 4 words per fine
   pixel: ``(offset, count, bits(first wmin of list A), bits(first wmax of list B))``, the
@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import drjit as dr
 
+from .cover import ALL_COVER
+from .node_lists import NONE32
 from .variant import types
 
 T = types()
@@ -58,10 +60,7 @@ def build_packets(tris, frags, trees, pixel_lists=None) -> Packets:
     (:class:`.trees.PitTrees`) and the direct grid's per-pixel records."""
     cover = None if pixel_lists is None else pixel_lists.cover
     nc = dr.width(tris.px)  # corners = 3 x triangles
-    tri_rec = dr.zeros(T.Float, 4 * nc)
-    k = dr.arange(T.UInt32, nc) * 4
-    for c, a in enumerate((tris.px, tris.py, tris.pz)):
-        dr.scatter(tri_rec, a, k + c)
+    tri_rec = triangle_records(tris.px, tris.py, tris.pz)
     nf = dr.width(frags.tri)
     frag_rec = dr.zeros(T.Float, 4 * nf)
     k = dr.arange(T.UInt32, nf) * 4
@@ -71,7 +70,7 @@ def build_packets(tris, frags, trees, pixel_lists=None) -> Packets:
     if cover is not None and dr.width(cover) == nf:
         dr.scatter(frag_rec, dr.reinterpret_array(T.Float, T.UInt32(cover)), k + 3)
     else:
-        dr.scatter(frag_rec, dr.reinterpret_array(T.Float, dr.full(T.UInt32, 0xFFFFFFFF, nf)),
+        dr.scatter(frag_rec, dr.reinterpret_array(T.Float, dr.full(T.UInt32, ALL_COVER, nf)),
                    k + 3)
     nn = dr.width(trees.disc)
     node_rec = dr.zeros(T.UInt32, 8 * nn)
@@ -92,7 +91,7 @@ def build_packets(tris, frags, trees, pixel_lists=None) -> Packets:
         first_b = dr.gather(T.Float, frags.wmax, pixel_lists.b + off, has)
         fourth = dr.reinterpret_array(T.UInt32, first_b)
         if pixel_lists.crowd is not None:
-            crowded = pixel_lists.crowd != 0xFFFFFFFF
+            crowded = pixel_lists.crowd != NONE32
             fourth = dr.select(crowded, pixel_lists.crowd, fourth)
             cnt = dr.select(crowded, cnt | CROWDED, cnt)
         for c, a in enumerate((off, cnt, dr.reinterpret_array(T.UInt32, first_a), fourth)):
@@ -109,13 +108,30 @@ def pixel_record(p: Packets, pixel, active):
     return r[0], r[1], dr.reinterpret_array(T.Float, r[2]), dr.reinterpret_array(T.Float, r[3])
 
 
-def tri_vertices(p: Packets, tri, active):
-    """The three corners (Array3f) of triangle ``tri``: three packet loads."""
+def triangle_records(px, py, pz):
+    """The packed triangle records (Float, 12 words per triangle, the ``tris`` layout) of
+    the corner arrays ``px, py, pz`` (corner ``c`` of triangle ``t`` at ``3 t + c``)."""
+    nc = dr.width(px)
+    rec = dr.zeros(T.Float, 4 * nc)
+    k = dr.arange(T.UInt32, nc) * 4
+    for c, a in enumerate((px, py, pz)):
+        dr.scatter(rec, a, k + c)
+    return rec
+
+
+def corners(records, tri, active):
+    """The three corners (Array3f) of triangle ``tri`` in ``records``
+    (:func:`triangle_records`): three packet loads."""
     out = []
     for c in range(3):
-        r = dr.gather(T.Array4f, p.tris, tri * 3 + c, active)
+        r = dr.gather(T.Array4f, records, tri * 3 + c, active)
         out.append(T.Array3f(r[0], r[1], r[2]))
     return out
+
+
+def tri_vertices(p: Packets, tri, active):
+    """The three corners (Array3f) of triangle ``tri``: three packet loads."""
+    return corners(p.tris, tri, active)
 
 
 def fragment(p: Packets, idx, active):

@@ -47,6 +47,8 @@ import drjit as dr
 import numpy as np
 
 from .accel import as_rays, default_max_bytes, validate_mesh
+from .fragments import lanes_of
+from .packets import corners, triangle_records
 from .triangle import intersect_triangle, ray_setup
 from .variant import backend, types
 
@@ -168,11 +170,7 @@ class ParallelAccel:
             tri = dr.reinterpret_array(T.UInt32, r[2])
 
             def tri_test(hit):
-                corners = []
-                for c in range(3):
-                    q = dr.gather(T.Array4f, tris, tri * 3 + c, test)
-                    corners.append(T.Array3f(q[0], q[1], q[2]))
-                h, *_ = intersect_triangle(rs, *corners, tm, test)
+                h, *_ = intersect_triangle(rs, *corners(tris, tri, test), tm, test)
                 return (hit | h,)
 
             (hit,) = dr.if_stmt(args=(hit,), cond=test, true_fn=tri_test,
@@ -225,7 +223,8 @@ def build_parallel(vertices, faces, toward, resolution: int = 512, *,
     g = int(resolution)
     # The float32 axes the query projects with, used by the build too (any linear
     # projection is exact for the argument; build and query must only share it).
-    axes = basis(toward).astype(np.float32).astype(np.float64)
+    exact = basis(toward)
+    axes = exact.astype(np.float32).astype(np.float64)
     v, f = validate_mesh(vertices, faces)
     max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
     nt = len(f)
@@ -281,21 +280,16 @@ def build_parallel(vertices, faces, toward, resolution: int = 512, *,
             f"entries need about {est / 2**30:.2f} GiB (limit: max_bytes = "
             f"{max_bytes / 2**30:.2f} GiB and 2^31 entries); lower the resolution")
 
-    # Packed triangle corners: (x, y, z, 0) per corner, 12 floats per triangle.
-    rec = np.zeros((max(nt, 1) * 3, 4), np.float32)
-    rec[:nt * 3, :3] = tri.reshape(-1, 3)
-    tris = T.Float(rec.reshape(-1))
-    wlo = T.Float(np.float32(bmin[:, 2]))   # rounded down below bmin - pad: still outside
+    # Packed triangle corners (:mod:`.packets`' layout), one record at least.
+    flat = tri.reshape(-1, 3) if nt else np.zeros((3, 3), np.float32)
+    tris = triangle_records(*(T.Float(np.ascontiguousarray(flat[:, k])) for k in range(3)))
+    # float32 of the padded bounds: within half a float32 spacing of them, far inside the
+    # padding (1e-5 of the scene), so still outside the triangle's true depth range.
+    wlo = T.Float(np.float32(bmin[:, 2]))
     whi = T.Float(np.float32(bmax[:, 2]))
     ids_d = T.UInt32(ids)
     if total:
-        offs = dr.prefix_sum(cnt)
-        starts = dr.zeros(T.UInt32, total)
-        dr.scatter(starts, T.UInt32(1), offs, cnt > 0)
-        p = dr.cumsum(starts) - 1
-        dr.eval(p)
-        lane = dr.arange(T.UInt32, total)
-        local = lane - dr.gather(T.UInt32, offs, p)
+        p, local = lanes_of(cnt, total)  # the triangle of each entry, its cell's rank in it
         w = dr.maximum(dr.gather(T.UInt32, wdt, p), 1)   # no division by 0 in tail lanes
         jj = local // w
         cell = ((dr.gather(T.UInt32, j0, p) + jj) * g + dr.gather(T.UInt32, i0, p)
@@ -329,9 +323,9 @@ def build_parallel(vertices, faces, toward, resolution: int = 512, *,
                  cells=g * g, max_entries_per_cell=int(dr.max(count)[0]) if g else 0,
                  bytes=nbytes, pad=pad, build_ms=build_ms,
                  total_ms=(time.perf_counter() - t_all) * 1e3, backend=backend(),
-                 toward=[float(x) for x in basis(toward)[2]])
+                 toward=[float(x) for x in exact[2]])
     return ParallelAccel(
-        toward=tuple(float(x) for x in basis(toward)[2]), resolution=g, axes=tuple(a32),
+        toward=tuple(float(x) for x in exact[2]), resolution=g, axes=tuple(a32),
         u0=dr.opaque(T.Float, u0), v0=dr.opaque(T.Float, v0),
         inv_cu=dr.opaque(T.Float, inv_cu), inv_cv=dr.opaque(T.Float, inv_cv),
         g=dr.opaque(T.UInt32, g), pad=dr.opaque(T.Float, float(pad)),

@@ -82,7 +82,8 @@ import drjit as dr
 from .cube import (dominant_face, pixel_bounds, pixel_index_1d, pixel_of_face,
                    pixel_planes, to_face)
 from .occupancy import wanted_bits
-from .node_lists import NONE32, SUB_LIST_MIN, SUB_SLOTS, cover_mask
+from .cover import cover_mask
+from .node_lists import NONE32, SUB_LIST_MIN, SUB_SLOTS
 from .packets import CROWDED, fragment, fragment_cover, pixel_record
 from .variant import types
 from .triangle import ray_setup
@@ -451,14 +452,15 @@ COVER_SPLIT = 0.25
 
 
 def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):
-    """``(mask, w_bypass)``: the coverage mask (:func:`.node_lists.cover_mask`) of the
+    """``(mask, w_bypass)``: the coverage mask (:func:`.cover.cover_mask`) of the
     ray's stretch ``[t_in, t_end]`` inside its direct-grid pixel, and the depth below which
     a fragment is tested whatever its mask (-inf: none).
 
     The mask is the box of the face coordinates of the stretch's two ends (a segment in the
     pixel's cone projects to the segment between its ends' projections; the far end at
     infinity is the direction's own), widened by ``pad_uv`` and by the float32 rounding of
-    those projections (:data:`COVER_ROUNDING` over the stretch's shallowest depth). A ray heading for the centre keeps only the part deeper than
+    those projections (:data:`COVER_ROUNDING` times the larger of ``(|q0|_1 + t |d|_1) /
+    z`` at the two ends). A ray heading for the centre keeps only the part deeper than
     :data:`COVER_SPLIT` of its start's depth (``w_bypass`` is that depth). Every bit where
     an end cannot be projected."""
     q0n = dr.abs(x0) + dr.abs(y0) + dr.abs(z0)
@@ -556,8 +558,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         if pl.sub_table is not None and packed is None:
             rank = dr.gather(T.UInt32, pl.crowd, fine, taken)
             crowded = taken & (rank != NONE32)
-            if not any_hit:
-                plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, taken & (cnt > 0))
+            plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, taken & (cnt > 0))
 
         def crowded_pixel(mask, w, off, cnt, base_a, base_b):
             mask, w = stretch_cover(pl, t_in, dr.minimum(t_fine, st.best_t), uv_in, bounds,

@@ -213,7 +213,7 @@ MUTATIONS = [
         "offset makes them cross a cell border lose the occluders of the second cell"),
     Mutation(
         "direct path's coverage masks without their padding",
-        [("apit_drjit/node_lists.py", "    a0, a1 = cell(ulo - pad, u0, su, COVER_U), cell(uhi + pad, u0, su, COVER_U)\n"
+        [("apit_drjit/cover.py", "    a0, a1 = cell(ulo - pad, u0, su, COVER_U), cell(uhi + pad, u0, su, COVER_U)\n"
           "    b0, b1 = cell(vlo - pad, v0, sv, COVER_V), cell(vhi + pad, v0, sv, COVER_V)",
           "    a0, a1 = cell(ulo, u0, su, COVER_U), cell(uhi, u0, su, COVER_U)\n"
           "    b0, b1 = cell(vlo, v0, sv, COVER_V), cell(vhi, v0, sv, COVER_V)")],

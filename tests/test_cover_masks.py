@@ -1,4 +1,4 @@
-"""The direct path's coverage masks (``FastOptions.cover``, :func:`apit_drjit.node_lists.cover_mask`)
+"""The direct path's coverage masks (``FastOptions.cover``, :func:`apit_drjit.cover.cover_mask`)
 against the float32 brute force of the same watertight test.
 
 A fragment is skipped when its mask shares no sub-cell with the ray's stretch, so a mask
@@ -17,9 +17,11 @@ import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
 import numpy as np
 import pytest
 
+import drjit as dr
+
 import apit_drjit as ad
 from apit_drjit.accel import FastOptions
-from apit_drjit.node_lists import COVER_U, COVER_V
+from apit_drjit.cover import COVER_U, COVER_V
 from apit_ref import hit_compare, meshes
 
 from test_parallel import watertight_occluded
@@ -99,6 +101,9 @@ def test_rays_along_sub_cell_borders_hit_the_fan():
     V, F, nfan, (uc, vc) = _fan_on_borders()
     acc = ad.build(V, F, CENTRE, N, "fast", fast=FastOptions(direct_factor=FACTOR))
     assert acc.stats["direct_resolution"] == ND
+    from apit_drjit.node_lists import SUB_LIST_MIN
+    assert int(dr.max(acc.pixel_lists.count)[0]) > SUB_LIST_MIN, \
+        "the fan's pixel must be crowded, or the masks are never worked out"
     # Directions through the centre vertex and along the spokes, nudged by k spacings.
     base = []
     for t in np.linspace(0.0, 0.9, 40):
@@ -185,7 +190,7 @@ def test_cover_mask_is_the_padded_box_on_the_sub_grid():
     a float64 computation of the same box; with boxes reaching just past sub-cell borders
     by less than ``pad``."""
     import drjit as dr
-    from apit_drjit.node_lists import cover_mask
+    from apit_drjit.cover import cover_mask
     from apit_drjit.variant import types
     T = types()
     rng = np.random.default_rng(2)

@@ -236,6 +236,16 @@ def mirror_plane(part, tris, index: int, rel: float = 1e-6):
     return n, offset
 
 
+def _light_structure(entries, light):
+    """The structure of ``light`` among ``entries`` (``(emitter, where, structure,
+    build_ms)`` tuples), or None (also for ``light=None``)."""
+    if light is not None:
+        for emitter, _, accel, _ in entries:
+            if emitter is light or emitter == light:
+                return accel
+    return None
+
+
 def _merge_hits(parts):
     """One :class:`apit_drjit.accel.Hits` from the routed queries of
     :meth:`StructureBackend._routed` (each lane answered by the structure it was routed to)."""
@@ -435,7 +445,7 @@ class StructureBackend(IntersectionBackend):
     def _build_parallel(self, scene, tris):
         """One parallel light buffer (:func:`apit_drjit.parallel.build_parallel`) per
         directional light, for the shadow rays that go to it: all parallel, each answered
-        from one cell's list. Built only when :attr:`parallel_resolution` is set and the
+        from the lists of the at most 2 x 2 cells it crosses. Built only when :attr:`parallel_resolution` is set and the
         scene has such lights."""
         from apit_drjit.parallel import build_parallel, suggested_resolution
         self._parallel = []
@@ -495,11 +505,7 @@ class StructureBackend(IntersectionBackend):
 
     def _for_light(self, light):
         """The structure that answers shadow rays to ``light`` (its own, else the observer's)."""
-        if light is not None:
-            for emitter, _, accel, _ in self._lights:
-                if emitter is light or emitter == light:
-                    return accel
-        return self._accel
+        return _light_structure(self._lights, light) or self._accel
 
     def _handed_on(self, o, d, tmax, rest, occ):
         """``occ``, or'ed with the observer's answer on the lanes ``rest`` (the rays a light
@@ -515,11 +521,7 @@ class StructureBackend(IntersectionBackend):
 
     def _parallel_for(self, light):
         """The parallel light buffer of the directional ``light``, or None."""
-        if light is not None:
-            for emitter, _, accel, _ in self._parallel:
-                if emitter is light or emitter == light:
-                    return accel
-        return None
+        return _light_structure(self._parallel, light)
 
     def _light_key(self, scene) -> tuple:
         """The delta-position lights' positions and the directional lights' directions (a
