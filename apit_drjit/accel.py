@@ -84,6 +84,17 @@ class FastOptions:
     #: (:func:`.node_lists.build_sub_lists`); a ray whose stretch's mask is one sub-cell scans
     #: that list, not the pixel's.
     sub_lists: bool = True
+    #: ``branch_fallback``: the watertight test's double-precision edge functions in a branch
+    #: that packets without an exactly-zero float32 one skip
+    #: (:func:`.triangle.intersect_triangle`), instead of computed for every test.
+    branch_fallback: bool = True
+    #: ``spatial_order``: the structure numbers the triangles internally in Morton order of
+    #: their centroids (:func:`spatial_order`), so that the triangles of one pixel's list
+    #: lie near each other in the triangle records, and maps each hit back to the caller's
+    #: row of ``faces`` at the end of the query (``FastAccel.prim_of``).
+    spatial_order: bool = True
+
+
 MAX_RESOLUTION = 16384
 DIRECT_MAX_RESOLUTION = 1024
 
@@ -127,10 +138,13 @@ class Hits:
 
 @dataclass
 class TriangleArrays:
-    """World-space vertices per triangle corner: ``p[3 k + c]`` is corner c of triangle k."""
+    """World-space vertices per triangle corner: ``p[3 k + c]`` is corner c of triangle k.
+    ``prim_of[k]``: the row of the caller's ``faces`` of triangle k where the structure
+    numbers them in an order of its own (``FastOptions.spatial_order``); None: k itself."""
     px: object
     py: object
     pz: object
+    prim_of: object = None
 
 
 @dataclass
@@ -343,8 +357,15 @@ class FastAccel(Accel):
     packets: Packets | None = None
 
     def _walk(self, o, d, tm, any_hit, counters, refill):
-        return query_fast(self, o, d, tm, any_hit, counters,
-                          lanes=refill_lanes(dr.width(o)) if refill else None)
+        r = query_fast(self, o, d, tm, any_hit, counters,
+                       lanes=refill_lanes(dr.width(o)) if refill else None)
+        prim_of = self.tris.prim_of
+        if prim_of is not None and self.packets is None and not any_hit:
+            # The caller's rows of the hits (with packets the triangle records carry them
+            # and the walk reports them; any hit: only prim != NONE counts).
+            hit = r["prim"] != NONE
+            r["prim"] = dr.select(hit, dr.gather(T.UInt32, prim_of, r["prim"], hit), NONE)
+        return r
 
 
 def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o, est,
@@ -499,10 +520,38 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         raise ValueError(f"fast={fast!r} applies to method 'fast' only, not {method!r}")
     options = {"fast": FastOptions() if fast is None else fast} if method == "fast" else {}
     max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
-    sh = _fragment_phases(v, f, c, int(resolution), method, max_bytes, nonfinite, pad_uv,
-                          pad_w_rel, pad_w_abs_rel, near_rel)
+    order = spatial_order(v, f) if method == "fast" and options["fast"].spatial_order else None
+    sh = _fragment_phases(v, f if order is None else f[order], c, int(resolution), method,
+                          max_bytes, nonfinite, pad_uv, pad_w_rel, pad_w_abs_rel, near_rel)
     sh.t_all = t_all
+    if order is not None:
+        sh.prim_of = T.UInt32(order.astype(np.uint32))
     return BUILDERS[method](sh, **options)
+
+
+def spatial_order(v, f):
+    """A permutation of the rows of ``f`` (int64 array): triangles sorted by the 30-bit
+    Morton code of their centroid in the bounding box of all finite centroids (stable, so
+    ties keep their input order: the same input gives the same order). Triangles with a
+    non-finite centroid go last, in input order."""
+    cen = v[f].astype(np.float64).mean(axis=1)
+    ok = np.all(np.isfinite(cen), axis=1)
+    if not ok.any():
+        return np.arange(len(f), dtype=np.int64)
+    lo, hi = cen[ok].min(axis=0), cen[ok].max(axis=0)
+    q = np.zeros_like(cen)
+    q[ok] = (cen[ok] - lo) / np.maximum(hi - lo, 1e-300) * 1023.0
+    q = np.clip(q, 0, 1023).astype(np.uint64)
+
+    def spread(x):  # 10 bits -> every third of 30
+        x = (x | (x << np.uint64(16))) & np.uint64(0x030000FF)
+        x = (x | (x << np.uint64(8))) & np.uint64(0x0300F00F)
+        x = (x | (x << np.uint64(4))) & np.uint64(0x030C30C3)
+        return (x | (x << np.uint64(2))) & np.uint64(0x09249249)
+
+    key = spread(q[:, 0]) | (spread(q[:, 1]) << np.uint64(1)) | (spread(q[:, 2]) << np.uint64(2))
+    key[~ok] = np.uint64(1) << np.uint64(30)
+    return np.argsort(key, kind="stable").astype(np.int64)
 
 
 @dataclass
@@ -544,6 +593,8 @@ class _Shared:
     stats: dict
     phases: dict
     t_all: float = 0.0
+    #: ``fast`` with ``spatial_order``: the caller's row of each (reordered) triangle.
+    prim_of: object = None
 
     def drop_centred(self):
         """The centred triangle coordinates are no longer needed."""
@@ -568,7 +619,8 @@ class _Shared:
 
         c = self.c
         stats = self.stats
-        stats["bytes"] = int(nbytes + self.nt * 36 + self.near_count * 4)
+        stats["bytes"] = int(nbytes + self.nt * (36 if self.prim_of is None else 40)
+                             + self.near_count * 4)
         self.phases["total"] = (time.perf_counter() - self.t_all) * 1e3
         stats["build_ms"] = self.phases
         return cls(
@@ -576,7 +628,8 @@ class _Shared:
             center_o=T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c)),
             pad_w_rel=self.pad_w_rel, pad_w_abs=self.pad_abs_o,
             tris=TriangleArrays(nonempty(self.px, 0.0), nonempty(self.py, 0.0),
-                                nonempty(self.pz, 0.0)),
+                                nonempty(self.pz, 0.0),
+                                None if self.prim_of is None else nonempty(self.prim_of, 0)),
             near=NearList(self.near_tris, self.near_count, dr.opaque(T.UInt32, self.near_count),
                           self.near_o, dr.opaque(T.Float, self.near_radius * BALL_FRACTION)),
             frags=FragmentArrays(nonempty(frags.tri, 0), nonempty(frags.wmin, float("inf")),
@@ -784,7 +837,8 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
     if fast.packets:
         # From the final arrays (after the empty-scene padding): copies, never written after.
         t0 = time.perf_counter()
-        acc.packets = build_packets(acc.tris, acc.frags, acc.trees, pixel_lists)
+        acc.packets = build_packets(acc.tris, acc.frags, acc.trees, pixel_lists,
+                                    acc.tris.prim_of)
         dr.sync_thread()
         ms = (time.perf_counter() - t0) * 1e3
         acc.stats["build_ms"]["packets"] = ms

@@ -6,7 +6,10 @@ packet loads (``dr.gather`` of a power-of-two group of adjacent values,
 Layouts (all 32-bit words, little-endian as the arrays they copy):
 
 - ``tris``: Float, 12 words per triangle: corner ``c`` at ``[4 (3 t + c), 4 (3 t + c) + 3)``
-  as ``(x, y, z, 0)``; one ``Array4f`` gather per corner (3 per test, against 9 scalar ones).
+  as ``(x, y, z, w)``; one ``Array4f`` gather per corner (3 per test, against 9 scalar ones).
+  Corner 0's ``w`` is ``bits(prim)``, the caller's row of ``faces`` of triangle ``t`` (the
+  structure may number its triangles in its own order, ``FastOptions.spatial_order``): a hit
+  reports it without a further gather. The other corners' ``w`` is 0.
 - ``frags``: Float, 4 words per fragment (the walk's fragment order): ``(wmin, wmax,
   bits(tri), bits(cover))``; one ``Array4f`` gather per fragment read (against 2 + 1 + 1);
   ``cover`` is the direct path's coverage mask (:func:`.cover.cover_mask`), all bits
@@ -53,14 +56,15 @@ class Packets:
 CROWDED = 0x80000000
 
 
-def build_packets(tris, frags, trees, pixel_lists=None) -> Packets:
-    """The packed copies of ``tris`` (:class:`.accel.TriangleArrays`: px, py, pz per corner),
+def build_packets(tris, frags, trees, pixel_lists=None, prim_of=None) -> Packets:
+    """The packed copies of ``tris`` (:class:`.accel.TriangleArrays`: px, py, pz per corner;
+    ``prim_of``: the caller's row of each triangle, None: its own index),
     ``frags`` (:class:`.accel.FragmentArrays`, with the coverage masks of ``pixel_lists``,
     :class:`.node_lists.PixelLists`, where the structure has a direct grid), ``trees``
     (:class:`.trees.PitTrees`) and the direct grid's per-pixel records."""
     cover = None if pixel_lists is None else pixel_lists.cover
     nc = dr.width(tris.px)  # corners = 3 x triangles
-    tri_rec = triangle_records(tris.px, tris.py, tris.pz)
+    tri_rec = triangle_records(tris.px, tris.py, tris.pz, prim_of)
     nf = dr.width(frags.tri)
     frag_rec = dr.zeros(T.Float, 4 * nf)
     k = dr.arange(T.UInt32, nf) * 4
@@ -108,14 +112,20 @@ def pixel_record(p: Packets, pixel, active):
     return r[0], r[1], dr.reinterpret_array(T.Float, r[2]), dr.reinterpret_array(T.Float, r[3])
 
 
-def triangle_records(px, py, pz):
+def triangle_records(px, py, pz, prim_of=None):
     """The packed triangle records (Float, 12 words per triangle, the ``tris`` layout) of
-    the corner arrays ``px, py, pz`` (corner ``c`` of triangle ``t`` at ``3 t + c``)."""
+    the corner arrays ``px, py, pz`` (corner ``c`` of triangle ``t`` at ``3 t + c``);
+    corner 0's fourth word is ``bits(prim_of[t])`` (``t`` where ``prim_of`` is None)."""
     nc = dr.width(px)
     rec = dr.zeros(T.Float, 4 * nc)
     k = dr.arange(T.UInt32, nc) * 4
     for c, a in enumerate((px, py, pz)):
         dr.scatter(rec, a, k + c)
+    nt = nc // 3
+    prim = dr.arange(T.UInt32, nt) if prim_of is None else T.UInt32(prim_of)
+    if dr.width(prim) != nt:  # (the empty scene's one placeholder triangle)
+        prim = dr.arange(T.UInt32, nt)
+    dr.scatter(rec, dr.reinterpret_array(T.Float, prim), dr.arange(T.UInt32, nt) * 12 + 3)
     return rec
 
 
@@ -132,6 +142,18 @@ def corners(records, tri, active):
 def tri_vertices(p: Packets, tri, active):
     """The three corners (Array3f) of triangle ``tri``: three packet loads."""
     return corners(p.tris, tri, active)
+
+
+def tri_vertices_prim(p: Packets, tri, active):
+    """``(p0, p1, p2, prim)``: the corners of triangle ``tri`` and the caller's row of it
+    (UInt32): three packet loads."""
+    out, prim = [], None
+    for c in range(3):
+        r = dr.gather(T.Array4f, p.tris, tri * 3 + c, active)
+        out.append(T.Array3f(r[0], r[1], r[2]))
+        if c == 0:
+            prim = dr.reinterpret_array(T.UInt32, r[3])
+    return (*out, prim)
 
 
 def fragment(p: Packets, idx, active):

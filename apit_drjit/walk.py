@@ -39,7 +39,7 @@ import drjit as dr
 
 from .cube import (dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
                    to_face)
-from .packets import tri_vertices
+from .packets import tri_vertices, tri_vertices_prim
 from .tree_walk import FROM_PARENT, tree_move
 from .triangle import RaySetup, intersect_triangle, ray_setup
 from .variant import types
@@ -134,6 +134,15 @@ class WalkState(Examined, Position, Candidate):
     counters: Counters | None = None
 
 
+def _tri_vertices_prim(data, tri, active):
+    """``(p0, p1, p2, prim)``: the corners of triangle ``tri`` and the row of the caller's
+    ``faces`` a hit on it reports (the packed record's, which may differ from ``tri``:
+    ``FastOptions.spatial_order``; without packed records ``tri`` itself)."""
+    if getattr(data, "packets", None) is not None:
+        return tri_vertices_prim(data.packets, tri, active)
+    return (*_tri_vertices(data, tri, active), tri)
+
+
 def _tri_vertices(data, tri, active):
     """The corners (Array3f) of triangle ``tri``: from the packed records where the
     structure has them (``fast``, :mod:`.packets`), else nine scalar gathers."""
@@ -194,10 +203,10 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
 
         def near_body(k, best_t, best_prim, best_u, best_v, active):
             tri = dr.gather(T.UInt32, data.near.tris, k)
-            p0, p1, p2 = _tri_vertices(data, tri, active)
+            p0, p1, p2, prim = _tri_vertices_prim(data, tri, active)
             hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, active)
             best_t = dr.select(hit, t, best_t)
-            best_prim = dr.select(hit, tri, best_prim)
+            best_prim = dr.select(hit, prim, best_prim)
             best_u = dr.select(hit, u, best_u)
             best_v = dr.select(hit, v, best_v)
             if any_hit:
@@ -333,14 +342,16 @@ def examine_candidate(data, rs: RaySetup, s, any_hit: bool):
     ``active``, ``cand``, ``best_t``, ``best_prim``, ``best_u``, ``best_v``)."""
     test = s.active & (s.cand != NONE)
     cand = s.cand
+    opts = getattr(data, "fast", None)
+    branch = opts is not None and opts.branch_fallback
 
     def tri_test(active, best_t, best_prim, best_u, best_v):
         ok = cand != NONE
-        p0, p1, p2 = _tri_vertices(data, cand, ok)
-        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok)
+        p0, p1, p2, prim = _tri_vertices_prim(data, cand, ok)
+        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok, branch)
         if any_hit:
             active = active & ~hit
-        return (active, dr.select(hit, t, best_t), dr.select(hit, cand, best_prim),
+        return (active, dr.select(hit, t, best_t), dr.select(hit, prim, best_prim),
                 dr.select(hit, u, best_u), dr.select(hit, v, best_v))
 
     s.active, s.best_t, s.best_prim, s.best_u, s.best_v = if_(

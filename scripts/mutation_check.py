@@ -193,6 +193,29 @@ MUTATIONS = [
         "test_accel_brute's fast cases against the float64 brute force (the packed records, "
         "apit_drjit/packets.py, are what the fast walk reads)"),
     Mutation(
+        "spatial order: a hit reports the structure's own triangle index, not the caller's row",
+        [("apit_drjit/packets.py", "            prim = dr.reinterpret_array(T.UInt32, r[3])",
+          "            prim = T.UInt32(tri)")],
+        ["tests/test_accel_brute.py", "-k", "fast and not nopackets and N7 and intersect and soup"],
+        "test_accel_brute's fast cases: the primitive of every hit against the brute force's "
+        "(FastOptions.spatial_order renumbers the triangles inside the structure)"),
+    Mutation(
+        "spatial order without packed records: hits not mapped back to the caller's rows",
+        [("apit_drjit/accel.py",
+          'r["prim"] = dr.select(hit, dr.gather(T.UInt32, prim_of, r["prim"], hit), NONE)',
+          'r["prim"] = r["prim"]')],
+        ["tests/test_accel_brute.py", "-k", "fast_nopackets and N7 and intersect and soup"],
+        "test_accel_brute's fast_nopackets cases against the brute force"),
+    Mutation(
+        "watertight test's branched float64 fallback never taken",
+        [("apit_drjit/triangle.py",
+          "true_fn=lambda uu, vv, ww: _edges_f64(ax, ay, bx, by, cx, cy),",
+          "true_fn=lambda uu, vv, ww: (uu, vv, ww),")],
+        ["tests/test_accel_brute.py", "-k", "fallback and fast"],
+        "test_accel_brute::test_watertight_fallback_decides_exact_float32_zeros[fast]: the "
+        "fast method's branched fallback (FastOptions.branch_fallback) on float32 edge "
+        "functions that cancel to exactly 0"),
+    Mutation(
         "light buffer leaves a cell's list at the first entry starting behind the ray",
         [("apit_drjit/parallel.py", "behind = has & (r[1] < lo)", "behind = has & (r[0] < lo)")],
         ["tests/test_parallel.py", "-k", "brute_force"],

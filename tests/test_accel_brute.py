@@ -17,14 +17,18 @@ from apit_ref import brute, meshes, raysets
 
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
-METHODS = ["pit", "abuffer", "fast", "fast_noskip", "fast_nolists", "fast_refill"]
-#: build() arguments of each tested method ("fast_noskip" / "fast_nolists": the fast method
-#: with one of its ideas off, each of which must be exact alone; "fast_refill": the fast
-#: method queried with lane refill, ``Accel.intersect(..., refill=True)``).
+METHODS = ["pit", "abuffer", "fast", "fast_noskip", "fast_nolists", "fast_nopackets",
+           "fast_refill"]
+#: build() arguments of each tested method ("fast_noskip" / "fast_nolists" /
+#: "fast_nopackets": the fast method with one of its ideas off, each of which must be exact
+#: alone; without packed records its hits are mapped back from its spatial order by a gather
+#: of its own; "fast_refill": the fast method queried with lane refill,
+#: ``Accel.intersect(..., refill=True)``).
 BUILD_ARGS = {"pit": {"method": "pit"}, "abuffer": {"method": "abuffer"},
               "fast": {"method": "fast"},
               "fast_noskip": {"method": "fast", "fast": FastOptions(skip=False)},
               "fast_nolists": {"method": "fast", "fast": FastOptions(sorted_lists=False)},
+              "fast_nopackets": {"method": "fast", "fast": FastOptions(packets=False)},
               "fast_refill": {"method": "fast"}}
 
 
