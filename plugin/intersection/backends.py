@@ -284,12 +284,18 @@ def geometry_key(scene: mi.Scene) -> tuple:
     return tuple(key)
 
 
-def _core_build(method: str, **options) -> Callable:
+def _core_build(method: str, fast_options: dict | None = None, **options) -> Callable:
+    """``build_fn`` of :class:`StructureBackend` for ``apit_drjit.build(..., method,
+    **options)``; ``fast_options``: ``FastOptions`` arguments (``method="fast"``)."""
     def build(vertices, faces, center, resolution):
         import apit_drjit
+        from apit_drjit.accel import FastOptions
 
+        kw = dict(options)
+        if fast_options is not None:
+            kw["fast"] = FastOptions(**fast_options)
         return apit_drjit.build(vertices, faces, center, resolution=resolution, method=method,
-                                **options)
+                                **kw)
 
     return build
 
@@ -338,7 +344,8 @@ class StructureBackend(IntersectionBackend):
 
     def __init__(self, name: str, build_fn: Callable, resolution: int = 128,
                  center=None, light_resolution: int | None = None,
-                 mirror_centres: bool = False, parallel_resolution: int | None = None):
+                 mirror_centres: bool = False, parallel_resolution: int | None = None,
+                 light_build_fn: Callable | None = None):
         self.name = name
         #: Build a structure around the observer's mirror image in each planar mirror (a
         #: mesh whose BSDF only reflects, deltas only, all of it in one plane): the first
@@ -351,6 +358,10 @@ class StructureBackend(IntersectionBackend):
         #: ray goes to the observer's.
         self.light_resolution = None if light_resolution is None else int(light_resolution)
         self._lights = []   # [(emitter, position, accel, build_ms)]
+        #: Builds those structures (as ``build_fn``; default ``build_fn`` itself): they
+        #: answer any-hit rays only, so ``apit_fast``'s leaves out what serves closest-hit
+        #: rays alone (:data:`LIGHT_FAST`).
+        self._light_build_fn = build_fn if light_build_fn is None else light_build_fn
         #: Cells per side of the parallel light buffer (:mod:`apit_drjit.parallel`) built for
         #: each directional light ("auto": :func:`apit_drjit.parallel.suggested_resolution` of
         #: the scene's triangle count); None: none, those shadow rays go to the observer's.
@@ -436,8 +447,8 @@ class StructureBackend(IntersectionBackend):
                 continue
             position = light_position(emitter)
             t0 = time.perf_counter()
-            accel = self._build_fn(tris["vertices"], tris["faces"], position,
-                                   self.light_resolution)
+            accel = self._light_build_fn(tris["vertices"], tris["faces"], position,
+                                         self.light_resolution)
             dr.eval()
             dr.sync_thread()
             self._lights.append((emitter, position, accel, (time.perf_counter() - t0) * 1e3))
@@ -731,6 +742,12 @@ def _bruteforce_build(vertices, faces, center, resolution):
 ROUTE_SIN2 = 1e-6
 #: ``apit_fast``'s light-centred structures: pixels per cube-face side.
 LIGHT_RESOLUTION = 128
+#: ``apit_fast``'s light-centred structures answer shadow rays (any hit) only, and the
+#: direct path's coverage masks and sub-cell lists serve closest-hit rays only: built
+#: without them, the Armadillo's and the Buddha's light structures took 212 / 475 ms and
+#: 41 / 76 MB instead of 323 / 658 ms and 104 / 203 MB, their shadow rays as fast within
+#: 1 % (2026-12-18, AMD EPYC, N = 128, kernel times, one interleaved run).
+LIGHT_FAST = dict(cover=False, sub_lists=False)
 #: ``apit_fast``'s parallel light buffers (directional lights): cells per side ("auto": from
 #: the scene's triangle count, :func:`apit_drjit.parallel.suggested_resolution`).
 PARALLEL_RESOLUTION = "auto"
@@ -745,7 +762,8 @@ BACKENDS: dict[str, Callable[..., IntersectionBackend]] = {
     "apit_fast": lambda resolution=128, center=None: StructureBackend(
         "apit_fast", _core_build("fast"), resolution, center,
         light_resolution=LIGHT_RESOLUTION, mirror_centres=True,
-        parallel_resolution=PARALLEL_RESOLUTION),
+        parallel_resolution=PARALLEL_RESOLUTION,
+        light_build_fn=_core_build("fast", fast_options=LIGHT_FAST)),
     "bruteforce": lambda resolution=128, center=None: StructureBackend(
         "bruteforce", _bruteforce_build, resolution, center),
 }
