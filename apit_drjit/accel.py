@@ -522,7 +522,8 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
     max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
     order = spatial_order(v, f) if method == "fast" and options["fast"].spatial_order else None
     sh = _fragment_phases(v, f if order is None else f[order], c, int(resolution), method,
-                          max_bytes, nonfinite, pad_uv, pad_w_rel, pad_w_abs_rel, near_rel)
+                          max_bytes, nonfinite, pad_uv, pad_w_rel, pad_w_abs_rel, near_rel,
+                          rows=order)
     sh.t_all = t_all
     if order is not None:
         sh.prim_of = T.UInt32(order.astype(np.uint32))
@@ -638,7 +639,7 @@ class _Shared:
 
 
 def _fragment_phases(v, f, c, n, method, max_bytes, nonfinite, pad_uv, pad_w_rel,
-                     pad_w_abs_rel, near_rel) -> _Shared:
+                     pad_w_abs_rel, near_rel, rows=None) -> _Shared:
     """The phases every method shares: input triage (explicit, counted), upload, the
     (triangle, face) pairs and near list, the exact clipped fragments sorted by pixel, and
     the per-pixel scan."""
@@ -652,10 +653,13 @@ def _fragment_phases(v, f, c, n, method, max_bytes, nonfinite, pad_uv, pad_w_rel
     finite = np.isfinite(tri).all(axis=(1, 2))
     n_nonfinite = int((~finite).sum())
     if n_nonfinite and nonfinite == "error":
-        first = int(np.nonzero(~finite)[0][0])
+        bad = np.nonzero(~finite)[0]
+        # (named by the caller's row: f may be in the structure's own order, ``rows``)
+        k = int(bad[0]) if rows is None else int(bad[np.argmin(np.asarray(rows)[bad])])
+        first = k if rows is None else int(rows[k])
         raise ValueError(
             f"vertices: {n_nonfinite} triangle(s) have a NaN or infinite vertex (first: face "
-            f"{first} = {f[first].tolist()}); fix the mesh or pass nonfinite='exclude' to leave "
+            f"{first} = {f[k].tolist()}); fix the mesh or pass nonfinite='exclude' to leave "
             f"them out (they are then counted in stats['nonfinite_triangles'])")
     if nonfinite not in ("error", "exclude"):
         raise ValueError(f"nonfinite={nonfinite!r}: expected 'error' or 'exclude'")

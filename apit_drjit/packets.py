@@ -122,9 +122,9 @@ def triangle_records(px, py, pz, prim_of=None):
     for c, a in enumerate((px, py, pz)):
         dr.scatter(rec, a, k + c)
     nt = nc // 3
+    if nt == 0:  # (an empty scene's placeholder corner: no triangle, no row)
+        return rec
     prim = dr.arange(T.UInt32, nt) if prim_of is None else T.UInt32(prim_of)
-    if dr.width(prim) != nt:  # (the empty scene's one placeholder triangle)
-        prim = dr.arange(T.UInt32, nt)
     dr.scatter(rec, dr.reinterpret_array(T.Float, prim), dr.arange(T.UInt32, nt) * 12 + 3)
     return rec
 

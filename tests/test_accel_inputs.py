@@ -29,6 +29,20 @@ def test_budget_refusal_of_pixel_arrays():
         apit_drjit.build(v, f, (0.2, 0.2, 1.0), resolution=16384, max_bytes=1 << 30)
 
 
+@pytest.mark.parametrize("method", ["pit", "fast"])
+def test_nonfinite_error_names_the_callers_first_bad_face(method):
+    """The error names the first bad row of the caller's ``faces`` and its vertex indices,
+    also where the structure numbers its triangles in an order of its own (``fast``'s
+    Morton order: here the bad faces sit far apart in it)."""
+    v, f = meshes.icosphere(2)
+    v = np.concatenate([v, [[np.nan, 0, 0], [0, np.inf, 0]]]).astype(np.float32)
+    n = len(v)
+    bad = [[n - 2, 0, 1], [2, n - 1, 3]]
+    f2 = np.concatenate([f[:7], [bad[1]], f[7:40], [bad[0]], f[40:]])
+    with pytest.raises(ValueError, match=rf"2 triangle\(s\) .* \(first: face 7 = \[2, {n - 1}, 3\]\)"):
+        apit_drjit.build(v, f2, (0.1, 0.05, 0.0), resolution=7, method=method)
+
+
 def test_nonfinite_vertices_error_or_counted_exclusion():
     """NaN/inf vertices: an error naming the face by default; 'exclude' counts them and the
     other triangles still match the brute force."""
