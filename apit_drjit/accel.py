@@ -88,10 +88,11 @@ class FastOptions:
     #: that packets without an exactly-zero float32 one skip
     #: (:func:`.triangle.intersect_triangle`), instead of computed for every test.
     branch_fallback: bool = True
-    #: ``spatial_order``: the structure numbers the triangles internally in Morton order of
-    #: their centroids (:func:`spatial_order`), so that the triangles of one pixel's list
-    #: lie near each other in the triangle records, and maps each hit back to the caller's
-    #: row of ``faces`` at the end of the query (``FastAccel.prim_of``).
+    #: ``spatial_order`` (with ``packets``): the packed triangle records in Morton order of
+    #: the triangles' centroids (:func:`spatial_order`), so that the triangles of one
+    #: pixel's list lie near each other in memory; the packed fragments name a triangle by
+    #: its record, the record its row of ``faces``. Trees, lists and every other array keep
+    #: the caller's order (the trees' insertion order: a sorted one deepens them).
     spatial_order: bool = True
 
 
@@ -138,13 +139,10 @@ class Hits:
 
 @dataclass
 class TriangleArrays:
-    """World-space vertices per triangle corner: ``p[3 k + c]`` is corner c of triangle k.
-    ``prim_of[k]``: the row of the caller's ``faces`` of triangle k where the structure
-    numbers them in an order of its own (``FastOptions.spatial_order``); None: k itself."""
+    """World-space vertices per triangle corner: ``p[3 k + c]`` is corner c of triangle k."""
     px: object
     py: object
     pz: object
-    prim_of: object = None
 
 
 @dataclass
@@ -357,15 +355,8 @@ class FastAccel(Accel):
     packets: Packets | None = None
 
     def _walk(self, o, d, tm, any_hit, counters, refill):
-        r = query_fast(self, o, d, tm, any_hit, counters,
-                       lanes=refill_lanes(dr.width(o)) if refill else None)
-        prim_of = self.tris.prim_of
-        if prim_of is not None and self.packets is None and not any_hit:
-            # The caller's rows of the hits (with packets the triangle records carry them
-            # and the walk reports them; any hit: only prim != NONE counts).
-            hit = r["prim"] != NONE
-            r["prim"] = dr.select(hit, dr.gather(T.UInt32, prim_of, r["prim"], hit), NONE)
-        return r
+        return query_fast(self, o, d, tm, any_hit, counters,
+                          lanes=refill_lanes(dr.width(o)) if refill else None)
 
 
 def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o, est,
@@ -520,13 +511,11 @@ def build(vertices, faces, center, resolution: int = 128, method: str = "pit", *
         raise ValueError(f"fast={fast!r} applies to method 'fast' only, not {method!r}")
     options = {"fast": FastOptions() if fast is None else fast} if method == "fast" else {}
     max_bytes = default_max_bytes() if max_bytes is None else int(max_bytes)
-    order = spatial_order(v, f) if method == "fast" and options["fast"].spatial_order else None
-    sh = _fragment_phases(v, f if order is None else f[order], c, int(resolution), method,
-                          max_bytes, nonfinite, pad_uv, pad_w_rel, pad_w_abs_rel, near_rel,
-                          rows=order)
+    sh = _fragment_phases(v, f, c, int(resolution), method, max_bytes, nonfinite, pad_uv,
+                          pad_w_rel, pad_w_abs_rel, near_rel)
     sh.t_all = t_all
-    if order is not None:
-        sh.prim_of = T.UInt32(order.astype(np.uint32))
+    if method == "fast" and options["fast"].spatial_order and options["fast"].packets:
+        sh.record_order = spatial_order(v, f)
     return BUILDERS[method](sh, **options)
 
 
@@ -594,8 +583,9 @@ class _Shared:
     stats: dict
     phases: dict
     t_all: float = 0.0
-    #: ``fast`` with ``spatial_order``: the caller's row of each (reordered) triangle.
-    prim_of: object = None
+    #: ``fast`` with ``spatial_order``: the order of the packed triangle records (int64
+    #: NumPy: slot k holds triangle ``record_order[k]``).
+    record_order: object = None
 
     def drop_centred(self):
         """The centred triangle coordinates are no longer needed."""
@@ -620,8 +610,7 @@ class _Shared:
 
         c = self.c
         stats = self.stats
-        stats["bytes"] = int(nbytes + self.nt * (36 if self.prim_of is None else 40)
-                             + self.near_count * 4)
+        stats["bytes"] = int(nbytes + self.nt * 36 + self.near_count * 4)
         self.phases["total"] = (time.perf_counter() - self.t_all) * 1e3
         stats["build_ms"] = self.phases
         return cls(
@@ -629,8 +618,7 @@ class _Shared:
             center_o=T.Array3f(*(dr.opaque(T.Float, float(x)) for x in c)),
             pad_w_rel=self.pad_w_rel, pad_w_abs=self.pad_abs_o,
             tris=TriangleArrays(nonempty(self.px, 0.0), nonempty(self.py, 0.0),
-                                nonempty(self.pz, 0.0),
-                                None if self.prim_of is None else nonempty(self.prim_of, 0)),
+                                nonempty(self.pz, 0.0)),
             near=NearList(self.near_tris, self.near_count, dr.opaque(T.UInt32, self.near_count),
                           self.near_o, dr.opaque(T.Float, self.near_radius * BALL_FRACTION)),
             frags=FragmentArrays(nonempty(frags.tri, 0), nonempty(frags.wmin, float("inf")),
@@ -639,7 +627,7 @@ class _Shared:
 
 
 def _fragment_phases(v, f, c, n, method, max_bytes, nonfinite, pad_uv, pad_w_rel,
-                     pad_w_abs_rel, near_rel, rows=None) -> _Shared:
+                     pad_w_abs_rel, near_rel) -> _Shared:
     """The phases every method shares: input triage (explicit, counted), upload, the
     (triangle, face) pairs and near list, the exact clipped fragments sorted by pixel, and
     the per-pixel scan."""
@@ -653,13 +641,10 @@ def _fragment_phases(v, f, c, n, method, max_bytes, nonfinite, pad_uv, pad_w_rel
     finite = np.isfinite(tri).all(axis=(1, 2))
     n_nonfinite = int((~finite).sum())
     if n_nonfinite and nonfinite == "error":
-        bad = np.nonzero(~finite)[0]
-        # (named by the caller's row: f may be in the structure's own order, ``rows``)
-        k = int(bad[0]) if rows is None else int(bad[np.argmin(np.asarray(rows)[bad])])
-        first = k if rows is None else int(rows[k])
+        first = int(np.nonzero(~finite)[0][0])
         raise ValueError(
             f"vertices: {n_nonfinite} triangle(s) have a NaN or infinite vertex (first: face "
-            f"{first} = {f[k].tolist()}); fix the mesh or pass nonfinite='exclude' to leave "
+            f"{first} = {f[first].tolist()}); fix the mesh or pass nonfinite='exclude' to leave "
             f"them out (they are then counted in stats['nonfinite_triangles'])")
     if nonfinite not in ("error", "exclude"):
         raise ValueError(f"nonfinite={nonfinite!r}: expected 'error' or 'exclude'")
@@ -842,7 +827,7 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
         # From the final arrays (after the empty-scene padding): copies, never written after.
         t0 = time.perf_counter()
         acc.packets = build_packets(acc.tris, acc.frags, acc.trees, pixel_lists,
-                                    acc.tris.prim_of)
+                                    sh.record_order, acc.near)
         dr.sync_thread()
         ms = (time.perf_counter() - t0) * 1e3
         acc.stats["build_ms"]["packets"] = ms

@@ -5,13 +5,16 @@ packet loads (``dr.gather`` of a power-of-two group of adjacent values,
 
 Layouts (all 32-bit words, little-endian as the arrays they copy):
 
-- ``tris``: Float, 12 words per triangle: corner ``c`` at ``[4 (3 t + c), 4 (3 t + c) + 3)``
-  as ``(x, y, z, w)``; one ``Array4f`` gather per corner (3 per test, against 9 scalar ones).
-  Corner 0's ``w`` is ``bits(prim)``, the caller's row of ``faces`` of triangle ``t`` (the
-  structure may number its triangles in its own order, ``FastOptions.spatial_order``): a hit
-  reports it without a further gather. The other corners' ``w`` is 0.
+- ``tris``: Float, 12 words per triangle record: record ``s``'s corner ``c`` at
+  ``[4 (3 s + c), 4 (3 s + c) + 3)`` as ``(x, y, z, w)``; one ``Array4f`` gather per corner
+  (3 per test, against 9 scalar ones). The records may be in an order of their own
+  (``FastOptions.spatial_order``: Morton order of the centroids, so that the triangles of
+  one pixel lie near each other in memory): corner 0's ``w`` is ``bits(t)``, the triangle
+  (the caller's row of ``faces``) the record holds, which a hit reports without a further
+  gather. The other corners' ``w`` is 0.
 - ``frags``: Float, 4 words per fragment (the walk's fragment order): ``(wmin, wmax,
-  bits(tri), bits(cover))``; one ``Array4f`` gather per fragment read (against 2 + 1 + 1);
+  bits(record of its triangle), bits(cover))``; one ``Array4f`` gather per fragment read
+  (against 2 + 1 + 1);
   ``cover`` is the direct path's coverage mask (:func:`.cover.cover_mask`), all bits
   set where there is none.
 - ``pixels`` (the direct grid, :class:`.node_lists.PixelLists`): UInt32, 4 words per fine
@@ -20,15 +23,17 @@ Layouts (all 32-bit words, little-endian as the arrays they copy):
   without a direct grid. A crowded pixel (one with sub-cell lists,
   :func:`.node_lists.build_sub_lists`) has :data:`CROWDED` set in the count and its rank
   among the crowded pixels in place of list B's first wmax.
+- ``near``: UInt32, the record of each triangle of the near list (``NearList.tris``).
 - ``nodes``: UInt32, 8 words per tree node: ``(bits(disc), left, right, parent, frag_begin,
   frag_count, 0, 0)``; one ``Array4u`` gather per tree move and one more on arrival at a node
   (against 4 + 2). ``left``/``right``/``parent`` are Int32 bit patterns (-1: none).
 
 Invariant: the records are copies of :class:`.accel.TriangleArrays`,
 :class:`.accel.FragmentArrays` and :class:`.trees.PitTrees` (built from them at the end of
-the build, never written after), so the walk reads the same values either way; the
-``pit`` and ``abuffer`` methods do not use them. Memory: 48 bytes per triangle, 16 per
-fragment, 32 per node, counted in ``stats["bytes"]``.
+the build, never written after), so the walk reads the same values either way (a triangle
+named by its record instead of its index); the ``pit`` and ``abuffer`` methods do not use
+them. Memory: 48 bytes per triangle, 16 per fragment, 32 per node, 4 per near triangle,
+counted in ``stats["bytes"]``.
 """
 from __future__ import annotations
 
@@ -50,27 +55,44 @@ class Packets:
     nodes: object
     nbytes: int
     pixels: object = None
+    near: object = None
 
 
 #: The count word's flag of a crowded pixel's record.
 CROWDED = 0x80000000
 
 
-def build_packets(tris, frags, trees, pixel_lists=None, prim_of=None) -> Packets:
-    """The packed copies of ``tris`` (:class:`.accel.TriangleArrays`: px, py, pz per corner;
-    ``prim_of``: the caller's row of each triangle, None: its own index),
+def build_packets(tris, frags, trees, pixel_lists=None, order=None, near=None) -> Packets:
+    """The packed copies of ``tris`` (:class:`.accel.TriangleArrays`: px, py, pz per corner),
     ``frags`` (:class:`.accel.FragmentArrays`, with the coverage masks of ``pixel_lists``,
     :class:`.node_lists.PixelLists`, where the structure has a direct grid), ``trees``
-    (:class:`.trees.PitTrees`) and the direct grid's per-pixel records."""
+    (:class:`.trees.PitTrees`), the direct grid's per-pixel records and the near list
+    ``near`` (:class:`.accel.NearList`). ``order`` (int64 NumPy permutation of the
+    triangles, None: their own order): record ``s`` holds triangle ``order[s]``."""
     cover = None if pixel_lists is None else pixel_lists.cover
     nc = dr.width(tris.px)  # corners = 3 x triangles
-    tri_rec = triangle_records(tris.px, tris.py, tris.pz, prim_of)
+    nt = nc // 3
+    if order is None or nt == 0:
+        rec_tri = dr.arange(T.UInt32, max(nt, 1))
+        record_of = rec_tri
+    else:
+        rec_tri = T.UInt32(order.astype("uint32"))
+        record_of = dr.zeros(T.UInt32, nt)
+        dr.scatter(record_of, dr.arange(T.UInt32, nt), rec_tri)
+    if nt:
+        corners_of = [dr.gather(T.Float, a, rec_tri * 3 + c) for a in (tris.px, tris.py, tris.pz)
+                      for c in range(3)]
+        tri_rec = triangle_records(*(_interleave(corners_of[3 * k:3 * k + 3])
+                                     for k in range(3)), rec_tri)
+    else:
+        tri_rec = triangle_records(tris.px, tris.py, tris.pz)
     nf = dr.width(frags.tri)
     frag_rec = dr.zeros(T.Float, 4 * nf)
     k = dr.arange(T.UInt32, nf) * 4
     dr.scatter(frag_rec, frags.wmin, k)
     dr.scatter(frag_rec, frags.wmax, k + 1)
-    dr.scatter(frag_rec, dr.reinterpret_array(T.Float, T.UInt32(frags.tri)), k + 2)
+    frag_records = dr.gather(T.UInt32, record_of, T.UInt32(frags.tri)) if nt else T.UInt32(frags.tri)
+    dr.scatter(frag_rec, dr.reinterpret_array(T.Float, frag_records), k + 2)
     if cover is not None and dr.width(cover) == nf:
         dr.scatter(frag_rec, dr.reinterpret_array(T.Float, T.UInt32(cover)), k + 3)
     else:
@@ -100,9 +122,24 @@ def build_packets(tris, frags, trees, pixel_lists=None, prim_of=None) -> Packets
             cnt = dr.select(crowded, cnt | CROWDED, cnt)
         for c, a in enumerate((off, cnt, dr.reinterpret_array(T.UInt32, first_a), fourth)):
             dr.scatter(pix_rec, a, k + c)
-    dr.eval(tri_rec, frag_rec, node_rec, pix_rec)
-    return Packets(tri_rec, frag_rec, node_rec, 16 * nc + 16 * nf + 32 * nn + 16 * npx,
-                   pix_rec)
+    near_rec = None
+    if near is not None:
+        near_rec = (dr.gather(T.UInt32, record_of, T.UInt32(near.tris)) if nt and near.count
+                    else T.UInt32(near.tris))
+    dr.eval(tri_rec, frag_rec, node_rec, pix_rec, near_rec)
+    nn_near = 0 if near is None else dr.width(near.tris)
+    return Packets(tri_rec, frag_rec, node_rec,
+                   16 * nc + 16 * nf + 32 * nn + 16 * npx + 4 * nn_near, pix_rec, near_rec)
+
+
+def _interleave(per_corner):
+    """One corner array (corner ``c`` of triangle ``t`` at ``3 t + c``) from three arrays of
+    one value per triangle, corner 0, 1, 2."""
+    n = dr.width(per_corner[0])
+    out = dr.zeros(T.Float, 3 * n)
+    for c, a in enumerate(per_corner):
+        dr.scatter(out, a, dr.arange(T.UInt32, n) * 3 + c)
+    return out
 
 
 def pixel_record(p: Packets, pixel, active):
@@ -114,7 +151,7 @@ def pixel_record(p: Packets, pixel, active):
 
 def triangle_records(px, py, pz, prim_of=None):
     """The packed triangle records (Float, 12 words per triangle, the ``tris`` layout) of
-    the corner arrays ``px, py, pz`` (corner ``c`` of triangle ``t`` at ``3 t + c``);
+    the corner arrays ``px, py, pz`` (corner ``c`` of record ``t`` at ``3 t + c``);
     corner 0's fourth word is ``bits(prim_of[t])`` (``t`` where ``prim_of`` is None)."""
     nc = dr.width(px)
     rec = dr.zeros(T.Float, 4 * nc)
@@ -145,8 +182,8 @@ def tri_vertices(p: Packets, tri, active):
 
 
 def tri_vertices_prim(p: Packets, tri, active):
-    """``(p0, p1, p2, prim)``: the corners of triangle ``tri`` and the caller's row of it
-    (UInt32): three packet loads."""
+    """``(p0, p1, p2, prim)``: the corners of triangle record ``tri`` (a packed fragment's or
+    :attr:`Packets.near`'s) and the triangle it holds (UInt32): three packet loads."""
     out, prim = [], None
     for c in range(3):
         r = dr.gather(T.Array4f, p.tris, tri * 3 + c, active)

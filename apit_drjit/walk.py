@@ -39,7 +39,7 @@ import drjit as dr
 
 from .cube import (dominant_face, face_axes, pixel_bounds, pixel_of_face, pixel_planes,
                    to_face)
-from .packets import tri_vertices, tri_vertices_prim
+from .packets import tri_vertices_prim
 from .tree_walk import FROM_PARENT, tree_move
 from .triangle import RaySetup, intersect_triangle, ray_setup
 from .variant import types
@@ -136,18 +136,17 @@ class WalkState(Examined, Position, Candidate):
 
 def _tri_vertices_prim(data, tri, active):
     """``(p0, p1, p2, prim)``: the corners of triangle ``tri`` and the row of the caller's
-    ``faces`` a hit on it reports (the packed record's, which may differ from ``tri``:
-    ``FastOptions.spatial_order``; without packed records ``tri`` itself)."""
+    ``faces`` a hit on it reports. With packed records ``tri`` names a record (as packed
+    fragments do) and ``prim`` is the triangle it holds (``FastOptions.spatial_order``);
+    without, ``tri`` itself."""
     if getattr(data, "packets", None) is not None:
         return tri_vertices_prim(data.packets, tri, active)
     return (*_tri_vertices(data, tri, active), tri)
 
 
 def _tri_vertices(data, tri, active):
-    """The corners (Array3f) of triangle ``tri``: from the packed records where the
-    structure has them (``fast``, :mod:`.packets`), else nine scalar gathers."""
-    if getattr(data, "packets", None) is not None:
-        return tri_vertices(data.packets, tri, active)
+    """The corners (Array3f) of triangle ``tri`` from the unpacked corner arrays: nine
+    scalar gathers."""
     out = []
     for c in range(3):
         idx = tri * 3 + c
@@ -200,9 +199,12 @@ def start(data, o, d, tmax, any_hit: bool) -> Start:
     # --- Near list: triangles reaching within near_radius of the centre ---
     if data.near.count:
         k = T.UInt32(0)
+        packets = getattr(data, "packets", None)
+        # (with packed records, the near list names each triangle by its record)
+        near_tris = data.near.tris if packets is None else packets.near
 
         def near_body(k, best_t, best_prim, best_u, best_v, active):
-            tri = dr.gather(T.UInt32, data.near.tris, k)
+            tri = dr.gather(T.UInt32, near_tris, k)
             p0, p1, p2, prim = _tri_vertices_prim(data, tri, active)
             hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, active)
             best_t = dr.select(hit, t, best_t)

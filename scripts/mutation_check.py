@@ -193,19 +193,29 @@ MUTATIONS = [
         "test_accel_brute's fast cases against the float64 brute force (the packed records, "
         "apit_drjit/packets.py, are what the fast walk reads)"),
     Mutation(
-        "spatial order: a hit reports the structure's own triangle index, not the caller's row",
+        "spatial order: a hit reports the triangle's record, not the triangle",
         [("apit_drjit/packets.py", "            prim = dr.reinterpret_array(T.UInt32, r[3])",
           "            prim = T.UInt32(tri)")],
         ["tests/test_accel_brute.py", "-k", "fast and not nopackets and N7 and intersect and soup"],
         "test_accel_brute's fast cases: the primitive of every hit against the brute force's "
-        "(FastOptions.spatial_order renumbers the triangles inside the structure)"),
+        "(FastOptions.spatial_order keeps the packed triangle records in Morton order)"),
     Mutation(
-        "spatial order without packed records: hits not mapped back to the caller's rows",
-        [("apit_drjit/accel.py",
-          'r["prim"] = dr.select(hit, dr.gather(T.UInt32, prim_of, r["prim"], hit), NONE)',
-          'r["prim"] = r["prim"]')],
-        ["tests/test_accel_brute.py", "-k", "fast_nopackets and N7 and intersect and soup"],
-        "test_accel_brute's fast_nopackets cases against the brute force"),
+        "spatial order: packed fragments name their triangle, not its record",
+        [("apit_drjit/packets.py",
+          "frag_records = dr.gather(T.UInt32, record_of, T.UInt32(frags.tri)) if nt else T.UInt32(frags.tri)",
+          "frag_records = T.UInt32(frags.tri)")],
+        ["tests/test_accel_brute.py", "-k", "fast and not nopackets and N7 and intersect and soup"],
+        "test_accel_brute's fast cases against the brute force (the fragments would test "
+        "the triangles at the wrong records)"),
+    Mutation(
+        "spatial order: the near list names its triangles, not their records",
+        [("apit_drjit/walk.py",
+          "near_tris = data.near.tris if packets is None else packets.near",
+          "near_tris = data.near.tris")],
+        ["tests/test_accel_brute.py", "-k", "fast and not nopackets and (center_on or "
+         "center_near_triangle) and intersect"],
+        "test_accel_brute's fast cases whose centre lies on or next to a triangle (on the near "
+        "list, tested by every ray) against the brute force"),
     Mutation(
         "watertight test's branched float64 fallback never taken",
         [("apit_drjit/triangle.py",

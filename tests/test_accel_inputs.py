@@ -31,9 +31,9 @@ def test_budget_refusal_of_pixel_arrays():
 
 @pytest.mark.parametrize("method", ["pit", "fast"])
 def test_nonfinite_error_names_the_callers_first_bad_face(method):
-    """The error names the first bad row of the caller's ``faces`` and its vertex indices,
-    also where the structure numbers its triangles in an order of its own (``fast``'s
-    Morton order: here the bad faces sit far apart in it)."""
+    """The error names the first bad row of the caller's ``faces`` and its vertex indices
+    (``fast`` keeps its triangle records in Morton order: the message must not name a
+    record)."""
     v, f = meshes.icosphere(2)
     v = np.concatenate([v, [[np.nan, 0, 0], [0, np.inf, 0]]]).astype(np.float32)
     n = len(v)

@@ -74,13 +74,8 @@ def test_digest_sees_a_changed_tree(method):
     V = np.concatenate([v, wv, v * 0.5]).astype(np.float32)
     F = np.concatenate([f, wf + len(v), f + len(v) + len(wv)])
 
-    # (fast's own spatial order would undo the permutation: the trees are built in
-    # input order here, as pit's are)
-    from apit_drjit.accel import FastOptions
-    opts = {"fast": FastOptions(spatial_order=False)} if method == "fast" else {}
-
     def digest(F):
-        acc = apit_drjit.build(V, F, (0.31, 0.17, -0.23), resolution=24, method=method, **opts)
+        acc = apit_drjit.build(V, F, (0.31, 0.17, -0.23), resolution=24, method=method)
         return hashlib.sha256(np.asarray(acc.trees.disc).tobytes() + np.asarray(acc.trees.left).tobytes()).hexdigest()
 
     assert digest(F) == digest(F)
