@@ -84,10 +84,6 @@ class FastOptions:
     #: (:func:`.node_lists.build_sub_lists`); a ray whose stretch's mask is one sub-cell scans
     #: that list, not the pixel's.
     sub_lists: bool = True
-    #: ``branch_fallback``: the watertight test's double-precision edge functions in a branch
-    #: that packets without an exactly-zero float32 one skip
-    #: (:func:`.triangle.intersect_triangle`), instead of computed for every test.
-    branch_fallback: bool = True
     #: ``spatial_order`` (with ``packets``): the packed triangle records in Morton order of
     #: the triangles' centroids (:func:`spatial_order`), so that the triangles of one
     #: pixel's list lie near each other in memory; the packed fragments name a triangle by

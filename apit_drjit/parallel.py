@@ -170,8 +170,7 @@ class ParallelAccel:
             tri = dr.reinterpret_array(T.UInt32, r[2])
 
             def tri_test(hit):
-                h, *_ = intersect_triangle(rs, *corners(tris, tri, test), tm, test,
-                                           branch_fallback=True)
+                h, *_ = intersect_triangle(rs, *corners(tris, tri, test), tm, test)
                 return (hit | h,)
 
             (hit,) = dr.if_stmt(args=(hit,), cond=test, true_fn=tri_test,

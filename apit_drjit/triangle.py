@@ -47,16 +47,11 @@ def ray_setup(o, d) -> RaySetup:
     return RaySetup(o, kx, ky, kz, sx, sy, sz)
 
 
-def intersect_triangle(r: RaySetup, p0, p1, p2, tmax, active, branch_fallback: bool = False):
+def intersect_triangle(r: RaySetup, p0, p1, p2, tmax, active):
     """Returns ``(hit, t, u, v)`` for triangles ``p0, p1, p2`` (Array3f) against ray ``r``.
 
     ``hit`` is False where ``active`` is False, where the ray misses, where the triangle
     is degenerate (zero determinant), and where t is not in (0, tmax).
-
-    ``branch_fallback``: compute the double-precision edge functions in a branch that SIMD
-    packets with no exactly-zero edge function skip (as pbrt and Embree do), instead of for
-    every lane and then selecting them. The same answers bit for bit; the ``fast`` method's
-    option ``FastOptions.branch_fallback`` (``pit`` and ``abuffer`` keep the select form).
     """
     a = p0 - r.o
     b = p1 - r.o
@@ -73,13 +68,10 @@ def intersect_triangle(r: RaySetup, p0, p1, p2, tmax, active, branch_fallback: b
     ww = bx * ay - by * ax
     # Double-precision fallback on exact zeros (the watertightness guarantee).
     zero = (uu == 0) | (vv == 0) | (ww == 0)
-    if branch_fallback:
-        uu, vv, ww = dr.if_stmt(args=(uu, vv, ww), cond=zero & active,
-                                true_fn=lambda uu, vv, ww: _edges_f64(ax, ay, bx, by, cx, cy),
-                                false_fn=lambda uu, vv, ww: (uu, vv, ww))
-    else:
-        f64 = _edges_f64(ax, ay, bx, by, cx, cy)
-        uu, vv, ww = (dr.select(zero, e, e32) for e, e32 in zip(f64, (uu, vv, ww)))
+    D = T.Float64
+    uu = dr.select(zero, T.Float(D(cx) * D(by) - D(cy) * D(bx)), uu)
+    vv = dr.select(zero, T.Float(D(ax) * D(cy) - D(ay) * D(cx)), vv)
+    ww = dr.select(zero, T.Float(D(bx) * D(ay) - D(by) * D(ax)), ww)
     neg = (uu < 0) | (vv < 0) | (ww < 0)
     pos = (uu > 0) | (vv > 0) | (ww > 0)
     det = uu + vv + ww
@@ -91,11 +83,3 @@ def intersect_triangle(r: RaySetup, p0, p1, p2, tmax, active, branch_fallback: b
     t = tt * inv_det
     hit = active & ~(neg & pos) & (det != 0) & (t > 0) & (t < tmax)
     return hit, t, vv * inv_det, ww * inv_det
-
-
-def _edges_f64(ax, ay, bx, by, cx, cy):
-    """The three edge functions ``(u, v, w)`` of the sheared corners in double precision,
-    rounded to float32 (the watertight test's fallback where a float32 one is exactly 0)."""
-    D = T.Float64
-    return (T.Float(D(cx) * D(by) - D(cy) * D(bx)), T.Float(D(ax) * D(cy) - D(ay) * D(cx)),
-            T.Float(D(bx) * D(ay) - D(by) * D(ax)))

@@ -344,13 +344,11 @@ def examine_candidate(data, rs: RaySetup, s, any_hit: bool):
     ``active``, ``cand``, ``best_t``, ``best_prim``, ``best_u``, ``best_v``)."""
     test = s.active & (s.cand != NONE)
     cand = s.cand
-    opts = getattr(data, "fast", None)
-    branch = opts is not None and opts.branch_fallback
 
     def tri_test(active, best_t, best_prim, best_u, best_v):
         ok = cand != NONE
         p0, p1, p2, prim = _tri_vertices_prim(data, cand, ok)
-        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok, branch)
+        hit, t, u, v = intersect_triangle(rs, p0, p1, p2, best_t, ok)
         if any_hit:
             active = active & ~hit
         return (active, dr.select(hit, t, best_t), dr.select(hit, prim, best_prim),

@@ -14,9 +14,8 @@ value instead of the packed records, :mod:`apit_drjit.packets`), ``fast -direct`
 ray walked, no direct path), ``fast direct x4`` and ``fast direct x1`` (the direct grid at
 4 and 1 times N instead of 2), ``fast -sub`` (no sub-cell lists in crowded direct-grid
 pixels), ``fast -cover`` (no coverage masks either, :func:`apit_drjit.cover.cover_mask`),
-``fast -order`` (triangles in the caller's order, not Morton order,
-``FastOptions.spatial_order``) and ``fast -branch`` (the watertight test's float64 fallback
-computed for every test, ``FastOptions.branch_fallback``). Scenes: the paper's meshes in their closed boxes
+and ``fast -order`` (triangle records in the caller's order, not Morton order,
+``FastOptions.spatial_order``). Scenes: the paper's meshes in their closed boxes
 (:func:`bench_queries.meshes_in_boxes`), N = ``--resolution``, the ray sets of
 :mod:`bench_queries`. Results: ``reports/bench_fast_ab.json`` (one record per scene, written
 as measured; a rerun skips scenes already there, ``--fresh`` starts over) and
@@ -49,7 +48,6 @@ VARIANTS = {  # name -> FastOptions arguments (None: Mitsuba's Embree)
     "fast -sub": dict(sub_lists=False),
     "fast -cover": dict(cover=False),
     "fast -order": dict(spatial_order=False),
-    "fast -branch": dict(branch_fallback=False),
 }
 SETS = ("incoherent", "surface", "shadow", "primary")
 

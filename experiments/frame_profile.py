@@ -47,9 +47,9 @@ COUNTERS = ("frusta", "nodes", "fragments", "tests", "iterations")
 
 def make_backend(config: str, resolution: int) -> B.IntersectionBackend:
     if config == "apit_fast (before)":
-        # (the fast method as it was before issue 15: no direct path, no packed records, the
-        # watertight test's float64 fallback computed for every test; no light structures)
-        before = FastOptions(direct=False, packets=False, branch_fallback=False)
+        # (the fast method as it was before issue 15: no direct path, no packed records, no
+        # light structures)
+        before = FastOptions(direct=False, packets=False)
         return B.StructureBackend("apit_fast", B._core_build("fast", fast=before),
                                   resolution, None, light_resolution=None)
     return B.make_backend(config, resolution=resolution)

@@ -217,15 +217,6 @@ MUTATIONS = [
         "test_accel_brute's fast cases whose centre lies on or next to a triangle (on the near "
         "list, tested by every ray) against the brute force"),
     Mutation(
-        "watertight test's branched float64 fallback never taken",
-        [("apit_drjit/triangle.py",
-          "true_fn=lambda uu, vv, ww: _edges_f64(ax, ay, bx, by, cx, cy),",
-          "true_fn=lambda uu, vv, ww: (uu, vv, ww),")],
-        ["tests/test_accel_brute.py", "-k", "fallback and fast"],
-        "test_accel_brute::test_watertight_fallback_decides_exact_float32_zeros[fast]: the "
-        "fast method's branched fallback (FastOptions.branch_fallback) on float32 edge "
-        "functions that cancel to exactly 0"),
-    Mutation(
         "light buffer leaves a cell's list at the first entry starting behind the ray",
         [("apit_drjit/parallel.py", "behind = has & (r[1] < lo)", "behind = has & (r[0] < lo)")],
         ["tests/test_parallel.py", "-k", "brute_force"],
