@@ -126,3 +126,23 @@ def test_refill_belongs_to_fast():
     d = np.array([[0.0, 0.0, -1.0]], np.float32)
     with pytest.raises(ValueError, match="only method 'fast' refills.*'pit'"):
         acc.intersect(o, d, refill=True)
+
+
+def test_spatial_order_is_a_local_permutation():
+    """``fast``'s record order (``accel.spatial_order``): a permutation of the faces, the
+    non-finite ones last, and local: consecutive records' centroids lie far closer than in
+    the input's (shuffled) order."""
+    from apit_drjit.accel import spatial_order
+
+    v, f = meshes.icosphere(4)
+    f = f[np.random.default_rng(5).permutation(len(f))]
+    v = np.concatenate([v, [[np.nan, 0, 0]]]).astype(np.float32)
+    f = np.concatenate([f[:100], [[len(v) - 1, 0, 1]], f[100:]])
+    order = spatial_order(v, f)
+    assert sorted(order.tolist()) == list(range(len(f)))
+    assert order[-1] == 100, "the non-finite triangle goes last"
+    cen = v[f[order[:-1]]].mean(axis=1)
+    step = np.linalg.norm(np.diff(cen, axis=0), axis=1).mean()
+    before = np.linalg.norm(np.diff(v[f[:-1]].mean(axis=1), axis=0), axis=1)
+    before = before[np.isfinite(before)].mean()
+    assert step < 0.2 * before, (step, before)
