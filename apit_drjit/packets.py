@@ -72,26 +72,24 @@ def build_packets(tris, frags, trees, pixel_lists=None, order=None, near=None) -
     cover = None if pixel_lists is None else pixel_lists.cover
     nc = dr.width(tris.px)  # corners = 3 x triangles
     nt = nc // 3
+    record_of = None  # record of each triangle (None: its own index)
     if order is None or nt == 0:
-        rec_tri = dr.arange(T.UInt32, max(nt, 1))
-        record_of = rec_tri
+        tri_rec = triangle_records(tris.px, tris.py, tris.pz)
     else:
         rec_tri = T.UInt32(order.astype("uint32"))
         record_of = dr.zeros(T.UInt32, nt)
         dr.scatter(record_of, dr.arange(T.UInt32, nt), rec_tri)
-    if nt:
-        corners_of = [dr.gather(T.Float, a, rec_tri * 3 + c) for a in (tris.px, tris.py, tris.pz)
-                      for c in range(3)]
-        tri_rec = triangle_records(*(_interleave(corners_of[3 * k:3 * k + 3])
-                                     for k in range(3)), rec_tri)
-    else:
-        tri_rec = triangle_records(tris.px, tris.py, tris.pz)
+        k = dr.arange(T.UInt32, nc)
+        src = dr.gather(T.UInt32, rec_tri, k // 3) * 3 + k % 3  # the corner each slot copies
+        tri_rec = triangle_records(*(dr.gather(T.Float, a, src) for a in (tris.px, tris.py, tris.pz)),
+                                   rec_tri)
     nf = dr.width(frags.tri)
     frag_rec = dr.zeros(T.Float, 4 * nf)
     k = dr.arange(T.UInt32, nf) * 4
     dr.scatter(frag_rec, frags.wmin, k)
     dr.scatter(frag_rec, frags.wmax, k + 1)
-    frag_records = dr.gather(T.UInt32, record_of, T.UInt32(frags.tri)) if nt else T.UInt32(frags.tri)
+    frag_records = (T.UInt32(frags.tri) if record_of is None
+                    else dr.gather(T.UInt32, record_of, T.UInt32(frags.tri)))
     dr.scatter(frag_rec, dr.reinterpret_array(T.Float, frag_records), k + 2)
     if cover is not None and dr.width(cover) == nf:
         dr.scatter(frag_rec, dr.reinterpret_array(T.Float, T.UInt32(cover)), k + 3)
@@ -124,22 +122,12 @@ def build_packets(tris, frags, trees, pixel_lists=None, order=None, near=None) -
             dr.scatter(pix_rec, a, k + c)
     near_rec = None
     if near is not None:
-        near_rec = (dr.gather(T.UInt32, record_of, T.UInt32(near.tris)) if nt and near.count
-                    else T.UInt32(near.tris))
+        near_rec = (dr.gather(T.UInt32, record_of, T.UInt32(near.tris))
+                    if record_of is not None and near.count else T.UInt32(near.tris))
     dr.eval(tri_rec, frag_rec, node_rec, pix_rec, near_rec)
     nn_near = 0 if near is None else dr.width(near.tris)
     return Packets(tri_rec, frag_rec, node_rec,
                    16 * nc + 16 * nf + 32 * nn + 16 * npx + 4 * nn_near, pix_rec, near_rec)
-
-
-def _interleave(per_corner):
-    """One corner array (corner ``c`` of triangle ``t`` at ``3 t + c``) from three arrays of
-    one value per triangle, corner 0, 1, 2."""
-    n = dr.width(per_corner[0])
-    out = dr.zeros(T.Float, 3 * n)
-    for c, a in enumerate(per_corner):
-        dr.scatter(out, a, dr.arange(T.UInt32, n) * 3 + c)
-    return out
 
 
 def pixel_record(p: Packets, pixel, active):
@@ -166,31 +154,22 @@ def triangle_records(px, py, pz, prim_of=None):
     return rec
 
 
+def _records(records, tri, active):
+    """The three corner records (Array4f) of triangle record ``tri``: three packet loads."""
+    return [dr.gather(T.Array4f, records, tri * 3 + c, active) for c in range(3)]
+
+
 def corners(records, tri, active):
     """The three corners (Array3f) of triangle ``tri`` in ``records``
     (:func:`triangle_records`): three packet loads."""
-    out = []
-    for c in range(3):
-        r = dr.gather(T.Array4f, records, tri * 3 + c, active)
-        out.append(T.Array3f(r[0], r[1], r[2]))
-    return out
-
-
-def tri_vertices(p: Packets, tri, active):
-    """The three corners (Array3f) of triangle ``tri``: three packet loads."""
-    return corners(p.tris, tri, active)
+    return [T.Array3f(r[0], r[1], r[2]) for r in _records(records, tri, active)]
 
 
 def tri_vertices_prim(p: Packets, tri, active):
     """``(p0, p1, p2, prim)``: the corners of triangle record ``tri`` (a packed fragment's or
     :attr:`Packets.near`'s) and the triangle it holds (UInt32): three packet loads."""
-    out, prim = [], None
-    for c in range(3):
-        r = dr.gather(T.Array4f, p.tris, tri * 3 + c, active)
-        out.append(T.Array3f(r[0], r[1], r[2]))
-        if c == 0:
-            prim = dr.reinterpret_array(T.UInt32, r[3])
-    return (*out, prim)
+    rs = _records(p.tris, tri, active)
+    return (*(T.Array3f(r[0], r[1], r[2]) for r in rs), dr.reinterpret_array(T.UInt32, rs[0][3]))
 
 
 def fragment(p: Packets, idx, active):

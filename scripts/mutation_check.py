@@ -194,16 +194,16 @@ MUTATIONS = [
         "apit_drjit/packets.py, are what the fast walk reads)"),
     Mutation(
         "spatial order: a hit reports the triangle's record, not the triangle",
-        [("apit_drjit/packets.py", "            prim = dr.reinterpret_array(T.UInt32, r[3])",
-          "            prim = T.UInt32(tri)")],
+        [("apit_drjit/packets.py", "dr.reinterpret_array(T.UInt32, rs[0][3]))",
+          "T.UInt32(tri))")],
         ["tests/test_accel_brute.py", "-k", "fast and not nopackets and N7 and intersect and soup"],
         "test_accel_brute's fast cases: the primitive of every hit against the brute force's "
         "(FastOptions.spatial_order keeps the packed triangle records in Morton order)"),
     Mutation(
         "spatial order: packed fragments name their triangle, not its record",
         [("apit_drjit/packets.py",
-          "frag_records = dr.gather(T.UInt32, record_of, T.UInt32(frags.tri)) if nt else T.UInt32(frags.tri)",
-          "frag_records = T.UInt32(frags.tri)")],
+          "else dr.gather(T.UInt32, record_of, T.UInt32(frags.tri)))",
+          "else T.UInt32(frags.tri))")],
         ["tests/test_accel_brute.py", "-k", "fast and not nopackets and N7 and intersect and soup"],
         "test_accel_brute's fast cases against the brute force (the fragments would test "
         "the triangles at the wrong records)"),
