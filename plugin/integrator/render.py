@@ -112,6 +112,9 @@ class RenderResult:
     #: closest-hit rays of this render that stopped at the A-PIT walk's step cap (their
     #: answer may be wrong; 0 for backends without a cap)
     capped: int = 0
+    #: with ``freeze``: how many times the frame was traced and recorded (1 when every
+    #: later frame was a replay); 0 without
+    recordings: int = 0
 
 
 def prepare_timed(integrator, scene: mi.Scene) -> float:
@@ -125,8 +128,11 @@ def prepare_timed(integrator, scene: mi.Scene) -> float:
 
 def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int = 1,
                        seed: int = 0, progress: Callable[[int], None] | None = None,
-                       sensor: int = 0) -> RenderResult:
+                       sensor: int = 0, freeze: bool = False) -> RenderResult:
     """Render ``spp`` samples per pixel in frames of ``spp_per_frame`` and average them.
+
+    ``freeze``: the frames through :class:`.frozen.FrozenFrames` (the first traced and
+    recorded, the others replayed without tracing; the same image).
 
     ``integrator`` is an ``apit_whitted`` instance (``mi.load_dict({"type":
     "apit_whitted", ...})``); its structure is built (or reused) before the first frame so
@@ -151,19 +157,28 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
     acc = None
     frame_ms = []
     kernel = KernelInfo()
+    if freeze:
+        from .frozen import FrozenFrames
+
+        frozen = FrozenFrames(integrator)
+
+        def render(f):
+            return frozen(scene, frame_seed(seed, f), spp_per_frame, sensor)
+    else:
+        def render(f):
+            return mi.render(scene, integrator=integrator, sensor=sensor,
+                             seed=frame_seed(seed, f), spp=spp_per_frame)
     t_all = time.perf_counter()
     for f in range(frames):
         t0 = time.perf_counter()
         if f == 0:
             with _History() as h:
-                img = mi.render(scene, integrator=integrator, sensor=sensor,
-                                seed=frame_seed(seed, f), spp=spp_per_frame)
+                img = render(f)
                 acc = mi.TensorXf(img)
                 dr.eval(acc)
             kernel = _kernel_info(h.history)
         else:
-            img = mi.render(scene, integrator=integrator, sensor=sensor,
-                            seed=frame_seed(seed, f), spp=spp_per_frame)
+            img = render(f)
             acc = acc + img
             dr.eval(acc)
         dr.sync_thread()
@@ -203,7 +218,8 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
                         render_ms=render_ms, ms_per_frame=ms_per_frame, frame_ms=frame_ms,
                         kernel=kernel, left_out=integrator.left_out,
                         stats=dict(integrator.backend.stats), signature=signature,
-                        complexity=aov("complexity"), capped=capped)
+                        complexity=aov("complexity"), capped=capped,
+                        recordings=frozen.recordings if freeze else 0)
 
 
 def full_kernel_ops(scene: mi.Scene, integrator, sensor: int = 0) -> KernelInfo:

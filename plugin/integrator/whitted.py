@@ -299,7 +299,12 @@ class WhittedIntegrator(metaclass=_AnyVariant):
     def sample(self, scene: mi.Scene, sampler: mi.Sampler, ray: mi.RayDifferential3f,
                medium: mi.Medium = None, active: mi.Bool = True):
         """Radiance along ``ray``: one accumulative Whitted path (see the module docstring)."""
-        plan = self.prepare(scene)
+        if dr.flag(dr.JitFlag.FreezingScope) and self.plan is not None:
+            # A frozen frame (:mod:`.frozen`): planned and built outside, just before (a
+            # build reads arrays on the host, which a recording must not).
+            plan = self.plan
+        else:
+            plan = self.prepare(scene)
         scene = self.traced_scene(scene)
         ray = self._full_width(ray, sampler)
         if self.loop == "wavefront":

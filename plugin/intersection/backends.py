@@ -552,8 +552,11 @@ class StructureBackend(IntersectionBackend):
     # --- Capped rays ----------------------------------------------------------------
 
     def reset_capped(self):
-        """Zero the count of rays that reached the walk's frustum-step cap."""
-        self._capped = dr.zeros(mi.UInt32, 1)
+        """Zero the count of rays that reached the walk's frustum-step cap. The counter is
+        an evaluated array, never a literal: a frozen frame (:mod:`..integrator.frozen`)
+        takes it as an input, and a literal that became evaluated would record the frame
+        again."""
+        self._capped = dr.opaque(mi.UInt32, 0, 1)
 
     @property
     def capped(self) -> int:

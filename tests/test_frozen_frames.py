@@ -1,0 +1,105 @@
+"""Frozen frames (``apit_mitsuba.integrator.frozen``): a replayed frame is the traced frame.
+
+The reference is the same integrator's frame traced by ``mi.render`` (the code path every
+other test checks against Embree and brute force); a replay that read a stale structure,
+stale material tables or a stale seed would differ from it.
+"""
+from __future__ import annotations
+
+import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator.frozen import FrozenFrames, jit_state
+from apit_mitsuba.integrator.render import render_progressive
+
+FILM = 48
+#: Dr.Jit records some frames again at random (FrozenFrames' docstring): enough frames
+#: that replays happen (at most 6 of 8 recorded in the runs of 2026-12-19).
+MAX_FRAMES = 16
+
+
+def _integrator(backend):
+    return mi.load_dict({"type": "apit_whitted", "backend": backend, "resolution": 32})
+
+
+def _traced(scene, integ, seed):
+    return np.array(mi.render(scene, integrator=integ, seed=seed, spp=1))
+
+
+def _replays(scene, integ, frames, seeds):
+    """Frozen frames of ``seeds`` until ``frames`` replays happened: ``[(seed, image)]`` of
+    the replayed ones."""
+    out = []
+    for seed in seeds:
+        img = np.array(frames(scene, seed))
+        if not frames.recorded:
+            out.append((seed, img))
+        if len(out) >= 2:
+            break
+    return out
+
+
+@pytest.mark.parametrize("backend", ["mitsuba", "apit_fast"])
+def test_replayed_frames_equal_traced_frames(backend):
+    scene = scenes.load_scene("default", FILM, FILM)
+    integ = _integrator(backend)
+    frames = FrozenFrames(integ)
+    replays = _replays(scene, integ, frames, range(1, MAX_FRAMES + 1))
+    assert len(replays) >= 2, f"no replay in {MAX_FRAMES} frames ({frames.recordings} recordings)"
+    for seed, img in replays:
+        ref = _traced(scene, integ, seed)
+        assert np.isfinite(img).all()
+        assert np.array_equal(img, ref), f"seed {seed}: replay differs from the traced frame"
+    # Different seeds are different data (not the recording's own random numbers).
+    assert not np.array_equal(replays[0][1], replays[1][1])
+
+
+def test_replay_after_the_geometry_moved_sees_the_new_structure():
+    """A mesh moved between frames: the structure is rebuilt outside the frozen function and
+    the next frozen frames show the moved mesh, as a traced frame does."""
+    scene = scenes.load_scene("default", FILM, FILM)
+    integ = _integrator("apit_fast")
+    frames = FrozenFrames(integ)
+    assert _replays(scene, integ, frames, range(1, MAX_FRAMES + 1))
+    before = _traced(scene, integ, 100)
+    params = mi.traverse(scene)
+    key = sorted(k for k in params.keys() if k.endswith("vertex_positions"))[0]
+    v = np.array(params[key]).reshape(-1, 3)
+    params[key] = mi.Float((v + np.array([0.07, 0.05, 0.0], np.float32)).ravel())
+    params.update()
+    builds = integ.backend.builds
+    for seed in (100, 101, 102):
+        img = np.array(frames(scene, seed))
+        ref = _traced(scene, integ, seed)
+        assert np.array_equal(img, ref), f"seed {seed}: frozen frame differs after the move"
+    assert integ.backend.builds == builds + 1
+    assert not np.array_equal(_traced(scene, integ, 100), before)
+
+
+def test_progressive_render_with_freeze_gives_the_traced_image():
+    scene = scenes.load_scene("default", FILM, FILM)
+    integ = _integrator("apit_fast")
+    a = render_progressive(scene, integ, spp=6, seed=3)
+    b = render_progressive(scene, integ, spp=6, seed=3, freeze=True)
+    assert a.recordings == 0 and 1 <= b.recordings <= 6
+    assert np.array_equal(a.image, b.image)
+
+
+def test_jit_state_finds_arrays_and_values_of_nested_objects():
+    class Holder:
+        def __init__(self):
+            self.table = mi.Float([1.0, 2.0])
+            self.nested = {"counts": [mi.UInt32([3, 4]), 7], "centre": np.array([0.5, 1.5])}
+            self.scale = 2.5
+
+    h = Holder()
+    arrays, leaves = jit_state(h)
+    assert [dr.width(a) for a in arrays] == [2, 2]
+    assert 7 in leaves and 2.5 in leaves
+    h.nested["centre"][0] = 0.25
+    assert jit_state(h)[1] != leaves
