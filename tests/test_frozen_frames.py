@@ -18,8 +18,8 @@ from apit_mitsuba.integrator.frozen import FrozenFrames, jit_state
 from apit_mitsuba.integrator.render import render_progressive
 
 FILM = 48
-#: Dr.Jit records some frames again at random (FrozenFrames' docstring): enough frames
-#: that replays happen (at most 6 of 8 recorded in the runs of 2026-12-19).
+#: The first two frames record (FrozenFrames' docstring); a few more give the replays a
+#: margin.
 MAX_FRAMES = 16
 
 
@@ -57,6 +57,30 @@ def test_replayed_frames_equal_traced_frames(backend):
         assert np.array_equal(img, ref), f"seed {seed}: replay differs from the traced frame"
     # Different seeds are different data (not the recording's own random numbers).
     assert not np.array_equal(replays[0][1], replays[1][1])
+    # Nothing changed, so after the first two frames every frame is a replay.
+    for seed in range(50, 56):
+        frames(scene, seed)
+        assert not frames.recorded, f"frame of seed {seed} was recorded again"
+    assert frames.recordings <= 3
+
+
+def test_a_changed_material_is_a_new_plan_and_a_new_recording():
+    """The glass's index of refraction changed through mi.traverse: prepare makes a new plan
+    (an unchanged scene keeps its plan object), the frame is recorded again and shows it."""
+    scene = scenes.load_scene("default", FILM, FILM)
+    integ = _integrator("apit_fast")
+    frames = FrozenFrames(integ)
+    assert integ.prepare(scene) is integ.prepare(scene)
+    assert _replays(scene, integ, frames, range(1, MAX_FRAMES + 1))
+    before = _traced(scene, integ, 200)
+    params = mi.traverse(scene)
+    key = sorted(k for k in params.keys() if k.endswith(".eta"))[0]
+    params[key] = 1.9
+    params.update()
+    img = np.array(frames(scene, 200))
+    assert frames.recorded
+    assert np.array_equal(img, _traced(scene, integ, 200))
+    assert not np.array_equal(img, before)
 
 
 def test_replay_after_the_geometry_moved_sees_the_new_structure():

@@ -86,6 +86,21 @@ def jit_state(obj) -> tuple[tuple, tuple]:
     return tuple(arrays), tuple(leaves)
 
 
+def same_plan(a, b) -> bool:
+    """Whether two kernel plans (or any two objects :func:`jit_state` walks) hold the same
+    Python-level values and arrays of the same types and contents (the plan's tables are a
+    few rows: read on the host)."""
+    (xa, la), (xb, lb) = jit_state(a), jit_state(b)
+    if la != lb or len(xa) != len(xb):
+        return False
+    for u, v in zip(xa, xb):
+        if type(u) is not type(v) or dr.width(u) != dr.width(v):
+            return False
+        if not np.array_equal(np.asarray(u), np.asarray(v)):
+            return False
+    return True
+
+
 class FrozenFrames:
     """``frames(scene, seed, spp=1, sensor=0)``: one frame of ``integrator`` (an
     ``apit_whitted`` instance) on ``scene``, the first call traced and recorded, later ones
@@ -94,10 +109,12 @@ class FrozenFrames:
     ``seed`` is a Python int (a frame's Mitsuba seed); it reaches the kernels as an opaque
     ``UInt32``, so a new seed is new data, not a new recording.
 
-    Dr.Jit 1.5 records some frames again although nothing changed (its log: "dry-running
-    the recording failed"), at random: 0 to 5 of 8 frames of the same script on the
-    Armadillo, 2026-12-19. Such a frame is an ordinary traced frame, with the same image;
-    :attr:`recorded` says whether the last call was one."""
+    The first two calls record (the second makes Dr.Jit's auto-opaque literals opaque, as
+    with Mitsuba's own integrators); later ones replay. A plan made anew each frame with new
+    table arrays made Dr.Jit record again at random (4 to 10 of 16 frames on the built-in
+    scene, 2026-12-19), so :meth:`.WhittedIntegrator.prepare` keeps a plan equal to the
+    last (:func:`same_plan`). A recorded frame is an ordinary traced frame with the same
+    image; :attr:`recorded` says whether the last call was one."""
 
     def __init__(self, integrator):
         self.integrator = integrator

@@ -58,6 +58,7 @@ from apit_mitsuba.intersection.backends import BACKENDS, IntersectionBackend, ma
 from .materials import DELTA, DELTA_TRANSMISSION, gather_weight, has_any
 from .fresnel import FRESNEL_MODES, fresnel_exact, fresnel_schlick  # noqa: F401
 from .wavefront import trace_paths
+from .frozen import same_plan
 from .plan import ScenePlan, UnsupportedSceneError, plan_scene  # noqa: F401
 
 LOOP_MODES = ("symbolic", "evaluated", "wavefront")
@@ -257,11 +258,15 @@ class WhittedIntegrator(metaclass=_AnyVariant):
 
         Raises :class:`UnsupportedSceneError` for what the integrator cannot render.
         :meth:`sample` calls this itself; call it first to time the structure build apart
-        and to get errors before ``mi.render``.
+        and to get errors before ``mi.render``. A plan equal to the last one is not
+        replaced: a frozen frame (:mod:`.frozen`) whose plan arrays were new every frame
+        would be recorded again (Dr.Jit 1.5 did, at random, 2026-12-19).
         """
         scene = self.traced_scene(scene)
-        self.plan = plan_scene(scene, self.max_depth, self.split_depth, self.specialize,
-                               self.fresnel)
+        plan = plan_scene(scene, self.max_depth, self.split_depth, self.specialize,
+                          self.fresnel)
+        if self.plan is None or not same_plan(self.plan, plan):
+            self.plan = plan
         self.backend.prepare(scene, self.plan.parts)
         return self.plan
 
