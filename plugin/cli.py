@@ -182,6 +182,9 @@ def parser() -> argparse.ArgumentParser:
                    help="trace the full kernel (nothing left out)")
     r.add_argument("--no-full-kernel", action="store_true",
                    help="skip measuring the full kernel's size for comparison")
+    r.add_argument("--freeze", action="store_true",
+                   help="record the frame once (dr.freeze) and replay it for every later "
+                        "frame: no Python tracing per frame, the same image")
     r.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     r.add_argument("-o", "--output", default=None,
                    help="OUT.exr (OUT.png, OUT.json beside); default: beside an XML scene, "
@@ -398,7 +401,7 @@ def _render_command(args) -> int:
             compare_full_kernel=not args.no_full_kernel, progress=not args.quiet,
             rr_depth=args.rr_depth, mis=args.mis, tessellate=args.tessellate,
             defines=dict(args.defines), loop=args.loop, sensor=args.sensor,
-            threads=args.threads)
+            threads=args.threads, freeze=args.freeze)
     except KeyboardInterrupt:
         print("apit: interrupted", file=sys.stderr)
         return 130

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
 
+import json
+
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -127,3 +129,31 @@ def test_jit_state_finds_arrays_and_values_of_nested_objects():
     assert 7 in leaves and 2.5 in leaves
     h.nested["centre"][0] = 0.25
     assert jit_state(h)[1] != leaves
+
+
+@pytest.mark.parametrize("loop", ["evaluated", "wavefront"])
+def test_loop_forms_that_decide_on_the_host_are_refused(loop):
+    integ = mi.load_dict({"type": "apit_whitted", "backend": "mitsuba", "loop": loop})
+    with pytest.raises(ValueError, match=f"loop='{loop}' cannot be frozen"):
+        FrozenFrames(integ)
+
+
+def test_cli_freeze_writes_the_traced_image(tmp_path):
+    """``apit render default --freeze``: the same EXR as without, and its JSON says how many
+    recordings the frames took."""
+    from apit_mitsuba.cli import main as cli_main
+    from apit_mitsuba.comparison import images
+
+    outs = {}
+    for flag in ([], ["--freeze"]):
+        out = tmp_path / ("frozen" if flag else "traced") / "img.exr"
+        rc = cli_main(["render", "default", "--backend", "apit_fast", "--resolution", "32",
+                       "--film", "40x30", "--spp", "5", "--seed", "2", "-o", str(out),
+                       "--quiet", "--no-full-kernel", *flag])
+        assert rc == 0
+        outs[bool(flag)] = (images.read_image(out),
+                            json.loads(out.with_suffix(".json").read_text()))
+    (a, ia), (b, ib) = outs[False], outs[True]
+    assert not ia["frozen"] and ia["recordings"] == 0
+    assert ib["frozen"] and 1 <= ib["recordings"] <= 3
+    assert np.array_equal(a, b)

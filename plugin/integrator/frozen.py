@@ -117,6 +117,16 @@ class FrozenFrames:
     image; :attr:`recorded` says whether the last call was one."""
 
     def __init__(self, integrator):
+        loop = getattr(integrator, "loop", "symbolic")
+        if loop != "symbolic":
+            # 'wavefront' compacts its rays (dr.compress) between bounces: Dr.Jit records
+            # such a frame again at every call. 'evaluated' loops run until no lane is
+            # active, decided on the host: a replay repeats the recorded iteration count
+            # and gave a different image (the mitsuba backend, built-in scene, 2026-12-19).
+            raise ValueError(
+                f"FrozenFrames: the integrator's loop={loop!r} cannot be frozen (its frame "
+                f"depends on host-side decisions about the rays); use loop='symbolic', the "
+                f"default")
         self.integrator = integrator
 
         def frame(scene, seed, spp, sensor):

@@ -303,7 +303,8 @@ def render_to_files(scene: str, out: str | Path, backend: str | None = None,
                     loaded_scene: mi.Scene | None = None, rr_depth: int | None = None,
                     mis: bool | None = None, tessellate: float | None = None,
                     defines: dict | None = None, loop: str | None = None,
-                    sensor: int = 0, threads: int | None = None) -> dict:
+                    sensor: int = 0, threads: int | None = None,
+                    freeze: bool = False) -> dict:
     """Render and write ``OUT.exr``, ``OUT.png`` and ``OUT.json``; returns the JSON dict
     (plus the image under the key ``"_image"``, not written to the JSON).
 
@@ -314,7 +315,8 @@ def render_to_files(scene: str, out: str | Path, backend: str | None = None,
     analytic shapes into meshes first (:mod:`apit_mitsuba.intersection.tessellate`);
     ``sensor`` is the index of the scene's sensor to render (``-s``); ``threads`` the
     number of Dr.Jit CPU threads while the structure is built and the frames render
-    (``-t``; :func:`dr_threads`). The scene is checked
+    (``-t``; :func:`dr_threads`); ``freeze`` records the frame once and replays it
+    (:mod:`.frozen`; ``--freeze``). The scene is checked
     (:func:`.plan.plan_scene`) before anything renders, so an unsupported element is one
     :class:`~.shapes.SceneElementError` naming it. Rays that reached the A-PIT walk's step
     cap are counted (``capped_rays``) and warned about."""
@@ -363,7 +365,7 @@ def render_to_files(scene: str, out: str | Path, backend: str | None = None,
                             specialize, loop=loop, rr_depth=rr_depth, mis=mis)
     with dr_threads(threads):
         return _render_files(sc, integ, scene, out, st, spp_per_frame, seed, sensor, progress,
-                             compare_full_kernel, load_ms, defines, file_settings)
+                             compare_full_kernel, load_ms, defines, file_settings, freeze)
 
 
 class dr_threads:
@@ -390,7 +392,8 @@ class dr_threads:
 
 
 def _render_files(sc, integ, scene, out, st, spp_per_frame, seed, sensor, progress,
-                  compare_full_kernel, load_ms, defines, file_settings) -> dict:
+                  compare_full_kernel, load_ms, defines, file_settings,
+                  freeze: bool = False) -> dict:
     """:func:`render_to_files` after loading: render, write, report."""
     backend, resolution, max_depth, rr_depth = (st["backend"], st["resolution"],
                                                 st["max_depth"], st["rr_depth"])
@@ -412,7 +415,8 @@ def _render_files(sc, integ, scene, out, st, spp_per_frame, seed, sensor, progre
             bar.update(1)
 
         res = render_progressive(sc, integ, spp, spp_per_frame, seed,
-                                 progress=step if bar else None, sensor=sensor)
+                                 progress=step if bar else None, sensor=sensor,
+                                 freeze=freeze)
     finally:
         if bar is not None:
             bar.close()
@@ -443,6 +447,7 @@ def _render_files(sc, integ, scene, out, st, spp_per_frame, seed, sensor, progre
         "sensor": int(sensor),
         "from_file_integrator": {k: v for k, v in file_settings.items()},
         "capped_rays": res.capped,
+        "frozen": bool(freeze), "recordings": res.recordings,
         "fresnel": fresnel,
         "split_depth": int(split_depth),
         "specialize": bool(specialize),
