@@ -96,7 +96,83 @@ def measure(scene, scene_name, backend, resolution, variant):
         "kernel_cache": res.kernel.cache, "triangles": st.get("triangles"),
         "structure": {k: st[k] for k in STAT_KEYS if k in st},
     }
+    if backend in FROZEN:
+        rec.update(frozen_frames(scene, integ))
     return rec, res.image
+
+
+#: The backends whose frames are also timed frozen (recorded once by ``dr.freeze`` and
+#: replayed: no Python tracing per frame), as ``apit render --freeze`` renders them.
+FROZEN = ("mitsuba", "apit_fast")
+
+
+def frozen_frames(scene, integ) -> dict:
+    """``--frames`` replayed frames of ``integ`` after 2 recording calls (the second makes
+    Dr.Jit's auto-opaque literals opaque): their wall times (a frame recorded again is
+    counted, not timed as a replay)."""
+    from apit_mitsuba.integrator.frozen import FrozenFrames
+
+    frames = FrozenFrames(integ)
+    seed = 5000
+    for _ in range(2):
+        dr.eval(frames(scene, seed))
+        dr.sync_thread()
+        seed += 1
+    times, again = [], 0
+    for _ in range(ARGS.frames):
+        t0 = time.perf_counter()
+        dr.eval(frames(scene, seed))
+        dr.sync_thread()
+        seed += 1
+        if frames.recorded:
+            again += 1
+        else:
+            times.append((time.perf_counter() - t0) * 1e3)
+    out = {"frozen_recorded_again": again, "frozen_recordings": frames.recordings}
+    if times:
+        out.update(frozen_ms_median=statistics.median(times), frozen_ms_min=min(times),
+                   frozen_ms_max=max(times), frozen_frame_ms=times)
+    return out
+
+
+def frozen_table(recs, title: str) -> list:
+    """Frozen frames beside traced ones, for the backends of :data:`FROZEN` present."""
+    if not any("frozen_ms_median" in r for r in recs):
+        return []
+    mit = {r["scene"]: r for r in recs if r["backend"] == REFERENCE}
+    lines = [f"### {title}", "",
+             "The same frames recorded once by `dr.freeze` and replayed "
+             "(`apit_mitsuba.integrator.frozen.FrozenFrames`, `apit render --freeze`): no Python "
+             "tracing per frame, the same image bit for bit (`tests/test_frozen_frames.py`). "
+             "Per cell, after the traced frames of the table above: 2 recording calls, then the "
+             "timed replays; median (min-max). Ratios are of medians from the same run.", "",
+             "| scene | N | mitsuba traced ms | mitsuba frozen ms | A-PIT fast traced ms | "
+             "A-PIT fast frozen ms | A-PIT fast / mitsuba traced | A-PIT fast / mitsuba "
+             "frozen | recorded again |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+
+    def fz(r):
+        if r is None or "frozen_ms_median" not in r:
+            return "not measured"
+        return f"{r['frozen_ms_median']:.0f} ({r['frozen_ms_min']:.0f}-{r['frozen_ms_max']:.0f})"
+
+    for s in scenes_in(recs):
+        m = mit.get(s)
+        for n in resolutions_in(recs):
+            f = _cell(recs, s, "apit_fast", n)
+            if f is None:
+                continue
+            rt = (f"{f['ms_per_frame_median'] / m['ms_per_frame_median']:.2f}x"
+                  if m else "not measured")
+            rf = (f"{f['frozen_ms_median'] / m['frozen_ms_median']:.2f}x"
+                  if m and "frozen_ms_median" in m and "frozen_ms_median" in f
+                  else "not measured")
+            again = f"{f.get('frozen_recorded_again', '-')} / {m.get('frozen_recorded_again', '-') if m else '-'}"
+            lines.append(f"| {TITLES.get(s, s)} | {n} | {_ms(m)} | {fz(m)} | {_ms(f)} | {fz(f)} "
+                         f"| {rt} | {rf} | {again} |")
+    lines += ["", "Recorded again: frozen frames of A-PIT fast / mitsuba that Dr.Jit recorded "
+              "anew instead of replaying (not timed as replays).", ""]
+    return lines
 
 
 def main():
@@ -373,6 +449,7 @@ def write_markdown(out: Path):
             lines += [f"## {name}", "", f"Machine: {machine_line(m)}. Timed frames per cell: "
                       f"{', '.join(map(str, frames))}.", ""]
             lines += table(recs, f"{name}: ms per frame")
+            lines += frozen_table(recs, f"{name}: frozen frames")
         else:
             lines += [f"## {name}", "", f"Not measured: no `{path}.json` yet. "
                       + ("Run `bash experiments/gpu_study.sh` on a machine with an NVIDIA GPU."
