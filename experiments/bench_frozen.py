@@ -10,7 +10,8 @@ frame with its own seed, synchronised with ``dr.sync_thread()``. Before the roun
 form renders ``--warmup`` untimed frames (the first compiles; a frozen frame records on its
 first two calls). Per cell: the median of the traced frames' wall times and of their
 kernels' execution time (Dr.Jit's kernel history: wall minus kernels is tracing, code
-generation and launch), the median of the replayed frames (frames that recorded again are
+generation and launch; Python's cycle collector runs before every timed frame, untimed),
+the median of the replayed frames (frames that recorded again are
 counted apart, never timed as replays), and whether a replayed frame equals the traced
 frame of the same seed bit for bit. Ratios are against Embree's frame of the same form in
 the same run. ``reports/bench_frozen.json`` (one record per scene, written as measured; a
@@ -22,6 +23,7 @@ Never asserts a timing.
 from __future__ import annotations
 
 import argparse
+import gc
 import statistics
 import sys
 import time
@@ -43,7 +45,10 @@ BACKENDS = ("mitsuba", "apit_fast")
 
 
 def _timed(fn):
-    """``(image, wall ms, kernel execution ms)`` of one frame."""
+    """``(image, wall ms, kernel execution ms)`` of one frame, Python's cycle collector
+    run before it (untimed): a frozen call defers collection (``FrozenFrames``), and the
+    garbage of one form's frame would otherwise be paid by the next frame of the other."""
+    gc.collect()
     dr.sync_thread()
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()

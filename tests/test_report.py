@@ -220,7 +220,7 @@ def test_sections_carry_the_date_they_state_not_the_file_time(tmp_path):
 def test_findings_open_the_report_computed_from_the_records(tmp_path):
     """The report opens with findings computed from the gathered records (numbers worked out
     here by hand): frame time as a multiple of Embree's from table1.json (300 / 50 = 6.00x,
-    100 / 50 = 2.00x), and the relMSE each backend reached at equal time from
+    100 / 50 = 2.00x; frozen frames 60 / 40 = 1.50x), and the relMSE each backend reached at equal time from
     accuracy.json's curves (T = max(min(last times), max(first times)) = max(min(9, 5),
     max(1, 2)) = 5 s: mitsuba's last point within 5 s is 8 spp at 4.8 s, apit's 4 spp at
     5 s), each linked to its section and dated as its record; without records, no
@@ -234,9 +234,11 @@ def test_findings_open_the_report_computed_from_the_records(tmp_path):
     assert build_report(reports)["findings"] == []
     m1, m2 = {"date": "2020-01-02 10:00 UTC"}, {"date": "2020-01-03 11:00 UTC"}
     (reports / "table1.json").write_text(json.dumps([
-        {"scene": "s", "backend": "mitsuba", "ms_per_frame_median": 50.0, "machine": m1},
+        {"scene": "s", "backend": "mitsuba", "ms_per_frame_median": 50.0, "machine": m1,
+         "frozen_ms_median": 40.0},
         {"scene": "s", "backend": "apit", "ms_per_frame_median": 300.0, "machine": m1},
-        {"scene": "s", "backend": "apit_fast", "ms_per_frame_median": 100.0, "machine": m1}]))
+        {"scene": "s", "backend": "apit_fast", "ms_per_frame_median": 100.0, "machine": m1,
+         "frozen_ms_median": 60.0}]))
     pts = lambda spec: [{"spp": n, "time_s": t, "relmse": e} for n, t, e in spec]  # noqa: E731
     (reports / "accuracy.json").write_text(json.dumps([
         {"phase": "curves", "scene": "s", "backend": "mitsuba", "machine": m2,
@@ -246,7 +248,9 @@ def test_findings_open_the_report_computed_from_the_records(tmp_path):
          "points": pts([(1, 2.0, 0.5), (2, 3.5, 0.25), (4, 5.0, 0.125)])}]))
     r = build_report(reports)
     text = "\n".join(r["findings"])
-    assert "`apit` [6.00x](#table1)" in text and "`apit_fast` [2.00x](#table1)" in text
+    assert "`apit` [6.00x](#table1) (300 ms)" in text
+    # frozen frames where both backends have them: 60 / 40 = 1.50x
+    assert "`apit_fast` [2.00x](#table1) (100 ms; frozen frames 1.50x)" in text
     assert "measured 2020-01-02 10:00 UTC" in text and "measured 2020-01-03 11:00 UTC" in text
     assert "equal time (5.0 s" in text
     assert "`mitsuba` relMSE [0.0625](#accuracy) at 8 spp" in text

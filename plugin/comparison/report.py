@@ -210,7 +210,7 @@ def equal_time_errors(curves: dict) -> tuple[float, dict]:
 def findings(reports_dir) -> list[str]:
     """Markdown lines of the report's opening *Findings*, or [] when no record gives any:
     per scene and backend, the frame time against Embree's (the ``mitsuba`` backend;
-    ``table1.json``) and the relMSE reached at equal wall time (``accuracy.json``, curves),
+    ``table1.json``; with frozen frames where both were measured so) and the relMSE reached at equal wall time (``accuracy.json``, curves),
     each figure linked to its section (``#table1``, ``#accuracy``) with its record's date."""
     d = Path(reports_dir)
     lines = []
@@ -226,8 +226,13 @@ def findings(reports_dir) -> list[str]:
             if b == "mitsuba":
                 continue
             x = r["ms_per_frame_median"] / ref["ms_per_frame_median"]
+            frozen = ""
+            if "frozen_ms_median" in r and "frozen_ms_median" in ref:
+                # the same frames recorded once and replayed (dr.freeze), both backends
+                xf = r["frozen_ms_median"] / ref["frozen_ms_median"]
+                frozen = f"; frozen frames {xf:.2f}x"
             parts.append(f"`{b}` [{x:.2f}x]({_anchor('table1.md')}) "
-                         f"({r['ms_per_frame_median']:.0f} ms)")
+                         f"({r['ms_per_frame_median']:.0f} ms{frozen})")
         date = ref.get("machine", {}).get("date", "undated")
         lines.append(f"- **{scene}**, frame time as a multiple of Embree's "
                      f"({ref['ms_per_frame_median']:.0f} ms; measured {date}): "
