@@ -157,3 +157,50 @@ def test_cli_freeze_writes_the_traced_image(tmp_path):
     assert not ia["frozen"] and ia["recordings"] == 0
     assert ib["frozen"] and 1 <= ib["recordings"] <= 3
     assert np.array_equal(a, b)
+
+
+VARIANT_CHECK = r"""
+import json
+import apit_mitsuba, mitsuba as mi, numpy as np
+mi.set_variant("{variant}")
+from apit_mitsuba import scenes
+from apit_mitsuba.integrator.frozen import FrozenFrames
+scene = scenes.load_scene("default", 24, 20)
+integ = mi.load_dict({{"type": "apit_whitted", "backend": "apit_fast", "resolution": 16}})
+out = {{}}
+try:
+    frames = FrozenFrames(integ)
+except ValueError as e:
+    out["refused"] = str(e)
+else:
+    equal, replays = True, 0
+    for seed in range(10, 16):
+        img = np.array(frames(scene, seed))
+        replays += not frames.recorded
+        ref = np.array(mi.render(scene, integrator=integ, seed=seed, spp=1))
+        equal &= bool(np.array_equal(img, ref))
+    out.update(equal=equal, replays=replays)
+print("RESULT", json.dumps(out))
+"""
+
+
+def test_mono_frames_replay_and_spectral_is_refused_by_name():
+    """``llvm_ad_mono`` frames replay bit-equal to traced ones; ``llvm_ad_spectral`` is
+    refused before any recording, naming the variant (Mitsuba 3.9.1's own ``path`` fails
+    to record there), not a crash inside Dr.Jit."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    def run(variant):
+        r = subprocess.run([sys.executable, "-c", VARIANT_CHECK.format(variant=variant)],
+                           capture_output=True, text=True, timeout=600,
+                           cwd=Path(__file__).resolve().parents[1])
+        assert r.returncode == 0, r.stderr[-3000:]
+        line = next(ln for ln in r.stdout.splitlines() if "RESULT " in ln)
+        return json.loads(line[line.index("RESULT ") + len("RESULT "):])
+
+    mono = run("llvm_ad_mono")
+    assert mono.get("equal") is True and mono["replays"] >= 3, mono
+    spectral = run("llvm_ad_spectral")
+    assert "llvm_ad_spectral" in spectral.get("refused", ""), spectral

@@ -117,6 +117,16 @@ class FrozenFrames:
     image; :attr:`recorded` says whether the last call was one."""
 
     def __init__(self, integrator):
+        if mi.is_spectral:
+            # Mitsuba 3.9.1's spectral sampling reads a 95-entry table that no frozen
+            # function gets as an input: its own `path` integrator fails the same way
+            # ("was created before recording was started, but it was not specified as an
+            # input variable", 2026-12-19).
+            raise ValueError(
+                f"FrozenFrames: the spectral variant {mi.variant()!r} cannot be frozen "
+                f"(Mitsuba 3.9.1's spectral tables are not inputs a frozen function sees; "
+                f"its own integrators fail alike); render it traced, or use an RGB or mono "
+                f"variant")
         loop = getattr(integrator, "loop", "symbolic")
         if loop != "symbolic":
             # 'wavefront' compacts its rays (dr.compress) between bounces: Dr.Jit records
