@@ -129,6 +129,12 @@ def test_jit_state_finds_arrays_and_values_of_nested_objects():
     assert 7 in leaves and 2.5 in leaves
     h.nested["centre"][0] = 0.25
     assert jit_state(h)[1] != leaves
+    # A NaN (a statistic of an empty structure) must not make every call's state new: two
+    # NaN objects hash apart in Python.
+    h2 = Holder()
+    h2.nested["centre"][0] = 0.25
+    h.scale, h2.scale = float("nan"), float("nan")
+    assert hash(jit_state(h)[1]) == hash(jit_state(h2)[1])
 
 
 @pytest.mark.parametrize("loop", ["evaluated", "wavefront"])

@@ -50,7 +50,8 @@ def jit_state(obj) -> tuple[tuple, tuple]:
 
     def walk(x, depth):
         if isinstance(x, _LEAVES):
-            leaves.append(x)
+            # (a NaN would hash by identity: a new recording every call)
+            leaves.append("nan" if isinstance(x, float) and x != x else x)
             return
         if id(x) in seen or depth > MAX_DEPTH:
             return
