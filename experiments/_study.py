@@ -67,6 +67,46 @@ def study_backends() -> tuple:
     return tuple(b for b in backends.BACKENDS if b != "bruteforce")
 
 
+def kernel_timed(fn):
+    """``(fn(), wall ms, kernel ms)`` of one call: the wall time of ``fn`` (which should
+    evaluate and synchronise what it times) and the execution time of the JIT kernels it
+    launched, from Dr.Jit's kernel history (on during the call, as it was after)."""
+    import drjit as dr
+
+    was = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    try:
+        t0 = time.perf_counter()
+        out = fn()
+        wall = (time.perf_counter() - t0) * 1e3
+        kernel = sum(h.get("execution_time", 0.0) for h in dr.kernel_history()
+                     if h.get("type") == dr.KernelType.JIT)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, was)
+    return out, wall, kernel
+
+
+def measure_scenes(rec: "Records", names, measure, write, **key) -> None:
+    """The per-scene loop of a resumable study: for each scene name not yet in ``rec``
+    (its other key fields in ``key``), ``rec.add(measure(name))`` and ``write()``; a scene
+    whose data is missing (``SceneDataError``: its mesh) is skipped with the error's
+    message; ``write()`` once more at the end."""
+    from apit_mitsuba.scenes import SceneDataError
+
+    for name in names:
+        if rec.done(scene=name, **key):
+            print(f"{name}: measured already (--fresh to redo)")
+            continue
+        try:
+            rec.add(measure(name))
+        except SceneDataError as e:
+            print(f"skipping {name}: {e}")
+            continue
+        write()
+    write()
+
+
 class Records:
     """A JSON list of result dicts in ``path``, saved after every :meth:`add`.
 

@@ -34,7 +34,8 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from _study import REPORTS, Records, machine, machine_line  # noqa: E402
+from _study import (REPORTS, Records, kernel_timed, machine, machine_line,  # noqa: E402
+                    measure_scenes)
 from apit_mitsuba import scenes  # noqa: E402
 from apit_mitsuba.intersection import backends as B  # noqa: E402
 
@@ -63,18 +64,6 @@ def shadow_rays(scene, cam, light):
     out.maxt = dr.gather(mi.Float, ray.maxt, keep)
     dr.eval(out)
     return out
-
-
-def _kernel_ms(fn) -> tuple[float, float]:
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    dr.kernel_history()
-    t0 = time.perf_counter()
-    fn()
-    wall = (time.perf_counter() - t0) * 1e3
-    k = sum(h.get("execution_time", 0) for h in dr.kernel_history()
-            if h.get("type") == dr.KernelType.JIT)
-    dr.set_flag(dr.JitFlag.KernelHistory, False)
-    return wall, k
 
 
 def measure(name, args) -> dict:
@@ -115,7 +104,7 @@ def measure(name, args) -> dict:
     for _ in range(args.rounds):
         for key, c in calls.items():
             for _ in range(args.calls):
-                w, k = _kernel_ms(c)
+                _, w, k = kernel_timed(c)
                 wall[key].append(w)
                 kern[key].append(k)
     cells = {}
@@ -183,16 +172,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     rec = Records(REPORTS / "bench_centre.json", ("scene", "film", "resolution"), fresh=args.fresh)
     meta = machine(mi.variant())
-    for name in args.scenes:
-        if rec.done(scene=name, film=args.film, resolution=args.resolution):
-            continue
-        try:
-            rec.add(measure(name, args))
-        except scenes.SceneDataError as e:
-            print(f"skipping {name}: {e}")
-            continue
-        (REPORTS / "bench_centre.md").write_text(markdown(rec, meta))
-    (REPORTS / "bench_centre.md").write_text(markdown(rec, meta))
+    measure_scenes(rec, args.scenes, lambda name: measure(name, args),
+                   lambda: (REPORTS / "bench_centre.md").write_text(markdown(rec, meta)),
+                   film=args.film, resolution=args.resolution)
 
 
 if __name__ == "__main__":

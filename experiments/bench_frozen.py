@@ -36,7 +36,8 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from _study import REPORTS, Records, machine, machine_line  # noqa: E402
+from _study import (REPORTS, Records, kernel_timed, machine, machine_line,  # noqa: E402
+                    measure_scenes)
 from apit_mitsuba import scenes  # noqa: E402
 from apit_mitsuba.integrator.frozen import FrozenFrames  # noqa: E402
 
@@ -50,17 +51,14 @@ def _timed(fn):
     garbage of one form's frame would otherwise be paid by the next frame of the other."""
     gc.collect()
     dr.sync_thread()
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    dr.kernel_history()
-    t0 = time.perf_counter()
-    img = fn()
-    dr.eval(img)
-    dr.sync_thread()
-    wall = (time.perf_counter() - t0) * 1e3
-    kern = sum(h.get("execution_time", 0.0) for h in dr.kernel_history()
-               if h.get("type") == dr.KernelType.JIT)
-    dr.set_flag(dr.JitFlag.KernelHistory, False)
-    return img, wall, kern
+
+    def frame():
+        img = fn()
+        dr.eval(img)
+        dr.sync_thread()
+        return img
+
+    return kernel_timed(frame)
 
 
 def measure(name, args) -> dict:
@@ -151,17 +149,9 @@ def main(argv=None):
     rec = Records(REPORTS / "bench_frozen.json", ("scene", "film", "resolution"),
                   fresh=args.fresh)
     meta = machine(mi.variant())
-    for name in args.scenes:
-        if rec.done(scene=name, film=args.film, resolution=args.resolution):
-            print(f"{name}: measured already (--fresh to redo)")
-            continue
-        try:
-            rec.add(measure(name, args))
-        except scenes.SceneDataError as e:
-            print(f"skipping {name}: {e}")
-            continue
-        (REPORTS / "bench_frozen.md").write_text(markdown(rec, meta))
-    (REPORTS / "bench_frozen.md").write_text(markdown(rec, meta))
+    measure_scenes(rec, args.scenes, lambda name: measure(name, args),
+                   lambda: (REPORTS / "bench_frozen.md").write_text(markdown(rec, meta)),
+                   film=args.film, resolution=args.resolution)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
 import apit_drjit  # noqa: E402
-from _study import REPORTS, Records, machine, machine_line  # noqa: E402
+from _study import REPORTS, Records, kernel_timed, machine, machine_line  # noqa: E402
 from apit_drjit.variant import packet_width  # noqa: E402
 from apit_mitsuba import scenes  # noqa: E402
 from apit_mitsuba.intersection import backends as B  # noqa: E402
@@ -56,13 +56,7 @@ def kernel_ms(fn, rounds: int) -> float:
     fn()
     best = float("inf")
     for _ in range(rounds):
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        dr.kernel_history()
-        fn()
-        ms = sum(h.get("execution_time", 0) for h in dr.kernel_history()
-                 if h.get("type") == dr.KernelType.JIT)
-        dr.set_flag(dr.JitFlag.KernelHistory, False)
-        best = min(best, ms)
+        best = min(best, kernel_timed(fn)[2])
     return best
 
 

@@ -32,7 +32,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from _study import REPORTS, Records, machine, machine_line
+from _study import REPORTS, Records, kernel_timed, machine, machine_line
 from bench_queries import meshes_in_boxes
 
 #: Direction of the sun's light (travelling), world units: from above, oblique.
@@ -143,14 +143,9 @@ def measure(mesh, V, F, info, args) -> dict:
     for _ in range(args.rounds):
         for k, c in calls.items():
             for _ in range(args.calls):
-                dr.set_flag(dr.JitFlag.KernelHistory, True)
-                dr.kernel_history()
-                t0 = time.perf_counter()
-                c()
-                runs[k].append((time.perf_counter() - t0) * 1e3)
-                kernel[k].append(sum(h.get("execution_time", 0) for h in dr.kernel_history()
-                                     if h.get("type") == dr.KernelType.JIT))
-                dr.set_flag(dr.JitFlag.KernelHistory, False)
+                _, wall, kern = kernel_timed(c)
+                runs[k].append(wall)
+                kernel[k].append(kern)
     n = int(dr.width(ray.maxt))
     ref = answers["mitsuba"]
     cells = {k: n / statistics.median(v) / 1e3 for k, v in runs.items()}

@@ -35,7 +35,7 @@ import drjit as dr  # noqa: E402
 import mitsuba as mi  # noqa: E402
 import numpy as np  # noqa: E402
 
-from _study import REPORTS, Records, machine, machine_line  # noqa: E402
+from _study import REPORTS, Records, kernel_timed, machine, machine_line  # noqa: E402
 from apit_drjit.accel import FastOptions  # noqa: E402
 from apit_mitsuba import scenes  # noqa: E402
 from apit_mitsuba.intersection import backends as B  # noqa: E402
@@ -82,17 +82,14 @@ class Profiler(B.IntersectionBackend):
         ray, active = mi.Ray3f(ray), mi.Bool(active)
         dr.eval(ray.o, ray.d, ray.maxt, active)
         dr.sync_thread()
-        was = dr.flag(dr.JitFlag.KernelHistory)
-        dr.set_flag(dr.JitFlag.KernelHistory, True)
-        dr.kernel_history()
-        t0 = time.perf_counter()
-        out = fn(ray, active)
-        dr.eval(out.t, out.prim_index, out.shape, out.valid) if query == "closest" else dr.eval(out)
-        dr.sync_thread()
-        ms = (time.perf_counter() - t0) * 1e3
-        kernel_ms = sum(h.get("execution_time", 0.0) for h in dr.kernel_history()
-                        if h.get("type") == dr.KernelType.JIT)
-        dr.set_flag(dr.JitFlag.KernelHistory, was)
+
+        def query_once():
+            out = fn(ray, active)
+            dr.eval(out.t, out.prim_index, out.shape, out.valid) if query == "closest" else dr.eval(out)
+            dr.sync_thread()
+            return out
+
+        out, ms, kernel_ms = kernel_timed(query_once)
         if self.recording:
             self.calls.append((kind, query, int(dr.count(active)[0]), ms, kernel_ms, ray,
                                active, light))
