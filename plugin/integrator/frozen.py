@@ -111,8 +111,10 @@ class FrozenFrames:
     ``UInt32``, so a new seed is new data, not a new recording.
 
     The first two calls record (the second makes Dr.Jit's auto-opaque literals opaque, as
-    with Mitsuba's own integrators); later ones replay. A plan made anew each frame with new
-    table arrays made Dr.Jit record again at random (4 to 10 of 16 frames on the built-in
+    with Mitsuba's own integrators); later ones replay, though Dr.Jit 1.5 may still record
+    one again now and then with this class's state unchanged (seen in one order of the test
+    files, 2026-12-19; the stock Cornell box with ``apit``: its 6th frame). A plan made anew each frame with new
+    table arrays made Dr.Jit record again at random (5 and 10 of 16 frames on the built-in
     scene, 2026-12-19), so :meth:`.WhittedIntegrator.prepare` keeps a plan equal to the
     last (:func:`same_plan`). A recorded frame is an ordinary traced frame with the same
     image; :attr:`recorded` says whether the last call was one."""
