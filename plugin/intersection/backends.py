@@ -407,9 +407,11 @@ class StructureBackend(IntersectionBackend):
         # Embree hit reports it: its index in its mesh, the mesh's index (inside its shape
         # group for an instance), and the registry ids of the mesh that shades the hit and of
         # its instance (0: a top-level mesh). One record of 4 UInt32 per triangle, read by
-        # one packet gather per hit (:meth:`_preliminary`): on 2026-12-19 (Intel Xeon,
-        # AVX-512) the five scattered gathers it replaces cost 3.3-3.5 ms per 512^2 camera
-        # rays, the packet gather about 1 ms (scratch runs, kernel times).
+        # one packet gather per hit (:meth:`_preliminary`) instead of five scattered gathers
+        # from five tables: the same answers; camera rays followed by
+        # ``compute_surface_interaction`` ran at the same speed either way (2026-12-19,
+        # Intel Xeon, AVX-512, 512^2 rays of the default and Armadillo scenes, interleaved
+        # kernel times: 13.37 -> 13.00 and 18.31 -> 18.47 ms).
         shape_id = np.array([registry_id(p.mesh, mi.ShapePtr) for p in parts], np.uint32)
         inst_id = np.array([0 if p.instance is None else registry_id(p.instance, mi.ShapePtr)
                             for p in parts], np.uint32)
