@@ -64,6 +64,12 @@ class FastOptions:
     #: centre) scans that pixel's fragments sorted by depth (:class:`.node_lists.PixelLists`)
     #: instead of walking, and stops as soon as no remaining fragment can be nearer.
     direct: bool = True
+    #: ``march`` (with ``direct``), the direct path's pixel march
+    #: (:func:`.walk_fast.direct_first`): a ray inside its first direct-grid pixel whose
+    #: stretch leaves it scans the lists of the pixels it crosses next, one after the other,
+    #: up to :data:`.walk_fast.MARCH_PIXELS` pixels on the face, and is handed to the walk
+    #: from where the march ends if its answer is not final by then.
+    march: bool = True
     #: Pixels per face side of the direct path's lists: ``direct_factor`` times N, at most
     #: ``DIRECT_MAX_RESOLUTION`` (finer pixels hold fewer triangles, so a camera ray tests
     #: fewer of them; a ray whose stretch does not stay inside one fine pixel walks the tree).

@@ -48,9 +48,13 @@ structure). Before the walk, in a loop of its own, each such ray scans that pixe
 fragments sorted by depth, with the node lists' stop rules: closest hit nearest-first along
 the ray (A when depth grows along it, B when it falls), any hit by the list whose stop rule
 leaves fewer. No other frustum can hold a hit, and every fragment overlapping the ray's
-depth range is examined, so the answer is the walk's. The other rays are walked. (A scan
-of the same kind for the last pixel a walked ray enters was measured and removed: it cost
-the walk's every step more than it saved, 2026-12-18, ``reports/bench_fast.md``.)
+depth range is examined, so the answer is the walk's. Its pixel march (``march``): every
+other ray inside its first pixel scans that pixel's list for its stretch there, then the
+lists of the pixels it enters next across the planes it leaves by, up to
+:data:`MARCH_PIXELS`, and is walked from where its march ends if its answer is not final by
+then (lane refill resumes it there, :func:`_resume`). The other rays are walked. (A scan of
+the same kind for the last pixel a walked ray enters was measured and removed: it cost the
+walk's every step more than it saved, 2026-12-18, ``reports/bench_fast.md``.)
 
 State: the loop carries a :class:`FastState`, built of named parts that the branches take
 and give back whole: a :class:`Place` (where the lane is, :class:`.walk.Position` and the
@@ -348,7 +352,8 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
 
     def walk_state(st):
         """The direct path's rays answered first (:func:`direct_first`), then the initial
-        walk state of every ray (the answered ones inactive, with their answer)."""
+        walk state of every ray (the answered ones inactive, with their answer; the ones
+        its march handed on from where it ended)."""
         if not direct:
             return initial(st)
         taken, scan = direct_first(data, st, any_hit, counters)
@@ -364,27 +369,41 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     if not direct:
         return _refill(data, o, d, tmax, any_hit, counters, int(lanes), initial, make_body)
     # The direct path over every ray (one per lane), then the walk of the others: with lane
-    # refill, or one per lane where too few are left (:data:`REFILL_MIN_RAYS`). Every ray
-    # gets the answer and the counters of the one-ray-per-lane form.
+    # refill, or one per lane where too few are left (:data:`REFILL_MIN_RAYS`), each from
+    # where the direct path's march left it (:func:`_resume`). Every ray gets the answer and
+    # the counters of the one-ray-per-lane form.
     dr.eval(o, d, tmax)
     st = start(data, o, d, tmax, any_hit)
-    s0 = walk_state(st)
+    taken, scan = direct_first(data, st, any_hit, counters)
+    st2 = _after_direct(st, taken, scan)
+    s0 = initial(st2)
+    if counters:
+        s0.counters = _select(taken, scan.counters, s0.counters)
     first = results(s0, counters)
     walking = T.Bool(s0.active)
-    dr.eval(first, walking)
+    handed = taken & scan.handed
+    left = (handed, st2.t_start, st2.best_t, st2.best_prim, st2.best_u, st2.best_v)
+    dr.eval(first, walking, left)
     rest = dr.compress(walking)
     if dr.width(rest):
         o_r, d_r = dr.gather(T.Array3f, o, rest), dr.gather(T.Array3f, d, rest)
         tm_r = dr.gather(T.Float, tmax, rest)
+        left_r = tuple(dr.gather(type(x), x, rest) for x in left)
+        dr.eval(left_r)
         lanes_r = refill_lanes(dr.width(rest))
         if lanes_r is None:
-            st_r = start(data, o_r, d_r, tm_r, any_hit)
+            st_r = _resume(start(data, o_r, d_r, tm_r, any_hit), *left_r)
             (out_r,) = dr.while_loop((initial(st_r),), lambda s: s.active, make_body(st_r))
             sub = results(out_r, counters)
         else:
             sub = _refill(data, o_r, d_r, tm_r, any_hit, counters, min(int(lanes), lanes_r),
-                          initial, make_body)
+                          initial, make_body, left_r)
         for k, v in sub.items():
+            if k in _COUNTER_NAMES:
+                # (the march's own steps, counted in ``first``, then the walk's; both count
+                # the first frustum)
+                v = v + dr.gather(type(v), first[k], rest) - (1 if k == "frusta" else 0)
+                dr.eval(v)
             dr.scatter(first[k], v, rest)
     dr.eval(first)
     return first
@@ -419,8 +438,9 @@ def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
     (face ``f``, the ray in its local coordinates), whether the ray is inside it there by that
     pixel's own planes (and in front of the centre), and the parameter where it leaves it
     (:func:`.walk.frustum_exit`): the stretch ``[t_in, t_leave)`` lies in that pixel. Also
-    the ray's face coordinates ``(u, v)`` at ``t_in`` and the pixel's bounds ``(u0, u1, v0,
-    v1)``."""
+    the ray's face coordinates ``(u, v)`` at ``t_in``, the pixel's bounds ``(u0, u1, v0,
+    v1)`` and ``(i, j, m)``: its column and row on the face and the plane the ray leaves it
+    by (0..3 as in :func:`.cube.pixel_planes`, 4: never)."""
     xs, ys, zs = dr.fma(t_in, xd, x0), dr.fma(t_in, yd, y0), dr.fma(t_in, zd, z0)
     inv_s = dr.rcp(zs)
     us, vs = xs * inv_s, ys * inv_s
@@ -431,8 +451,9 @@ def direct_pixel(nd: int, f, t_in, x0, y0, z0, xd, yd, zd):
     inside = zs > 0
     for value in pixel_planes(xs, ys, zs, u0, u1, v0, v1):
         inside = inside & (value >= 0)
-    t_leave, _ = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
-    return (f * nd + fj) * nd + fi, inside, t_leave, (us, vs), (u0, u1, v0, v1)
+    t_leave, m_leave = frustum_exit(u0, u1, v0, v1, t_in, x0, y0, z0, xd, yd, zd)
+    return (f * nd + fj) * nd + fi, inside, t_leave, (us, vs), (u0, u1, v0, v1), (fi, fj,
+                                                                              m_leave)
 
 
 #: The coverage masks' allowance for float32 rounding of a ray's projected point, in units
@@ -499,7 +520,38 @@ class ScanState(Candidate):
     active: object
     fcur: object
     fend: object
+    #: the pixel march (:func:`direct_first`): the fine pixel's column and row, the stretch
+    #: ``[t_in, t_out)`` of the ray in it and the plane it leaves by, the moves left, the
+    #: lanes handed to the walk at ``t_out``, the list read (B where ``use_b``), and the
+    #: stretch's coverage mask and bypass depth (:func:`stretch_cover`; all bits and -inf
+    #: after a move); ``marching``: the lane marches (else its answer is final when its
+    #: first pixel's list is done)
+    i: object
+    j: object
+    t_in: object
+    t_out: object
+    m: object
+    marching: object
+    moves: object
+    handed: object
+    use_b: object
+    ray_cover: object
+    w_bypass: object
     counters: FastCounters | None = None
+
+
+#: The direct path's pixel march (:func:`direct_first`): the most direct-grid pixels a ray
+#: scans, one after the other, before it is handed to the walk. Measured on 2026-12-19 (Intel
+#: Xeon, AVX-512, 16-lane packets, frozen 512^2 frames at N = 128, max depth 8, interleaved
+#: against no march in one run each, medians of 5-8 replays, scratch runs): 8 pixels made
+#: the default scene's frame 1.04-1.09x faster, the bunny's 1.06x, the Buddha's 1.08x, the
+#: Armadillo's 0.99x; 4 pixels 1.02x (bunny), 16 pixels 1.01x (Buddha). Marching only rays
+#: within 30 or 18 degrees of the radial direction (cosine 0.87 / 0.95) kept none of the
+#: frames' gain (Buddha 0.98x / 1.00x, default 1.00x / 0.97x). What it costs: the boxes'
+#: incoherent rays run 0.83 / 0.75 / 0.69x as fast as without it on the bunny, Armadillo and
+#: Buddha (``reports/bench_fast_ab.md``, ``fast -march``): a long ray scans up to 8 lists
+#: whose fragments in front of it it reads one by one, where the walk leaps empty tiles.
+MARCH_PIXELS = 8
 
 
 def direct_first(data, st: Start, any_hit: bool, counters: bool):
@@ -507,9 +559,21 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     whole remaining stretch lies inside one pixel of the direct grid (a ray from the centre,
     or aimed at it: checked by that pixel's planes at the stretch's start and its exit, as
     in the walk) scans that pixel's depth-sorted list in a loop of its own, whose every
-    iteration reads one fragment and tests it: no tile, tree or pixel steps. Returns
-    ``(taken, scan)``: the rays answered here (their answer is final) and the loop's final
-    :class:`ScanState`. The other rays are untouched; the walk traces them."""
+    iteration reads one fragment and tests it: no tile, tree or pixel steps.
+
+    The pixel march (``FastOptions.march``): every other ray inside its first pixel (one whose line passes
+    close to the centre, not through it: a camera ray from its near-clip origin, a shadow ray
+    to a light's structure, a ray reflected to a mirror image's; and any ray from a surface)
+    scans its first pixel's list for its stretch there, then moves to the neighbour across
+    the plane it leaves that pixel by (the same bound, bit for bit:
+    :func:`.cube.pixel_bounds`) and scans that one from there, and so on, up to
+    :data:`MARCH_PIXELS` pixels. A ray that leaves the face or runs out of moves before its
+    answer is final is handed to the walk at the point where its last scanned pixel ends.
+
+    Returns ``(taken, scan)``: the rays the direct path took and the loop's final
+    :class:`ScanState`; the taken rays but those ``scan.handed`` are answered (their answer
+    is final). The other rays are untouched; the walk traces them, and the handed ones from
+    ``scan.t_out`` on (:func:`_after_direct`)."""
     pl = data.pixel_lists
     nd = pl.resolution
     width = dr.width(st.best_t)
@@ -517,9 +581,15 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     x0, y0, z0 = to_face(st.q0, f)
     xd, yd, zd = to_face(st.d, f)
     t_in = T.Float(st.t_start)
-    fine, inside, t_fine, uv_in, bounds = direct_pixel(nd, f, t_in, x0, y0, z0, xd, yd, zd)
+    fine, inside, t_fine, uv_in, bounds, (fi, fj, m0) = direct_pixel(nd, f, t_in, x0, y0, z0,
+                                                                     xd, yd, zd)
     reach = (t_fine >= st.best_t) | (st.pending_jump & (t_fine >= st.tb0) & (st.tb1 >= st.best_t))
-    taken = st.active & inside & reach
+    # The march: every other ray inside its first pixel (after a centre-ball crossing the
+    # walk's jump handles it).
+    march = st.active & inside & ~reach & ~st.pending_jump
+    if not data.fast.march:
+        march = dr.zeros(T.Bool, width)
+    taken = st.active & inside & (reach | march)
     packed = getattr(data, "packets", None)
     if packed is not None:
         off, cnt, plo, phi = pixel_record(packed, fine, taken)
@@ -541,7 +611,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
             phi = dr.gather(T.Float, data.frags.wmax, pl.b + off, has)
         use_b = (phi - lo) < (hi - plo)
     else:
-        use_b = zd < 0
+        use_b = dr.full(T.Bool, True, width) & (zd < 0)
     base_a, base_b = T.UInt32(pl.a), T.UInt32(pl.b)
     # Crowded pixels only (elsewhere the scan is short, and the masks' own cost was measured
     # to exceed what they save), in a branch that packets without such a ray skip: the
@@ -552,9 +622,12 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
     # Closest hit only: on any-hit rays (shadow rays to a light's structure) the masks and
     # sub-lists ran 0.78-1.07x as fast as without (2026-12-18, the four scenes of
     # bench_centre.py, interleaved scratch runs): a lit ray must read its pixel's fragments
-    # up to the receiver anyway, and an occluded one stops early without them.
-    ray_cover = w_bypass = None
-    if pl.cover is not None and not any_hit:
+    # up to the receiver anyway, and an occluded one stops early without them. The first
+    # pixel of a march only (after a move, every bit).
+    use_cover = pl.cover is not None and not any_hit
+    ray_cover = dr.full(T.UInt32, 0xFFFFFFFF, width)
+    w_bypass = dr.full(T.Float, -INF, width)
+    if use_cover:
         if pl.sub_table is not None and packed is None:
             rank = dr.gather(T.UInt32, pl.crowd, fine, taken)
             crowded = taken & (rank != NONE32)
@@ -576,39 +649,96 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
             return mask, w, off, cnt, base_a, base_b
 
         ray_cover, w_bypass, off, cnt, base_a, base_b = if_(
-            taken & (cnt > SUB_LIST_MIN), crowded_pixel, dr.full(T.UInt32, 0xFFFFFFFF, width),
-            dr.full(T.Float, -INF, width), off, cnt, base_a, base_b)
+            taken & (cnt > SUB_LIST_MIN), crowded_pixel, ray_cover, w_bypass, off, cnt,
+            base_a, base_b)
     b0 = dr.select(use_b, base_b, base_a) + off
     cnt_c = FastCounters.zero(width) if counters else None
     s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt, cand=dr.full(T.UInt32, NONE, width),
                    best_t=T.Float(st.best_t), best_prim=T.UInt32(st.best_prim),
-                   best_u=T.Float(st.best_u), best_v=T.Float(st.best_v), counters=cnt_c)
+                   best_u=T.Float(st.best_u), best_v=T.Float(st.best_v),
+                   i=T.UInt32(fi), j=T.UInt32(fj), t_in=T.Float(t_in), t_out=T.Float(t_fine),
+                   m=T.UInt32(m0), marching=T.Bool(march), moves=dr.select(march, T.UInt32(MARCH_PIXELS - 1),
+                                                   T.UInt32(0)),
+                   handed=dr.zeros(T.Bool, width), use_b=T.Bool(use_b),
+                   ray_cover=T.UInt32(ray_cover), w_bypass=T.Float(w_bypass), counters=cnt_c)
+    pa, pb = T.UInt32(pl.a), T.UInt32(pl.b)
+
+    def move(active, handed, i, j, t_in, t_out, m, moves, fcur, fend, use_b, ray_cover,
+             w_bypass, best_t):
+        """The march's move to the neighbour across plane ``m`` of pixel ``(i, j)`` at
+        ``t_out``; lanes without one on this face, or not inside its other three planes
+        there, are handed to the walk."""
+        ni = dr.select(m == 0, i - 1, dr.select(m == 1, i + 1, i))
+        nj = dr.select(m == 2, j - 1, dr.select(m == 3, j + 1, j))
+        ok = dr.select(m == 0, i > 0, dr.select(m == 1, i < nd - 1,
+                       dr.select(m == 2, j > 0, (m == 3) & (j < nd - 1))))
+        ni, nj = dr.select(ok, ni, i), dr.select(ok, nj, j)
+        t2 = t_out
+        xs, ys, zs = dr.fma(t2, xd, x0), dr.fma(t2, yd, y0), dr.fma(t2, zd, z0)
+        u0, u1 = pixel_bounds(ni, nd)
+        v0, v1 = pixel_bounds(nj, nd)
+        ins = ok & (zs > 0)
+        for k, value in enumerate(pixel_planes(xs, ys, zs, u0, u1, v0, v1)):
+            # (leaving across U_HI enters across the neighbour's U_LO, and so on)
+            ins = ins & ((m == (k ^ 1)) | (value >= 0))
+        t_leave, m_leave = frustum_exit(u0, u1, v0, v1, t2, x0, y0, z0, xd, yd, zd)
+        nfine = (f * nd + nj) * nd + ni
+        if packed is not None:
+            noff, ncnt, nplo, nphi = pixel_record(packed, nfine, ins)
+            ncrowd = (ncnt & CROWDED) != 0
+            ncnt = ncnt & ~T.UInt32(CROWDED)
+            nphi = dr.select(ncrowd, INF, nphi)
+        else:
+            noff = dr.gather(T.UInt32, pl.offset, nfine, ins)
+            ncnt = dr.gather(T.UInt32, pl.count, nfine, ins)
+            if any_hit:
+                nhas = ins & (ncnt > 0)
+                nplo = dr.gather(T.Float, data.frags.wmin, pa + noff, nhas)
+                nphi = dr.gather(T.Float, data.frags.wmax, pb + noff, nhas)
+        if any_hit:
+            lo2, hi2 = depth_interval(data, t2, t_leave, best_t, z0, zd)
+            nuse_b = (nphi - lo2) < (hi2 - nplo)
+        else:
+            nuse_b = use_b
+        nb0 = dr.select(nuse_b, pb, pa) + noff
+        # (a lane handed on keeps ``t_out``: the walk starts there)
+        return (ins, handed | ~ins, ni, nj, dr.select(ins, t2, t_in),
+                dr.select(ins, t_leave, t2), m_leave, moves - 1, nb0, nb0 + ncnt,
+                nuse_b, dr.full(T.UInt32, 0xFFFFFFFF, dr.width(ins)),
+                dr.full(T.Float, -INF, dr.width(ins)), best_t)
 
     def body(s: ScanState):
         if counters:
             s.counters.iterations = s.counters.iterations + dr.select(s.active, 1, 0)
             s.counters.direct_steps = s.counters.direct_steps + dr.select(s.active, 1, 0)
-        if any_hit:
-            # best_t changes only on the hit that ends the lane: the range of the start.
-            lo_s, hi_s = lo, hi
-        else:
-            lo_s, hi_s = depth_interval(data, t_in, t_fine, s.best_t, z0, zd)
+        lo_s, hi_s = depth_interval(data, s.t_in, s.t_out, s.best_t, z0, zd)
         has = s.active & (s.fcur < s.fend)
-        if ray_cover is not None:
+        if use_cover:
             wlo, whi, ftri, fcov = _fragment_cover(data, s.fcur, has)
         else:
             wlo, whi, ftri = _fragment(data, s.fcur, has)
-        stop = has & dr.select(use_b, whi < lo_s, wlo > hi_s)
+        stop = has & dr.select(s.use_b, whi < lo_s, wlo > hi_s)
         overlap = has & ~stop & (wlo <= hi_s) & (whi >= lo_s)
-        if ray_cover is not None:
-            overlap = overlap & (((fcov & ray_cover) != 0) | (wlo < w_bypass))
+        if use_cover:
+            overlap = overlap & (((fcov & s.ray_cover) != 0) | (wlo < s.w_bypass))
         s.cand = dr.select(overlap, ftri(overlap), s.cand)
         s.fcur = dr.select(stop, s.fend, dr.select(has, s.fcur + 1, s.fcur))
         if counters:
             s.counters.fragments = s.counters.fragments + dr.select(has, 1, 0)
             s.counters.tests = s.counters.tests + dr.select(overlap, 1, 0)
         s = examine_candidate(data, st.rs, s, any_hit)
-        s.active = s.active & (s.fcur < s.fend)
+        # The pixel's list is done: the answer is final where it lies in the scanned stretch
+        # (any hit: a lane that hit is inactive already); else the march moves on, or the
+        # lane goes to the walk.
+        done = s.active & (s.fcur >= s.fend)
+        more = done & s.marching & (s.best_t > s.t_out)
+        go = more & (s.moves > 0)
+        s.handed = s.handed | (more & ~go)
+        s.active = (s.active & ~done) | go
+        (s.active, s.handed, s.i, s.j, s.t_in, s.t_out, s.m, s.moves, s.fcur, s.fend, s.use_b,
+         s.ray_cover, s.w_bypass, _) = if_(
+            go, move, s.active, s.handed, s.i, s.j, s.t_in, s.t_out, s.m, s.moves, s.fcur,
+            s.fend, s.use_b, s.ray_cover, s.w_bypass, s.best_t)
         return (s,)
 
     (scan,) = dr.while_loop((s0,), lambda s: s.active, body, label="apit fast direct path")
@@ -617,12 +747,31 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
 
 def _after_direct(st: Start, taken, scan: ScanState) -> Start:
     """``st`` with the rays the direct path answered finished (inactive, their answer as
-    the best hit), for the walk of the others."""
-    return Start(st.q0, st.d, st.valid, st.rs, st.active & ~taken,
+    the best hit), and the rays it handed on starting where their march ended
+    (``scan.t_out``) with their best hit so far, for the walk of the others."""
+    handed = taken & scan.handed
+    t_h = dr.select(handed, scan.t_out, st.t_start)
+    return Start(st.q0, st.d, st.valid, st.rs, (st.active & ~taken) | handed,
                  dr.select(taken, scan.best_t, st.best_t),
                  dr.select(taken, scan.best_prim, st.best_prim),
                  dr.select(taken, scan.best_u, st.best_u), dr.select(taken, scan.best_v, st.best_v),
-                 st.t_c, st.perp, st.tb0, st.tb1, st.pending_jump, st.q_start, st.t_start)
+                 st.t_c, st.perp, st.tb0, st.tb1, st.pending_jump,
+                 dr.select(handed, dr.fma(st.d, t_h, st.q0), st.q_start), t_h)
+
+
+#: The names of the walk's counters (:class:`FastCounters`).
+_COUNTER_NAMES = frozenset(f.name for f in fields(FastCounters))
+
+
+def _resume(st: Start, handed, t_start, best_t, best_prim, best_u, best_v) -> Start:
+    """``st`` (rays the direct path left to the walk, started again by :func:`.walk.start`)
+    as :func:`_after_direct` gave them to the one-ray-per-lane walk: active, with the best hit
+    so far, the ones the march ``handed`` on starting at ``t_start`` (where it ended); the
+    others keep their own start."""
+    return Start(st.q0, st.d, st.valid, st.rs, dr.full(T.Bool, True, dr.width(best_t)),
+                 best_t, best_prim, best_u, best_v, st.t_c, st.perp, st.tb0, st.tb1,
+                 st.pending_jump, dr.select(handed, dr.fma(st.d, t_start, st.q0), st.q_start),
+                 dr.select(handed, t_start, st.t_start))
 
 
 @dataclass
@@ -647,7 +796,8 @@ def _select(mask, new, old):
     return dr.select(mask, new, old)
 
 
-def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial, make_body):
+def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial, make_body,
+            left=None):
     """The walk with ray refill: ``lanes`` lanes, each taking the next ray of a shared queue
     (``dr.scatter_inc`` on a counter) whenever its ray is done, in one symbolic loop.
 
@@ -658,7 +808,8 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
     end before the next packet of its block, so the first packet of each work block drains
     the queue with full lanes and the others find it empty (:func:`refill_lanes`). Every
     ray is traced by the same state machine from the same initial state, so the answers are
-    those of the one-ray-per-lane walk.
+    those of the one-ray-per-lane walk. ``left``: per ray, where the direct path's march
+    left it (``(handed, t_start, best_t, best_prim, best_u, best_v)``, :func:`_resume`).
     """
     dr.eval(o, d, tmax)
     rays = dr.width(o)
@@ -709,6 +860,8 @@ def _refill(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int, initial
             d_n = dr.gather(T.Array3f, d, ray, got)
             tm_n = dr.gather(T.Float, tmax, ray, got)
             st_n = start(data, o_n, d_n, tm_n, any_hit)
+            if left is not None:
+                st_n = _resume(st_n, *(dr.gather(type(x), x, ray, got) for x in left))
             return _select(got, initial(st_n), s), _select(got, carried(st_n), c), ray, alive
 
         s, c, ray, alive = dr.if_stmt(args=(s, c, ray, alive), cond=done,

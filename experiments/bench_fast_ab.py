@@ -11,7 +11,8 @@ times, its ratio against Embree (``mitsuba``) taken in the same rounds.
 
 Variants: ``mitsuba`` (Embree), ``fast`` (as shipped), ``fast -packets`` (one gather per
 value instead of the packed records, :mod:`apit_drjit.packets`), ``fast -direct`` (every
-ray walked, no direct path), ``fast direct x4`` and ``fast direct x1`` (the direct grid at
+ray walked, no direct path), ``fast -march`` (the direct path without its pixel march:
+a ray whose stretch leaves its first pixel is walked from its start), ``fast direct x4`` and ``fast direct x1`` (the direct grid at
 4 and 1 times N instead of 2), ``fast -sub`` (no sub-cell lists in crowded direct-grid
 pixels), ``fast -cover`` (no coverage masks either, :func:`apit_drjit.cover.cover_mask`),
 and ``fast -order`` (triangle records in the caller's order, not Morton order,
@@ -43,6 +44,7 @@ VARIANTS = {  # name -> FastOptions arguments (None: Mitsuba's Embree)
     "fast": {},
     "fast -packets": dict(packets=False),
     "fast -direct": dict(direct=False),
+    "fast -march": dict(march=False),
     "fast direct x4": dict(direct_factor=4),
     "fast direct x1": dict(direct_factor=1),
     "fast -sub": dict(sub_lists=False),

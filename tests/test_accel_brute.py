@@ -18,10 +18,10 @@ from apit_ref import brute, meshes, raysets
 from _accel_harness import N_RAYS, SEED, LastBuild, check_intersect, check_occluded
 
 METHODS = ["pit", "abuffer", "fast", "fast_noskip", "fast_nolists", "fast_nopackets",
-           "fast_refill"]
+           "fast_nomarch", "fast_refill"]
 #: build() arguments of each tested method ("fast_noskip" / "fast_nolists" /
-#: "fast_nopackets": the fast method with one of its ideas off, each of which must be exact
-#: alone; without packed records its hits are mapped back from its spatial order by a gather
+#: "fast_nopackets" / "fast_nomarch": the fast method with one of its ideas off, each of which
+#: must be exact alone; without packed records its hits are mapped back from its spatial order by a gather
 #: of its own; "fast_refill": the fast method queried with lane refill,
 #: ``Accel.intersect(..., refill=True)``).
 BUILD_ARGS = {"pit": {"method": "pit"}, "abuffer": {"method": "abuffer"},
@@ -29,6 +29,7 @@ BUILD_ARGS = {"pit": {"method": "pit"}, "abuffer": {"method": "abuffer"},
               "fast_noskip": {"method": "fast", "fast": FastOptions(skip=False)},
               "fast_nolists": {"method": "fast", "fast": FastOptions(sorted_lists=False)},
               "fast_nopackets": {"method": "fast", "fast": FastOptions(packets=False)},
+              "fast_nomarch": {"method": "fast", "fast": FastOptions(march=False)},
               "fast_refill": {"method": "fast"}}
 
 

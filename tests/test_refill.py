@@ -84,6 +84,25 @@ def test_refill_closest_hit_matches_brute_force(name):
 
 
 @pytest.mark.parametrize("name", SCENES)
+def test_refill_counters_match_the_plain_walk(name):
+    """With counters, the refilled walk counts what the one-ray-per-lane form counts, ray by
+    ray: the direct path's own steps (its pixel march included) and then the walk's, from
+    where the march handed the ray on. The rays must include marched rays handed to the walk
+    (else this would not test the hand-over)."""
+    scene, accel = _built(name)
+    o, d = _rays(scene)
+    plain = accel.intersect(o, d, counters=True)
+    refilled = accel.intersect(o, d, counters=True, refill=True)
+    _same(refilled, plain, name)
+    for k, v in plain.counters.items():
+        np.testing.assert_array_equal(np.asarray(refilled.counters[k]), np.asarray(v),
+                                      err_msg=f"{name}: counter {k} differs")
+    c = plain.counters
+    handed = (np.asarray(c["direct_steps"]) > 0) & (np.asarray(c["tree_steps"]) > 0)
+    assert handed.sum() > 100, "the test needs rays the march handed to the walk"
+
+
+@pytest.mark.parametrize("name", SCENES)
 def test_refill_any_hit_matches_brute_force(name):
     """Any hit with refill on 4,000 rays, each with a tmax well before or after the brute
     force's hit: its answer, ray by ray (none left to rounding: tmax is 4 tolerances away),
