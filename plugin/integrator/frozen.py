@@ -3,8 +3,8 @@ replayed.
 
 A frame of a Dr.Jit renderer costs its kernels *and* the Python tracing that builds them
 (on the paper's Armadillo, 512^2, N = 128, an Intel Xeon with AVX-512: 48 of ``apit_fast``'s
-120 ms per frame against 11 of Embree's 67 ms, ``reports/bench_frozen.md``, 2026-12-19
-19:20 UTC). An accumulative renderer draws many frames of one scene, so it can record the
+120 ms per frame against 11 of Embree's 67 ms, ``reports/bench_frozen.md``'s run of
+2026-12-19 19:20 UTC). An accumulative renderer draws many frames of one scene, so it can record the
 frame once and replay its kernels (:func:`drjit.freeze`), as Mitsuba's own integrators can.
 
 What a replay must not miss (Dr.Jit's "implicit inputs" pitfall): the structure's arrays
