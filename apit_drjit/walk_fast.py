@@ -353,18 +353,20 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     def walk_state(st):
         """The direct path's rays answered first (:func:`direct_first`), then the initial
         walk state of every ray (the answered ones inactive, with their answer; the ones
-        its march handed on from where it ended)."""
+        its march handed on from where it ended): ``(s0, st2, handed)``, that state, the
+        :class:`.walk.Start` it was made from and the rays the march handed on."""
         if not direct:
-            return initial(st)
+            return initial(st), st, dr.zeros(T.Bool, dr.width(st.best_t))
         taken, scan = direct_first(data, st, any_hit, counters)
-        s0 = initial(_after_direct(st, taken, scan))
+        st2 = _after_direct(st, taken, scan)
+        s0 = initial(st2)
         if counters:
             s0.counters = _select(taken, scan.counters, s0.counters)
-        return s0
+        return s0, st2, taken & scan.handed
 
     if lanes is None:
         st = start(data, o, d, tmax, any_hit)
-        (out,) = dr.while_loop((walk_state(st),), lambda s: s.active, make_body(st))
+        (out,) = dr.while_loop((walk_state(st)[0],), lambda s: s.active, make_body(st))
         return results(out, counters)
     if not direct:
         return _refill(data, o, d, tmax, any_hit, counters, int(lanes), initial, make_body)
@@ -374,14 +376,9 @@ def query_fast(data, o, d, tmax, any_hit: bool, counters: bool, lanes: int | Non
     # the counters of the one-ray-per-lane form.
     dr.eval(o, d, tmax)
     st = start(data, o, d, tmax, any_hit)
-    taken, scan = direct_first(data, st, any_hit, counters)
-    st2 = _after_direct(st, taken, scan)
-    s0 = initial(st2)
-    if counters:
-        s0.counters = _select(taken, scan.counters, s0.counters)
+    s0, st2, handed = walk_state(st)
     first = results(s0, counters)
     walking = T.Bool(s0.active)
-    handed = taken & scan.handed
     left = (handed, st2.t_start, st2.best_t, st2.best_prim, st2.best_u, st2.best_v)
     dr.eval(first, walking, left)
     rest = dr.compress(walking)
@@ -554,6 +551,39 @@ class ScanState(Candidate):
 MARCH_PIXELS = 8
 
 
+def _pixel_list(data, pixel, mask, lo, hi, zd, any_hit: bool):
+    """Where the direct path's scan of the direct-grid pixel ``pixel`` starts, for the lanes
+    ``mask`` whose depth range there is ``[lo, hi]`` (``zd``: the depth's rate along the
+    ray): ``(off, cnt, use_b, plo, crowded, rank)``, the list's offset and length, whether
+    list B is read (closest hit: where depth falls along the ray, so that the scan runs
+    nearest first; any hit: the list whose stop rule leaves fewer fragments, A examining
+    wmin <= hi and B wmax >= lo, from the pixel's first entries of A and B), list A's first
+    wmin (with packed records or for any hit; else None), and, with packed records and
+    sub-cell lists, the crowded lanes and their pixel's rank (else None)."""
+    pl = data.pixel_lists
+    packed = getattr(data, "packets", None)
+    plo = phi = crowded = rank = None
+    if packed is not None:
+        off, cnt, plo, phi = pixel_record(packed, pixel, mask)
+        if pl.sub_table is not None:
+            # a crowded pixel's record holds its rank where list B's first wmax would be
+            crowded = mask & ((cnt & CROWDED) != 0)
+            rank, cnt = dr.reinterpret_array(T.UInt32, phi), cnt & ~T.UInt32(CROWDED)
+            phi = dr.select(crowded, INF, phi)
+    else:
+        off = dr.gather(T.UInt32, pl.offset, pixel, mask)
+        cnt = dr.gather(T.UInt32, pl.count, pixel, mask)
+        if any_hit:
+            has = mask & (cnt > 0)
+            plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, has)
+            phi = dr.gather(T.Float, data.frags.wmax, pl.b + off, has)
+    if any_hit:
+        use_b = (phi - lo) < (hi - plo)
+    else:
+        use_b = dr.full(T.Bool, True, dr.width(off)) & (zd < 0)
+    return off, cnt, use_b, plo, crowded, rank
+
+
 def direct_first(data, st: Start, any_hit: bool, counters: bool):
     """The direct path before any walk (issue 15's centre rays): each ray of ``st`` whose
     whole remaining stretch lies inside one pixel of the direct grid (a ray from the centre,
@@ -591,27 +621,8 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         march = dr.zeros(T.Bool, width)
     taken = st.active & inside & (reach | march)
     packed = getattr(data, "packets", None)
-    if packed is not None:
-        off, cnt, plo, phi = pixel_record(packed, fine, taken)
-    else:
-        off = dr.gather(T.UInt32, pl.offset, fine, taken)
-        cnt = dr.gather(T.UInt32, pl.count, fine, taken)
     lo, hi = depth_interval(data, t_in, t_fine, st.best_t, z0, zd)
-    if packed is not None and pl.sub_table is not None:
-        # a crowded pixel's record holds its rank where list B's first wmax would be
-        crowded = taken & ((cnt & CROWDED) != 0)
-        rank, cnt = dr.reinterpret_array(T.UInt32, phi), cnt & ~T.UInt32(CROWDED)
-        phi = dr.select(crowded, INF, phi)
-    if any_hit:
-        # The list whose stop rule leaves fewer fragments (A examines wmin <= hi, B wmax >=
-        # lo), from the pixel's depth range: the first entries of A and of B.
-        if packed is None:
-            has = taken & (cnt > 0)
-            plo = dr.gather(T.Float, data.frags.wmin, pl.a + off, has)
-            phi = dr.gather(T.Float, data.frags.wmax, pl.b + off, has)
-        use_b = (phi - lo) < (hi - plo)
-    else:
-        use_b = dr.full(T.Bool, True, width) & (zd < 0)
+    off, cnt, use_b, plo, crowded, rank = _pixel_list(data, fine, taken, lo, hi, zd, any_hit)
     base_a, base_b = T.UInt32(pl.a), T.UInt32(pl.b)
     # Crowded pixels only (elsewhere the scan is short, and the masks' own cost was measured
     # to exceed what they save), in a branch that packets without such a ray skip: the
@@ -683,23 +694,8 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
             ins = ins & ((m == (k ^ 1)) | (value >= 0))
         t_leave, m_leave = frustum_exit(u0, u1, v0, v1, t2, x0, y0, z0, xd, yd, zd)
         nfine = (f * nd + nj) * nd + ni
-        if packed is not None:
-            noff, ncnt, nplo, nphi = pixel_record(packed, nfine, ins)
-            ncrowd = (ncnt & CROWDED) != 0
-            ncnt = ncnt & ~T.UInt32(CROWDED)
-            nphi = dr.select(ncrowd, INF, nphi)
-        else:
-            noff = dr.gather(T.UInt32, pl.offset, nfine, ins)
-            ncnt = dr.gather(T.UInt32, pl.count, nfine, ins)
-            if any_hit:
-                nhas = ins & (ncnt > 0)
-                nplo = dr.gather(T.Float, data.frags.wmin, pa + noff, nhas)
-                nphi = dr.gather(T.Float, data.frags.wmax, pb + noff, nhas)
-        if any_hit:
-            lo2, hi2 = depth_interval(data, t2, t_leave, best_t, z0, zd)
-            nuse_b = (nphi - lo2) < (hi2 - nplo)
-        else:
-            nuse_b = use_b
+        lo2, hi2 = depth_interval(data, t2, t_leave, best_t, z0, zd)
+        noff, ncnt, nuse_b, *_ = _pixel_list(data, nfine, ins, lo2, hi2, zd, any_hit)
         nb0 = dr.select(nuse_b, pb, pa) + noff
         # (a lane handed on keeps ``t_out``: the walk starts there)
         return (ins, handed | ~ins, ni, nj, dr.select(ins, t2, t_in),

@@ -100,6 +100,9 @@ def test_refill_counters_match_the_plain_walk(name):
     c = plain.counters
     handed = (np.asarray(c["direct_steps"]) > 0) & (np.asarray(c["tree_steps"]) > 0)
     assert handed.sum() > 100, "the test needs rays the march handed to the walk"
+    walked = np.asarray(c["iterations"]) > np.asarray(c["direct_steps"])
+    assert walked.sum() >= walk_fast.REFILL_MIN_RAYS, (
+        "the test needs enough walked rays for the refill loop itself to run")
 
 
 @pytest.mark.parametrize("name", SCENES)
