@@ -11,7 +11,8 @@ structures and the mirror-image structures, each against an independent referenc
   ``occluded(..., light=emitter)``, against Mitsuba's own ``scene.ray_test``: every
   differing ray a classified tie or graze, none unexplained.
 - ``apit_fast``'s structure around the observer's image in a planar mirror: the mirror's
-  reflections of camera rays, routed to it, against ``scene.ray_intersect_preliminary``.
+  reflections of camera rays, routed to it, against ``scene.ray_intersect_preliminary``;
+  one per plane of a mirror mesh that Mitsuba merged from two walls, none for a curved one.
 """
 import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
 
@@ -166,7 +167,55 @@ def test_mirror_image_structure_answers_reflections_like_embree():
     be = backends.make_backend("apit_fast", resolution=16)
     be.prepare(scene)
     assert len(be.stats.get("mirror_images", [])) >= 1
-    si = _surface_points(scene, 16384, 11)
+    _check_reflections(scene, be, 16384, 11)
+
+
+def _merged_mirrors_scene():
+    """Two facing mirror walls sharing one BSDF (which Mitsuba's loader merges into one
+    mesh), a diffuse floor and back wall, the camera between the mirrors."""
+    T = mi.ScalarTransform4f
+    wall = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.6, 0.6, 0.6]}}
+    return mi.load_dict({
+        "type": "scene",
+        "mirror": {"type": "conductor", "id": "mirror"},
+        "left": {"type": "rectangle", "bsdf": {"type": "ref", "id": "mirror"},
+                 "to_world": T().translate([-1, 0, -1]).rotate([0, 1, 0], 90)},
+        "right": {"type": "rectangle", "bsdf": {"type": "ref", "id": "mirror"},
+                  "to_world": T().translate([1, 0, -1]).rotate([0, 1, 0], -90)},
+        "floor": {"type": "rectangle", "bsdf": wall,
+                  "to_world": T().translate([0, -1, -1]).rotate([1, 0, 0], -90).scale(2)},
+        "back": {"type": "rectangle", "bsdf": wall,
+                 "to_world": T().translate([0, 0, -2]).scale(2)},
+        "sensor": {"type": "perspective", "fov": 60,
+                   "to_world": T().look_at(origin=[0.3, 0.1, 0.5], target=[0.3, 0.1, -1],
+                                           up=[0, 1, 0])},
+    })
+
+
+def test_each_plane_of_a_merged_mirror_mesh_gets_its_image_structure():
+    """Mirrors that share a BSDF reach the backend as one mesh (Mitsuba's loader merges
+    them): each of its planes still gets the structure around the observer's image in it
+    (checked against the images computed here from the walls' placement), the reflections
+    off each wall are routed to that wall's image and answered as Embree answers them."""
+    scene = _merged_mirrors_scene()
+    mirror_meshes = [s for s in scene.shapes()
+                     if mi.has_flag(s.bsdf().flags(), mi.BSDFFlags.DeltaReflection)]
+    assert len(mirror_meshes) == 1 and mirror_meshes[0].face_count() == 4, \
+        "the test needs Mitsuba to merge the two mirror walls into one mesh"
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    c = np.asarray(backends.sensor_position(scene), np.float64)
+    want = sorted([(-2.0 - c[0], c[1], c[2]), (2.0 - c[0], c[1], c[2])])
+    got = sorted(tuple(m["position"]) for m in be.stats["mirror_images"])
+    assert np.allclose(got, want, atol=1e-5), (got, want)
+    _check_reflections(scene, be, 16384, 5, per_image=True)
+
+
+def _check_reflections(scene, be, n_rays, seed, per_image=False):
+    """Camera rays' reflections off the scene's mirrors: routed to the mirror images'
+    structures (each image's own reflections to it with ``per_image``) and answered as
+    Embree's ``ray_intersect_preliminary`` answers them, every difference classified."""
+    si = _surface_points(scene, n_rays, seed)
     bsdf = si.bsdf()
     mirror = si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.DeltaReflection) & \
         ~mi.has_flag(bsdf.flags(), mi.BSDFFlags.DeltaTransmission)
@@ -174,15 +223,27 @@ def test_mirror_image_structure_answers_reflections_like_embree():
     ray = si.spawn_ray(si.to_world(wo))
     n = int(np.count_nonzero(np.array(mirror)))
     assert n > 200, "the test needs reflections"
-    image = be._mirrors[0][0]
     routed = be._routed(ray.o, ray.d, dr.select(mirror, ray.maxt, 0.0), lambda a, tm: tm)
-    assert int(np.count_nonzero(np.array(routed[0][0]) & np.array(mirror))) > 0.9 * n
+    to_image = np.zeros(dr.width(ray.o), bool)
+    for mine, _ in routed[:-1]:
+        to_image |= np.array(mine)
+    assert int(np.count_nonzero(to_image & np.array(mirror))) > 0.9 * n
+    if per_image:
+        p = np.array(si.p, np.float64).reshape(3, -1).T
+        c = np.asarray(backends.sensor_position(scene), np.float64)
+        for (mine, _), (image, *_rest) in zip(routed[:-1], be._mirrors):
+            # The reflections off the wall on the image's side of the observer.
+            wall = np.array(mirror) & (np.sign(p[:, 0] - c[0]) == np.sign(image[0] - c[0]))
+            assert wall.sum() > 100
+            assert np.count_nonzero(np.array(mine) & wall) > 0.9 * wall.sum()
     ref = scene.ray_intersect_preliminary(ray, active=mirror)
     got = be.intersect(scene, ray, mirror)
     act = np.array(mirror, bool)
-    same = (np.array(ref.valid) == np.array(got.valid)) & \
-        (np.array(ref.prim_index) == np.array(got.prim_index)) & \
-        (np.array(ref.shape_index) == np.array(got.shape_index))
+    valid = np.array(ref.valid)
+    # (a miss's primitive and shape are whatever the backend left there)
+    same = (valid == np.array(got.valid)) & (~valid | (
+        (np.array(ref.prim_index) == np.array(got.prim_index)) &
+        (np.array(ref.shape_index) == np.array(got.shape_index))))
     o = np.array(ray.o, np.float32).reshape(3, -1).T
     dd = np.array(ray.d, np.float32).reshape(3, -1).T
     batch = agreement.RayBatch("closest", o[act], dd[act],
@@ -192,3 +253,19 @@ def test_mirror_image_structure_answers_reflections_like_embree():
     assert r["differ"] == np.count_nonzero(~same[act])
     bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
     assert not bad, f"unexplained differences {bad}"
+
+
+def test_mirror_planes_of_a_curved_mirror_are_none():
+    """A tessellated mirror sphere has no plane worth a structure (each facet holds far less
+    than :data:`backends.MIRROR_MIN_SHARE` of its area), and its search is bounded."""
+    from apit_mitsuba.intersection.tessellate import tessellate_scene
+    scene = tessellate_scene(mi.load_dict({
+        "type": "scene", "ball": {"type": "sphere", "bsdf": {"type": "conductor"}},
+        "sensor": {"type": "perspective",
+                   "to_world": mi.ScalarTransform4f().translate([0, 0, 4])}}), 1e-3)
+    be = backends.make_backend("apit_fast", resolution=8)
+    be.prepare(scene)
+    tris = backends.scene_triangles(scene, None)
+    assert len(tris["faces"]) > 100
+    assert all(backends.mirror_planes(p, tris, k) == [] for k, p in enumerate(tris["parts"]))
+    assert "mirror_images" not in be.stats

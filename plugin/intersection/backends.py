@@ -210,30 +210,57 @@ def light_toward(emitter: mi.Emitter, scene: mi.Scene) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
-def mirror_plane(part, tris, index: int, rel: float = 1e-6):
-    """``(unit normal, offset)`` of the plane ``n . p = offset`` holding every triangle of the
-    top-level part ``index`` when its BSDF reflects only, through delta lobes (a mirror), else
-    None."""
+def mirror_planes(part, tris, index: int, rel: float = 1e-6,
+                  min_share: float = None, tries: int = None) -> list:
+    """The planes of the top-level part ``index`` that hold a mirror: ``[(unit normal,
+    offset, area)]`` of the planes ``n . p = offset``, largest area first, when the part's
+    BSDF reflects only, through delta lobes; else ``[]``.
+
+    One part can hold several mirrors: Mitsuba's loader merges the meshes that share a BSDF
+    into one (the paper bunny's two mirror walls are one mesh with an empty id). A plane is
+    seeded by the part's largest triangle not yet placed and takes every triangle whose three
+    corners lie on it (within ``rel`` of the part's size or its distance from the origin);
+    at most ``tries`` (:data:`MIRROR_TRIES`) planes are tried per part, so a tessellated
+    curved mirror costs a bounded search, and a plane is kept only when it holds at least
+    ``min_share`` (:data:`MIRROR_MIN_SHARE`) of the part's area (a facet of a curved mirror
+    is not worth a structure). Degenerate triangles belong to no plane."""
     from apit_mitsuba.integrator.materials import DELTA_TRANSMISSION
+    min_share = MIRROR_MIN_SHARE if min_share is None else float(min_share)
+    tries = MIRROR_TRIES if tries is None else int(tries)
     if part.instance is not None:
-        return None
+        return []
     bsdf = part.mesh.bsdf()
     flags = int(bsdf.flags()) if bsdf is not None else 0
     BF = mi.BSDFFlags
     if not flags & int(BF.DeltaReflection) or flags & (int(BF.Smooth) | DELTA_TRANSMISSION):
-        return None
+        return []
     f = tris["faces"][tris["prim_part"] == index]
     v = tris["vertices"].astype(np.float64)
     p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    normals = np.cross(p1 - p0, p2 - p0)
-    k = int(np.argmax(np.linalg.norm(normals, axis=1)))
-    n = normals[k] / np.linalg.norm(normals[k])
-    offset = float(n @ p0[k])
+    cross = np.cross(p1 - p0, p2 - p0)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    total = float(area.sum())
+    if not len(f) or total <= 0.0:
+        return []
     pts = v[np.unique(f)]
     size = float(np.ptp(pts, axis=0).max()) or 1.0
-    if np.abs(pts @ n - offset).max() > rel * max(size, float(np.abs(pts).max())):
-        return None
-    return n, offset
+    tol = rel * max(size, float(np.abs(pts).max()))
+    left = area > 0.0
+    planes = []
+    for _ in range(tries):
+        if not left.any():
+            break
+        k = int(np.argmax(np.where(left, area, -1.0)))
+        n = cross[k] / np.linalg.norm(cross[k])
+        offset = float(n @ p0[k])
+        on = left & (np.abs(p0 @ n - offset) <= tol) & (np.abs(p1 @ n - offset) <= tol) & \
+            (np.abs(p2 @ n - offset) <= tol)
+        on[k] = True
+        left &= ~on
+        share = float(area[on].sum())
+        if share >= min_share * total:
+            planes.append((n, offset, share))
+    return sorted(planes, key=lambda q: (-q[2], tuple(q[0]), q[1]))
 
 
 def _light_structure(entries, light):
@@ -348,9 +375,10 @@ class StructureBackend(IntersectionBackend):
                  light_build_fn: Callable | None = None):
         self.name = name
         #: Build a structure around the observer's mirror image in each planar mirror (a
-        #: mesh whose BSDF only reflects, deltas only, all of it in one plane): the first
-        #: reflection of a camera ray in it passes through that point, so it takes the direct
-        #: path there. Closest-hit rays are routed to it by their line (see :meth:`intersect`).
+        #: plane of a mesh whose BSDF only reflects, deltas only: :func:`mirror_planes`, at
+        #: most :data:`MAX_MIRROR_IMAGES`): the first reflection of a camera ray in it
+        #: passes through that point, so it takes the direct path there. Closest-hit rays
+        #: are routed to it by their line (see :meth:`intersect`).
         self.mirror_centres = bool(mirror_centres)
         self._mirrors = []  # [(centre, accel, build_ms, centre as opaque Point3f)]
         #: Pixels per cube-face side of the structures centred on the scene's delta-position
@@ -490,12 +518,22 @@ class StructureBackend(IntersectionBackend):
         if not self.mirror_centres:
             return
         c = np.asarray(center, np.float64)
-        for k, part in enumerate(tris["parts"]):
-            plane = mirror_plane(part, tris, k)
-            if plane is None:
-                continue
-            n, offset = plane
+        scale = max(float(np.abs(tris["vertices"]).max(initial=0.0)), float(np.abs(c).max()), 1.0)
+        found = [q for k in range(len(tris["parts"]))
+                 for q in mirror_planes(tris["parts"][k], tris, k)]
+        # The largest first, ties by the plane itself: never by the scene's shape order,
+        # which varies between processes.
+        found.sort(key=lambda q: (-q[2], tuple(q[0]), q[1]))
+        images = []
+        for n, offset, _ in found:
             image = c - 2.0 * (float(n @ c) - offset) * n
+            # Two mirrors in one plane share the image; an observer on the plane is its own.
+            if np.linalg.norm(image - c) <= 1e-6 * scale or any(
+                    np.linalg.norm(image - im) <= 1e-6 * scale for im in images):
+                continue
+            if len(images) == MAX_MIRROR_IMAGES:
+                break
+            images.append(image)
             t0 = time.perf_counter()
             accel = self._build_fn(tris["vertices"], tris["faces"], image, self.resolution)
             dr.eval()
@@ -752,6 +790,13 @@ def _bruteforce_build(vertices, faces, center, resolution):
 #: mirror, so its line misses the image by ~5e-5 rad (Armadillo scene); routing decides the
 #: cost only, never the answer.
 ROUTE_SIN2 = 1e-6
+#: At most this many mirror-image structures per scene (the mirror planes of largest area):
+#: each is a whole structure (its build time and memory), built once per observer position.
+MAX_MIRROR_IMAGES = 4
+#: A plane of a mirror mesh gets a structure only when it holds at least this share of the
+#: mesh's area (:func:`mirror_planes`), and at most this many planes are tried per mesh.
+MIRROR_MIN_SHARE = 0.1
+MIRROR_TRIES = 16
 #: ``apit_fast``'s light-centred structures: pixels per cube-face side.
 LIGHT_RESOLUTION = 128
 #: ``apit_fast``'s light-centred structures answer shadow rays (any hit) only, and the
