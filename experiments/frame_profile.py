@@ -72,8 +72,8 @@ class Profiler(B.IntersectionBackend):
     def evaluated_queries(self, value):
         self.inner.evaluated_queries = value
 
-    def prepare(self, scene, parts=None):
-        self.inner.prepare(scene, parts)
+    def prepare(self, scene, parts=None, sensor=None):
+        self.inner.prepare(scene, parts, sensor)
 
     def _bounce(self) -> int:
         return len(getattr(self.integ, "wavefront_sizes", [None])) - 1

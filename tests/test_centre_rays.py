@@ -211,7 +211,7 @@ def test_each_plane_of_a_merged_mirror_mesh_gets_its_image_structure():
     _check_reflections(scene, be, 16384, 5, per_image=True)
 
 
-def _check_reflections(scene, be, n_rays, seed, per_image=False):
+def _check_reflections(scene, be, n_rays, seed, per_image=False, routed_share=0.9):
     """Camera rays' reflections off the scene's mirrors: routed to the mirror images'
     structures (each image's own reflections to it with ``per_image``) and answered as
     Embree's ``ray_intersect_preliminary`` answers them, every difference classified."""
@@ -227,7 +227,7 @@ def _check_reflections(scene, be, n_rays, seed, per_image=False):
     to_image = np.zeros(dr.width(ray.o), bool)
     for mine, _ in routed[:-1]:
         to_image |= np.array(mine)
-    assert int(np.count_nonzero(to_image & np.array(mirror))) > 0.9 * n
+    assert int(np.count_nonzero(to_image & np.array(mirror))) >= routed_share * n
     if per_image:
         p = np.array(si.p, np.float64).reshape(3, -1).T
         c = np.asarray(backends.sensor_position(scene), np.float64)
@@ -269,3 +269,87 @@ def test_mirror_planes_of_a_curved_mirror_are_none():
     assert len(tris["faces"]) > 100
     assert all(backends.mirror_planes(p, tris, k) == [] for k, p in enumerate(tris["parts"]))
     assert "mirror_images" not in be.stats
+
+
+def _check_shadow_rays(scene, be, lights, n_rays=4096, seed=7):
+    """Shadow rays as the integrator makes them (``spawn_ray_to`` each light from surface
+    points), through ``be.occluded(..., light)``: Embree's ``ray_test`` answers, every
+    difference classified, none unexplained."""
+    si = _surface_points(scene, n_rays, seed)
+    for light in lights:
+        ds, _ = light.sample_direction(si, mi.Point2f(0.5, 0.5), si.is_valid())
+        ray = si.spawn_ray_to(ds.p)
+        active = si.is_valid()
+        ref = np.array(scene.ray_test(ray, active))
+        got = np.array(be.occluded(scene, ray, active, light))
+        o = np.array(ray.o, np.float32).reshape(3, -1).T
+        dd = np.array(ray.d, np.float32).reshape(3, -1).T
+        t = np.array(ray.maxt, np.float32)
+        act = np.array(active, bool)
+        batch = agreement.RayBatch("shadow", o[act], dd[act], t[act].copy(),
+                                   np.arange(int(act.sum())), light)
+        r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
+        assert r["differ"] == np.count_nonzero((ref != got)[act])
+        bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
+        assert not bad, f"{light.class_name()}: unexplained differences {bad}"
+
+
+def _many_lights_scene(n_lights):
+    """The built-in diffuse room lit by ``n_lights`` point lights instead of one."""
+    d = scenes.scene_dict("diffuse", 16)
+    d.pop("light")
+    rng = np.random.default_rng(3)
+    for k in range(n_lights):
+        d[f"light_{k}"] = {"type": "point", "position": [float(x) for x in rng.uniform(-0.7, 0.7, 3)],
+                           "intensity": {"type": "rgb", "value": [0.3, 0.3, 0.3]}}
+    return mi.load_dict(d)
+
+
+def test_lights_beyond_the_cap_get_no_structure_and_the_same_answers():
+    """More point lights than :data:`backends.MAX_LIGHT_STRUCTURES`: that many get a
+    structure (the first by position), the others are listed as left out, and the shadow
+    rays to every light (those through the observer's structure too) answer as Embree's."""
+    cap = backends.MAX_LIGHT_STRUCTURES
+    scene = _many_lights_scene(cap + 2)
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    lights = [e for e in scene.emitters() if e.class_name() == "PointLight"]
+    assert len(lights) == cap + 2
+    built = sorted(tuple(x["position"]) for x in be.stats["lights"])
+    every = sorted(tuple(float(x) for x in backends.light_position(e)) for e in lights)
+    assert len(built) == cap and np.allclose(built, every[:cap])
+    skipped = be.stats["skipped_structures"]
+    assert [s["kind"] for s in skipped] == ["light", "light"]
+    assert all("MAX_LIGHT_STRUCTURES" in s["reason"] for s in skipped)
+    assert sum(be._for_light(e) is be._accel for e in lights) == 2
+    _check_shadow_rays(scene, be, lights, n_rays=2048)
+
+
+def test_extra_structures_that_would_pass_the_memory_budget_are_left_out():
+    """With ``max_bytes`` a little above what the observer's structure needs, the light and
+    mirror-image structures that would pass it are left out, each with the budget named;
+    all that is built stays within it; shadow rays and mirror reflections answer as
+    Embree's."""
+    scene = _lit_scene()
+    full = backends.make_backend("apit_fast", resolution=16)
+    full.prepare(scene)
+    extras = len(full.stats["lights"]) + len(full.stats["mirror_images"])
+    assert extras >= 3
+    for factor in (1.2, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0):
+        be = backends.make_backend("apit_fast", resolution=16)
+        be.max_bytes = int(full.stats["bytes"] * factor)
+        try:
+            be.prepare(scene)
+            break
+        except apit_drjit.accel.BudgetError:
+            continue      # the observer's own build needs more than that (its peak)
+    st = be.stats
+    skipped = st.get("skipped_structures", [])
+    assert skipped and all("max_bytes" in s["reason"] for s in skipped)
+    built = st.get("lights", []) + st.get("mirror_images", [])
+    assert len(built) + len(skipped) == extras
+    assert st["bytes"] + sum(x["bytes"] for x in built) <= be.max_bytes
+    lights = [e for e in scene.emitters()
+              if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition)]
+    _check_shadow_rays(scene, be, lights, n_rays=2048)
+    _check_reflections(scene, be, 16384, 11, routed_share=0.0)

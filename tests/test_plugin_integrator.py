@@ -372,3 +372,40 @@ def test_builtin_scene_names_and_missing_mesh_message(monkeypatch, tmp_path):
     monkeypatch.setenv(scenes.DATA_DIR_ENV, str(tmp_path))
     with pytest.raises(scenes.SceneDataError, match="APIT_DATA_DIR"):
         scenes.scene_dict("bunny")
+
+
+def _camera(origin, target, size=32):
+    return {"type": "perspective", "fov": 55,
+            "to_world": mi.ScalarTransform4f().look_at(origin=origin, target=target,
+                                                       up=[0, 1, 0]),
+            "film": {"type": "hdrfilm", "width": size, "height": size,
+                     "rfilter": {"type": "box"}}}
+
+
+def test_structures_centre_on_the_sensor_the_frame_is_rendered_through():
+    """``mi.render(scene, sensor=...)``: in a scene with two sensors each frame's
+    ``apit_fast`` structure is centred on the sensor rendered through (given as an index or
+    as the object), where its camera rays start, and so is it for a sensor that is not the
+    scene's own, in a scene without one (which could not be rendered before); every image
+    is the ``mitsuba`` backend's."""
+    d = scenes.scene_dict("diffuse", 32)
+    d.pop("sensor")
+    where = {"cam_a": [0.2, 0.1, 0.8], "cam_b": [-0.5, 0.3, 0.6]}
+    two = mi.load_dict({**d, "cam_a": _camera(where["cam_a"], [0, 0, -1]),
+                        "cam_b": _camera(where["cam_b"], [0.2, -0.4, -1])})
+    bare = mi.load_dict(d)
+    outside = mi.load_dict(_camera(where["cam_b"], [-0.3, -0.5, -1]))
+    ids = [s.id() for s in two.sensors()]
+    assert sorted(ids) == ["cam_a", "cam_b"]
+    integ = mi.load_dict({"type": "apit_whitted", "backend": "apit_fast", "resolution": 16})
+    ref_integ = mi.load_dict({"type": "apit_whitted", "backend": "mitsuba"})
+    cases = [(two, 0, where[ids[0]]), (two, 1, where[ids[1]]),
+             (two, two.sensors()[0], where[ids[0]]), (bare, outside, where["cam_b"])]
+    for scene, sensor, centre in cases:
+        img = np.array(mi.render(scene, integrator=integ, sensor=sensor, spp=2, seed=3))
+        ref = np.array(mi.render(scene, integrator=ref_integ, sensor=sensor, spp=2, seed=3))
+        assert np.allclose(integ.backend.stats["center"], centre, atol=1e-6), (sensor, centre)
+        cmp = image_metrics.compare_images(img, ref, perceptual=False)
+        assert cmp["differing_fraction"] <= MAX_DIFFERING_FRACTION, cmp
+    with pytest.raises(backends.BackendError, match="sensor index 2 is out of range"):
+        integ.prepare(two, 2)

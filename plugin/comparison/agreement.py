@@ -47,8 +47,8 @@ class RecordingBackend(backends.IntersectionBackend):
         self.inner, self.calls = inner, []
         self.name = inner.name
 
-    def prepare(self, scene, parts=None):
-        self.inner.prepare(scene, parts)
+    def prepare(self, scene, parts=None, sensor=None):
+        self.inner.prepare(scene, parts, sensor)
 
     def _keep(self, kind, ray, active, light=None):
         ray, active = mi.Ray3f(ray), mi.Bool(active)

@@ -159,7 +159,7 @@ class FrozenFrames:
         return self._frame.n_recordings
 
     def __call__(self, scene: mi.Scene, seed: int, spp: int = 1, sensor: int = 0):
-        self.integrator.prepare(scene)
+        self.integrator.prepare(scene, int(sensor))
         seed = dr.opaque(mi.UInt32, int(seed) & 0xFFFFFFFF)
         # Python's cycle collector must not run inside the recording: freeing an evaluated
         # array there (earlier frames' garbage) defers the free to a host function, which

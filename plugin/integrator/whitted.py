@@ -113,7 +113,8 @@ class WhittedIntegrator(metaclass=_AnyVariant):
        - A-Buffer pixels per cube-face side (ignored by ``mitsuba``). (Default: 128)
      * - center
        - |point|
-       - Centre of the A-PIT cube. (Default: the position of the scene's first sensor)
+       - Centre of the A-PIT cube. (Default: the position of the sensor the frame is
+         rendered through, ``mi.render``'s ``sensor``: the scene's first by default)
      * - max_depth
        - |int|
        - Longest path in segments, counting the final shadow or emitter segment, as in
@@ -245,6 +246,7 @@ class WhittedIntegrator(metaclass=_AnyVariant):
                 f"{mi.variant()!r}: set APIT_VARIANT={jit} before importing apit_mitsuba, "
                 f"or use backend 'mitsuba'")
         self._proxy = None      # (scene, tessellated copy) when tessellate > 0
+        self._sensor = None     # the sensor of the frame being rendered (see render)
         self.backend: IntersectionBackend = make_backend(
             self.backend_name, resolution=self.resolution, center=self.center)
         # The wavefront form queries evaluated rays outside any symbolic loop.
@@ -253,8 +255,19 @@ class WhittedIntegrator(metaclass=_AnyVariant):
 
     # --- Preparation (Python, before tracing) --------------------------------------------
 
-    def prepare(self, scene: mi.Scene) -> ScenePlan:
-        """Plan the kernel for ``scene`` and build (or reuse) the backend's structure.
+    def render(self, scene: mi.Scene, sensor=0, seed=0, spp=0, develop=True,
+               evaluate=True):
+        """Mitsuba's own ``SamplingIntegrator.render``, told first which sensor the frame is
+        rendered through (an index into ``scene.sensors()`` or a sensor object, which
+        ``mi.render`` passes): the structures are centred on it (the default ``center``),
+        also when it is not the scene's own."""
+        self._sensor = sensor
+        return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
+
+    def prepare(self, scene: mi.Scene, sensor=None) -> ScenePlan:
+        """Plan the kernel for ``scene`` and build (or reuse) the backend's structure, centred
+        (by default) on ``sensor`` (an index into ``scene.sensors()`` or a sensor object;
+        None: the one :meth:`render` was last given, else the scene's first).
 
         Raises :class:`UnsupportedSceneError` for what the integrator cannot render.
         :meth:`sample` calls this itself; call it first to time the structure build apart
@@ -267,7 +280,9 @@ class WhittedIntegrator(metaclass=_AnyVariant):
                           self.fresnel)
         if self.plan is None or not same_plan(self.plan, plan):
             self.plan = plan
-        self.backend.prepare(scene, self.plan.parts)
+        if sensor is None:
+            sensor = self._sensor
+        self.backend.prepare(scene, self.plan.parts, sensor)
         return self.plan
 
     def traced_scene(self, scene: mi.Scene) -> mi.Scene:

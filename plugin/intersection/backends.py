@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import time
 from typing import Callable
 
@@ -54,10 +55,12 @@ class IntersectionBackend:
     #: Name used by :func:`make_backend`, the CLI and reports.
     name = "abstract"
 
-    def prepare(self, scene: mi.Scene, parts: list | None = None) -> None:
+    def prepare(self, scene: mi.Scene, parts: list | None = None, sensor=None) -> None:
         """Build (or rebuild, when the scene's geometry changed) the backend's structure
         from ``parts`` (:func:`.shapes.scene_parts`, which the integrator has already
-        computed; default: computed here)."""
+        computed; default: computed here). ``sensor``: the sensor the frame is rendered
+        through (an object or an index into ``scene.sensors()``; None: the scene's first),
+        whose position is a structure's default centre."""
 
     #: Closest-hit rays since the last reset that stopped at a step cap (0 without a cap).
     capped = 0
@@ -182,12 +185,22 @@ def _part_key(part, v, f) -> tuple:
     return (h.hexdigest(), str(part.mesh.id()), inst, part.shape_index)
 
 
-def sensor_position(scene: mi.Scene, sensor: int = 0) -> np.ndarray:
-    """World-space position of the scene's sensor (the default A-PIT cube centre)."""
+def sensor_position(scene: mi.Scene, sensor=0) -> np.ndarray:
+    """World-space position of a sensor (the default A-PIT cube centre): ``sensor`` is an
+    index into ``scene.sensors()`` or a sensor object, which need not belong to the scene
+    (``mi.render(scene, sensor=camera)`` renders a scene through any sensor)."""
+    if not isinstance(sensor, (int, np.integer)):
+        p = sensor.world_transform() @ mi.Point3f(0.0, 0.0, 0.0)
+        return np.array(p, dtype=np.float64).reshape(-1)[:3]
     sensors = scene.sensors()
     if not sensors:
-        raise BackendError("the scene has no sensor, so the A-PIT centre must be given")
-    p = sensors[sensor].world_transform() @ mi.Point3f(0.0, 0.0, 0.0)
+        raise BackendError("the scene has no sensor, so the A-PIT centre must be given "
+                           "(the integrator's center, or render with mi.render(scene, "
+                           "sensor=...))")
+    if not 0 <= int(sensor) < len(sensors):
+        raise BackendError(f"sensor index {int(sensor)} is out of range: the scene has "
+                           f"{len(sensors)} sensor(s)")
+    p = sensors[int(sensor)].world_transform() @ mi.Point3f(0.0, 0.0, 0.0)
     return np.array(p, dtype=np.float64).reshape(-1)[:3]
 
 
@@ -314,17 +327,36 @@ def geometry_key(scene: mi.Scene) -> tuple:
 def _core_build(method: str, fast_options: dict | None = None, **options) -> Callable:
     """``build_fn`` of :class:`StructureBackend` for ``apit_drjit.build(..., method,
     **options)``; ``fast_options``: ``FastOptions`` arguments (``method="fast"``)."""
-    def build(vertices, faces, center, resolution):
+    def build(vertices, faces, center, resolution, max_bytes=None):
         import apit_drjit
         from apit_drjit.accel import FastOptions
 
         kw = dict(options)
         if fast_options is not None:
             kw["fast"] = FastOptions(**fast_options)
+        if max_bytes is not None:
+            kw["max_bytes"] = int(max_bytes)
         return apit_drjit.build(vertices, faces, center, resolution=resolution, method=method,
                                 **kw)
 
     return build
+
+
+def _build_within(build_fn, vertices, faces, center, resolution, max_bytes):
+    """``build_fn(vertices, faces, center, resolution)``, given ``max_bytes`` as well when it
+    takes that keyword (:func:`_core_build`'s do; a caller's own may not)."""
+    try:
+        takes = "max_bytes" in inspect.signature(build_fn).parameters
+    except (TypeError, ValueError):
+        takes = False
+    if takes:
+        return build_fn(vertices, faces, center, resolution, max_bytes=max_bytes)
+    return build_fn(vertices, faces, center, resolution)
+
+
+def _bytes_of(accel) -> int:
+    """The bytes a structure reports (its ``stats["bytes"]``; 0 when it reports none)."""
+    return int((getattr(accel, "stats", None) or {}).get("bytes", 0))
 
 
 #: The "structure" of a scene without triangles (an environment map alone): no build, every
@@ -397,6 +429,13 @@ class StructureBackend(IntersectionBackend):
                                     else int(parallel_resolution))
         self._parallel = []  # [(emitter, toward, ParallelAccel, build_ms)]
         self._build_fn = build_fn
+        #: Bytes that all of this backend's structures together may take (default
+        #: :func:`apit_drjit.accel.default_max_bytes`): the observer's gets all of it; each
+        #: light's, directional light's and mirror image's only what is left, and is left out
+        #: (its rays traced in the observer's structure, as exact) when it would not fit or
+        #: when :data:`MAX_LIGHT_STRUCTURES` / :data:`MAX_MIRROR_IMAGES` are reached.
+        self.max_bytes = None
+        self._skipped = []  # [{"kind", "at", "reason"}] of the extra structures left out
         self.resolution = int(resolution)
         self.center = None if center is None else np.asarray(center, np.float64).reshape(3)
         self._accel = None
@@ -407,22 +446,24 @@ class StructureBackend(IntersectionBackend):
 
     # --- Build --------------------------------------------------------------------
 
-    def prepare(self, scene, parts: list | None = None):
+    def prepare(self, scene, parts: list | None = None, sensor=None):
         """Build the structure from ``parts`` (default: :func:`.shapes.scene_parts`), or keep
-        the one built for the same geometry and centre."""
-        # The default centre is the sensor: a camera that moved gets a structure around its
-        # new position (the old one would still be exact, only slower).
-        key = (id(scene), geometry_key(scene),
-               tuple(self.center) if self.center is not None
-               else tuple(float(x) for x in sensor_position(scene)),
+        the one built for the same geometry and centre (see
+        :meth:`IntersectionBackend.prepare` for ``sensor``)."""
+        # The default centre is the sensor the frame is rendered through: a camera that
+        # moved, or another sensor, gets a structure around its position (the old one would
+        # still be exact, only slower).
+        center = (self.center if self.center is not None
+                  else sensor_position(scene, 0 if sensor is None else sensor))
+        key = (id(scene), geometry_key(scene), tuple(float(x) for x in center),
                self._light_key(scene))
         if self._accel is not None and key == self._key:
             return
         tris = scene_triangles(scene, parts)
-        center = self.center if self.center is not None else sensor_position(scene)
         t0 = time.perf_counter()
         if len(tris["faces"]):
-            accel = self._build_fn(tris["vertices"], tris["faces"], center, self.resolution)
+            accel = _build_within(self._build_fn, tris["vertices"], tris["faces"], center,
+                                  self.resolution, self._total_budget())
         else:
             accel = _NO_GEOMETRY
         dr.eval()
@@ -456,6 +497,7 @@ class StructureBackend(IntersectionBackend):
         self._instances = sum(p.instance is not None for p in parts)
         self._center_used = np.asarray(center, np.float64)
         # The lights' structures do not depend on the observer: a camera that moved keeps them.
+        self._skipped = [s for s in self._skipped if s["kind"] != "mirror image"]
         if accel is _NO_GEOMETRY:
             self._lights, self._mirrors, self._parallel = [], [], []
         elif self._key is None or self._key[:2] != key[:2] or self._key[3] != key[3]:
@@ -475,20 +517,71 @@ class StructureBackend(IntersectionBackend):
         the shadow rays that go to it: they start at a surface and aim at the centre, so they
         take the ``fast`` walk's direct path (one pixel, its fragments by depth). Built only
         when :attr:`light_resolution` is set and the scene has such lights."""
-        self._lights = []
+        self._lights, self._mirrors, self._skipped = [], [], []  # (mirrors: rebuilt next)
         self._build_parallel(scene, tris)
         if self.light_resolution is None:
             return
-        for emitter in scene.emitters():
-            if not mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaPosition):
+        # By position, never by the scene's emitter order (not repeatable between processes).
+        lights = sorted(((tuple(light_position(e)), k, e) for k, e in enumerate(scene.emitters())
+                         if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition)),
+                        key=lambda q: q[:2])
+        for position, _, emitter in lights:
+            position = np.asarray(position, np.float64)
+            built = len(self._lights) + len(self._parallel)
+            if built >= MAX_LIGHT_STRUCTURES:
+                self._skip("light", position, f"more than MAX_LIGHT_STRUCTURES = "
+                           f"{MAX_LIGHT_STRUCTURES} lights with a structure of their own")
                 continue
-            position = light_position(emitter)
             t0 = time.perf_counter()
-            accel = self._light_build_fn(tris["vertices"], tris["faces"], position,
-                                         self.light_resolution)
+            accel = self._extra(lambda left: _build_within(
+                self._light_build_fn, tris["vertices"], tris["faces"], position,
+                self.light_resolution, left), "light", position)
+            if accel is not None:
+                self._lights.append((emitter, position, accel,
+                                     (time.perf_counter() - t0) * 1e3))
+
+    def _total_budget(self) -> int:
+        """:attr:`max_bytes`, or its default."""
+        from apit_drjit.accel import default_max_bytes
+        return default_max_bytes() if self.max_bytes is None else int(self.max_bytes)
+
+    def _budget(self) -> int:
+        """The bytes left for another structure (see :attr:`max_bytes`)."""
+        total = self._total_budget()
+        used = (_bytes_of(self._accel) if self._accel not in (None, _NO_GEOMETRY) else 0) + \
+            sum(_bytes_of(a) for _, _, a, _ in self._lights) + \
+            sum(_bytes_of(a) for _, _, a, _ in self._parallel) + \
+            sum(_bytes_of(m[1]) for m in self._mirrors)
+        return max(total - used, 0)
+
+    def _skip(self, kind: str, at, reason: str):
+        """Leave out an extra structure: recorded in ``stats["skipped_structures"]`` and said
+        once in Mitsuba's log; its rays are traced in the observer's structure."""
+        at = [float(x) for x in np.asarray(at, np.float64).reshape(-1)]
+        self._skipped.append({"kind": kind, "at": at, "reason": reason})
+        mi.Log(mi.LogLevel.Warn, f"backend {self.name!r}: no structure of its own for the "
+               f"{kind} at {at} ({reason}); its rays are traced in the observer's structure "
+               f"(the same answers, more time)")
+
+    def _extra(self, build, kind: str, at):
+        """``build(bytes left)`` for an extra structure, or None (and :meth:`_skip`) when it
+        would not fit in what :attr:`max_bytes` leaves."""
+        from apit_drjit.accel import BudgetError
+        from apit_drjit.parallel import ParallelBudgetError
+        left = self._budget()
+        try:
+            accel = build(left)
             dr.eval()
             dr.sync_thread()
-            self._lights.append((emitter, position, accel, (time.perf_counter() - t0) * 1e3))
+        except (BudgetError, ParallelBudgetError) as e:
+            self._skip(kind, at, f"it would not fit in the {left:,} bytes that max_bytes "
+                       f"leaves: {str(e).splitlines()[0]}")
+            return None
+        if _bytes_of(accel) > left:
+            self._skip(kind, at, f"it took {_bytes_of(accel):,} bytes, more than the {left:,} "
+                       f"that max_bytes leaves")
+            return None
+        return accel
 
     def _build_parallel(self, scene, tris):
         """One parallel light buffer (:func:`apit_drjit.parallel.build_parallel`) per
@@ -501,15 +594,21 @@ class StructureBackend(IntersectionBackend):
             return
         res = (suggested_resolution(len(tris["faces"])) if self.parallel_resolution == "auto"
                else self.parallel_resolution)
-        for emitter in scene.emitters():
-            if not mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection):
+        lights = sorted(((tuple(light_toward(e, scene)), k, e) for k, e in enumerate(scene.emitters())
+                         if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaDirection)),
+                        key=lambda q: q[:2])
+        for toward, _, emitter in lights:
+            toward = np.asarray(toward, np.float64)
+            if len(self._parallel) >= MAX_LIGHT_STRUCTURES:
+                self._skip("directional light", toward, f"more than MAX_LIGHT_STRUCTURES = "
+                           f"{MAX_LIGHT_STRUCTURES} lights with a structure of their own")
                 continue
-            toward = light_toward(emitter, scene)
             t0 = time.perf_counter()
-            accel = build_parallel(tris["vertices"], tris["faces"], toward, res)
-            dr.eval()
-            dr.sync_thread()
-            self._parallel.append((emitter, toward, accel, (time.perf_counter() - t0) * 1e3))
+            accel = self._extra(lambda left: build_parallel(
+                tris["vertices"], tris["faces"], toward, res, max_bytes=left),
+                "directional light", toward)
+            if accel is not None:
+                self._parallel.append((emitter, toward, accel, (time.perf_counter() - t0) * 1e3))
 
     def _build_mirrors(self, tris, center):
         """One structure around the observer's image in each planar mirror (see
@@ -532,12 +631,16 @@ class StructureBackend(IntersectionBackend):
                     np.linalg.norm(image - im) <= 1e-6 * scale for im in images):
                 continue
             if len(images) == MAX_MIRROR_IMAGES:
-                break
+                self._skip("mirror image", image, f"more than MAX_MIRROR_IMAGES = "
+                           f"{MAX_MIRROR_IMAGES} mirror planes")
+                continue
             images.append(image)
             t0 = time.perf_counter()
-            accel = self._build_fn(tris["vertices"], tris["faces"], image, self.resolution)
-            dr.eval()
-            dr.sync_thread()
+            accel = self._extra(lambda left: _build_within(
+                self._build_fn, tris["vertices"], tris["faces"], image, self.resolution, left),
+                "mirror image", image)
+            if accel is None:
+                continue
             # Opaque: a literal would compile a new render kernel for every camera position.
             image_o = mi.Point3f(*(dr.opaque(mi.Float, float(x)) for x in image))
             self._mirrors.append((image, accel, (time.perf_counter() - t0) * 1e3, image_o))
@@ -743,9 +846,12 @@ class StructureBackend(IntersectionBackend):
                  "resolution": accel.resolution, "build_ms": float(b),
                  "entries": int(accel.stats["entries"]), "bytes": int(accel.stats["bytes"])}
                 for emitter, w, accel, b in self._parallel]
+        if self._skipped:
+            out["skipped_structures"] = [dict(s) for s in self._skipped]
         if self._mirrors:
             out["mirror_images"] = [{"position": [float(x) for x in c], "build_ms": float(b),
-                                     "fragments": int(accel.stats.get("fragments", 0))}
+                                     "fragments": int(accel.stats.get("fragments", 0)),
+                                     "bytes": _bytes_of(accel)}
                                     for c, accel, b, _ in self._mirrors]
         return out
 
@@ -797,6 +903,11 @@ MAX_MIRROR_IMAGES = 4
 #: mesh's area (:func:`mirror_planes`), and at most this many planes are tried per mesh.
 MIRROR_MIN_SHARE = 0.1
 MIRROR_TRIES = 16
+#: At most this many light structures per scene in all (directional lights' buffers first,
+#: then point / spot lights' structures, each kind by position, never by the scene's
+#: order): each is a whole structure, its build time and memory; the shadow rays to the
+#: other lights are traced in the observer's structure (the same answers).
+MAX_LIGHT_STRUCTURES = 8
 #: ``apit_fast``'s light-centred structures: pixels per cube-face side.
 LIGHT_RESOLUTION = 128
 #: ``apit_fast``'s light-centred structures answer shadow rays (any hit) only, and the
