@@ -148,6 +148,30 @@ def test_loop_forms_that_decide_on_the_host_are_refused(loop):
         FrozenFrames(integ)
 
 
+def test_a_sensor_mitsuba_cannot_freeze_is_a_clear_error_and_traced_frames_go_on():
+    """An orthographic sensor (Mitsuba 3.9.1 cannot freeze a frame through it, with its own
+    ``path`` integrator either): a ValueError that names the sensor and says what to do,
+    instead of Dr.Jit's recording error; a traced frame of that scene afterwards is the
+    ``mitsuba`` backend's image, and a perspective scene still freezes and replays."""
+    d = scenes.scene_dict("diffuse", FILM)
+    T = mi.ScalarTransform4f
+    d["sensor"] = {"type": "orthographic", "film": d["sensor"]["film"],
+                   "to_world": T().look_at(origin=[0.2, 0.3, 0.9], target=[0, -0.3, -1],
+                                           up=[0, 1, 0])}
+    ortho = mi.load_dict(d)
+    integ = _integrator("apit_fast")
+    with pytest.raises(ValueError, match="OrthographicCamera sensor cannot be frozen"):
+        FrozenFrames(integ)(ortho, 0)
+    ref = _traced(ortho, _integrator("mitsuba"), 3)
+    assert np.abs(_traced(ortho, integ, 3) - ref).max() < 1e-4
+    scene = scenes.load_scene("diffuse", FILM)
+    frames = FrozenFrames(integ)
+    replays = _replays(scene, integ, frames, range(MAX_FRAMES))
+    assert replays
+    for seed, img in replays:
+        assert np.array_equal(img, _traced(scene, integ, seed))
+
+
 def test_cli_freeze_writes_the_traced_image(tmp_path):
     """``apit render default --freeze``: the same EXR as without, and its JSON says how many
     recordings the frames took."""

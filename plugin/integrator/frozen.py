@@ -87,6 +87,19 @@ def jit_state(obj) -> tuple[tuple, tuple]:
     return tuple(arrays), tuple(leaves)
 
 
+def _unseen_input(e: BaseException):
+    """The line of Dr.Jit's recording error (in ``e`` or what it was raised from) that says
+    a variable created before the recording was used without being an input, else None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        for line in str(e).splitlines():
+            if "was created before recording was started" in line:
+                return line.strip()
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def same_plan(a, b) -> bool:
     """Whether two kernel plans (or any two objects :func:`jit_state` walks) hold the same
     Python-level values and arrays of the same types and contents (the plan's tables are a
@@ -170,6 +183,17 @@ class FrozenFrames:
         before = self.recordings
         try:
             return self._frame(scene, seed, int(spp), int(sensor))
+        except RuntimeError as e:
+            unseen = _unseen_input(e)
+            if unseen is None:
+                raise
+            cam = scene.sensors()[int(sensor)].class_name() if scene.sensors() else "?"
+            raise ValueError(
+                f"FrozenFrames: a frame through this scene's {cam} sensor cannot be frozen: "
+                f"Dr.Jit met a variable of the scene that no frozen function sees as an input "
+                f"({unseen}); Mitsuba 3.9.1's own `path` integrator fails the same way with "
+                f"its orthographic and thinlens sensors (2026-12-20). Render it traced "
+                f"(without --freeze / FrozenFrames), or through a perspective sensor") from None
         finally:
             self.recorded = self.recordings > before
             if was:

@@ -117,11 +117,11 @@ class RenderResult:
     recordings: int = 0
 
 
-def prepare_timed(integrator, scene: mi.Scene) -> float:
-    """``integrator.prepare(scene)``; the structure's build time in ms when this call built
-    it, 0 when it kept the one it had (or the backend has none)."""
+def prepare_timed(integrator, scene: mi.Scene, sensor=None) -> float:
+    """``integrator.prepare(scene, sensor)``; the structure's build time in ms when this call
+    built it, 0 when it kept the one it had (or the backend has none)."""
     builds_before = getattr(integrator.backend, "builds", 0)
-    integrator.prepare(scene)
+    integrator.prepare(scene, sensor)
     built_now = getattr(integrator.backend, "builds", 0) != builds_before
     return float(integrator.backend.build_ms) if built_now else 0.0
 
@@ -147,7 +147,7 @@ def render_progressive(scene: mi.Scene, integrator, spp: int, spp_per_frame: int
         raise ValueError(f"spp={spp} is not a multiple of spp_per_frame={spp_per_frame}")
     frames = spp // spp_per_frame
 
-    build_ms = prepare_timed(integrator, scene)
+    build_ms = prepare_timed(integrator, scene, sensor)
     integrator.backend.reset_capped()
 
     names = list(integrator.aov_names())
@@ -401,7 +401,7 @@ def _render_files(sc, integ, scene, out, st, spp_per_frame, seed, sensor, progre
     tessellate, specialize, spp = st["tessellate"], st["specialize"], st["spp"]
     # Errors about the scene here, before any render; the structure is built here too, so
     # its time is this call's (render_progressive then reuses it).
-    build_ms = prepare_timed(integ, sc)
+    build_ms = prepare_timed(integ, sc, sensor)
 
     bar = None
     if progress:
