@@ -111,6 +111,7 @@ class ParallelAccel:
     count: object        # UInt32 per cell
     entries: object      # Float, 4 per entry
     tris: object         # Float, 12 per triangle
+    w_floor: object = None  # opaque Float: no triangle's padded depth lies below it
     stats: dict = field(default_factory=dict)
 
     def occluded(self, origins, directions, tmax):
@@ -125,12 +126,35 @@ class ParallelAccel:
         (entries read, triangle tests, loop iterations; 0 on rays not taken)."""
         return self._scan(*as_rays(origins, directions, tmax), counters=True)
 
-    def _scan(self, o, d, tm, counters: bool):
+    def intersect(self, origins, directions, tmax=float("inf"), counters: bool = False):
+        """Closest hits: ``(taken, t, prim, u, v, counters)`` for rays ``origins + t
+        directions``, ``0 < t < tmax``, that run away from ``toward`` (an orthographic
+        camera's rays, for a grid built towards the camera): ``taken`` where this grid
+        answers the ray, ``t`` (inf on a miss), ``prim`` (Int32 row of ``faces``, -1 on a
+        miss), ``u``, ``v`` the watertight test's. Rays not taken (not parallel enough,
+        running towards ``toward``, outside the grid, invalid) must be traced by another
+        structure. ``tmax`` may be infinite: the segment that matters ends where the ray
+        passes below every triangle's depth (:attr:`w_floor`)."""
+        o, d, tm = as_rays(origins, directions, tmax)
+        return self._scan(o, d, tm, counters=counters, closest=True)
+
+    def _scan(self, o, d, tm, counters: bool, closest: bool = False):
         U, V, W = (T.Array3f(*self.axes[3 * k:3 * k + 3]) for k in range(3))
+        tm_ray = tm
+        if closest:
+            # A ray running away from W (dW < 0) passes below every triangle's padded depth
+            # range once w(t) = w_s + t dW < w_floor: no hit lies beyond t_cap (widened by
+            # 1e-4 relative and one padding, far beyond the float32 rounding of ws, dW).
+            dw = dr.dot(d, W)
+            gap = dr.maximum(dr.dot(o, W) - self.w_floor, 0.0) + self.pad
+            t_cap = dr.select(dw < 0, gap / -dw * 1.0001, float("inf"))
+            tm = dr.minimum(tm, t_cap)
         end = dr.fma(d, tm, o)
         g = T.Float(self.g)
         valid = (dr.all(dr.isfinite(o)) & dr.all(dr.isfinite(d)) & dr.isfinite(tm)
                  & (tm > 0) & (dr.squared_norm(d) > 0) & dr.all(dr.isfinite(end)))
+        if closest:
+            valid &= dr.dot(d, W) < 0
 
         def cell_of(p):
             x = dr.floor((dr.dot(p, U) - self.u0) * self.inv_cu)
@@ -146,6 +170,10 @@ class ParallelAccel:
         # segment, not a point, and may cross a cell border).
         taken = (valid & (x_hi - x_lo <= 1) & (y_hi - y_lo <= 1) & (x_lo >= 0) & (y_lo >= 0)
                  & (x_hi < g) & (y_hi < g))
+        # A segment whose cells all lie beyond one side of the grid passes outside every
+        # triangle's padded projected box (the grid spans them all, with two paddings to
+        # spare): answered, a miss, without a scan.
+        outside = valid & ((x_hi < 0) | (y_hi < 0) | (x_lo >= g) | (y_lo >= g))
         xl = T.UInt32(dr.select(taken, x_lo, 0.0))
         yl = T.UInt32(dr.select(taken, y_lo, 0.0))
         nx = T.UInt32(dr.select(taken, x_hi - x_lo, 0.0)) + 1
@@ -161,6 +189,10 @@ class ParallelAccel:
         zero = dr.zeros(T.UInt32, width)
         state = (T.Bool(taken), zero, cur, stop_at, dr.zeros(T.Bool, width), zero, zero, zero)
         tris = self.tris
+        if closest:
+            taken_c, *rest = self._closest(o, d, tm_ray, rs, taken, ws, lo, hi, cur, stop_at,
+                                           nx, ncell, xl, yl, state, counters)
+            return (taken_c | outside, *rest)
 
         def body(active, k, cur, stop_at, hit, n_read, n_test, n_iter):
             has = active & (cur < stop_at)
@@ -195,7 +227,66 @@ class ParallelAccel:
         _, _, _, _, hit, n_read, n_test, n_iter = dr.while_loop(
             state, lambda a, *rest: a, body, label="apit parallel light buffer")
         cnt = dict(fragments=n_read, tests=n_test, iterations=n_iter) if counters else None
-        return taken, taken & hit, cnt
+        return taken | outside, taken & hit, cnt
+
+    def _closest(self, o, d, tm, rs, taken, ws, lo, hi, cur, stop_at, nx, ncell, xl, yl,
+                 state, counters):
+        """The closest-hit scan of :meth:`intersect`: each of the segment's cells' lists in
+        order (``wmax`` descending: nearest the camera first) until its first entry wholly
+        below the ray's lower depth, which rises to the best hit's as hits are found (every
+        later entry of the list lies wholly beyond it); every entry overlapping the ray's
+        depth range is tested, so the nearest hit of the segment is found."""
+        W = T.Array3f(*self.axes[6:9])
+        tris = self.tris
+        width = dr.width(tm)
+        best_t = dr.select(taken, tm, 0.0) + dr.zeros(T.Float, width)
+        prim = dr.full(T.Int32, -1, width)
+        bu, bv = dr.zeros(T.Float, width), dr.zeros(T.Float, width)
+        active, k, _, _, _, n_read, n_test, n_iter = state
+        lo = lo + dr.zeros(T.Float, width)
+
+        def body(active, k, cur, stop_at, lo, best_t, prim, bu, bv, n_read, n_test, n_iter):
+            has = active & (cur < stop_at)
+            r = dr.gather(T.Array4f, self.entries, cur, has)
+            behind = has & (r[1] < lo)
+            test = has & ~behind & (r[0] <= hi)
+            tri = dr.reinterpret_array(T.UInt32, r[2])
+
+            def tri_test(best_t, prim, bu, bv, lo):
+                h, t, u, v = intersect_triangle(rs, *corners(tris, tri, test), best_t, test)
+                best_t = dr.select(h, t, best_t)
+                prim = dr.select(h, T.Int32(tri), prim)
+                bu, bv = dr.select(h, u, bu), dr.select(h, v, bv)
+                w_hit = dr.dot(dr.fma(d, t, o), W)
+                lo = dr.select(h, dr.minimum(ws, w_hit) - self.pad, lo)
+                return best_t, prim, bu, bv, lo
+
+            best_t, prim, bu, bv, lo = dr.if_stmt(
+                args=(best_t, prim, bu, bv, lo), cond=test, true_fn=tri_test,
+                false_fn=lambda *a: a)
+            if counters:
+                n_read = n_read + dr.select(has, 1, 0)
+                n_test = n_test + dr.select(test, 1, 0)
+                n_iter = n_iter + dr.select(active, 1, 0)
+            done = ~has | behind | (cur + 1 >= stop_at)
+            move = active & done & (k + 1 < ncell)
+            k = dr.select(move, k + 1, k)
+            row = k // nx
+            nxt = (yl + row) * self.g + xl + (k - row * nx)
+            off = dr.gather(T.UInt32, self.offset, nxt, move)
+            stop_at = dr.select(move, off + dr.gather(T.UInt32, self.count, nxt, move), stop_at)
+            cur = dr.select(move, off, cur + 1)
+            active = active & (~done | move)
+            return active, k, cur, stop_at, lo, best_t, prim, bu, bv, n_read, n_test, n_iter
+
+        out = dr.while_loop((active, k, cur, stop_at, lo, best_t, prim, bu, bv, n_read, n_test,
+                             n_iter), lambda a, *rest: a, body,
+                            label="apit parallel buffer, closest hit")
+        _, _, _, _, _, best_t, prim, bu, bv, n_read, n_test, n_iter = out
+        hit = taken & (prim >= 0)
+        t = dr.select(hit, best_t, float("inf"))
+        cnt = dict(fragments=n_read, tests=n_test, iterations=n_iter) if counters else None
+        return taken, t, dr.select(hit, prim, -1), bu, bv, cnt
 
     def __repr__(self):
         s = self.stats
@@ -329,4 +420,6 @@ def build_parallel(vertices, faces, toward, resolution: int = 512, *,
         u0=dr.opaque(T.Float, u0), v0=dr.opaque(T.Float, v0),
         inv_cu=dr.opaque(T.Float, inv_cu), inv_cv=dr.opaque(T.Float, inv_cv),
         g=dr.opaque(T.UInt32, g), pad=dr.opaque(T.Float, float(pad)),
-        offset=offset, count=count, entries=entries, tris=tris, stats=stats)
+        offset=offset, count=count, entries=entries, tris=tris,
+        w_floor=dr.opaque(T.Float, float(np.float32(bmin[:, 2].min())) if len(ids) else 0.0),
+        stats=stats)

@@ -121,6 +121,112 @@ def test_light_buffer_answers_as_the_watertight_brute_force(soup, toward, grid):
     assert not (occ2 & ~taken2).any()
 
 
+def watertight_closest(v, f, o, d, tmax):
+    """The float32 watertight test of each ray against every triangle in turn: the nearest
+    ``t`` in ``(0, tmax)`` (inf on a miss) and its triangle (the first of equal ``t``; -1)."""
+    o_ = T.Array3f(*[T.Float(o[:, k]) for k in range(3)])
+    rs = ray_setup(o_, T.Array3f(*[T.Float(d[:, k]) for k in range(3)]))
+    tri = v[f].reshape(-1, 3)
+    px, py, pz = (T.Float(np.ascontiguousarray(tri[:, k])) for k in range(3))
+    nt = len(f)
+
+    def body(k, best, prim):
+        p = [T.Array3f(dr.gather(T.Float, px, 3 * k + c), dr.gather(T.Float, py, 3 * k + c),
+                       dr.gather(T.Float, pz, 3 * k + c)) for c in range(3)]
+        h, t, _, _ = intersect_triangle(rs, p[0], p[1], p[2], best, T.Bool(True))
+        return k + 1, dr.select(h, t, best), dr.select(h, T.Int32(k), prim)
+
+    _, best, prim = dr.while_loop(
+        (dr.zeros(T.UInt32, len(o)), T.Float(tmax), dr.full(T.Int32, -1, len(o))),
+        lambda k, b, p: k < nt, body)
+    best, prim = np.asarray(best), np.asarray(prim)
+    return np.where(prim >= 0, best, np.inf), prim
+
+
+def camera_rays(v, toward, n, seed):
+    """An orthographic camera's rays for a buffer built ``toward`` the camera: all along
+    ``-toward`` (as float32 rounds it), from a plane beyond the scene, over and past the
+    scene's projection, half of them with ``tmax`` infinite, a quarter starting inside the
+    scene and a quarter with a short ``tmax``."""
+    rng = np.random.default_rng(seed)
+    from apit_drjit.parallel import basis
+    U, V, W = basis(toward)
+    radius = float(np.linalg.norm(v, axis=1).max())
+    a, b = rng.uniform(-1.2 * radius, 1.2 * radius, (2, n))
+    depth = np.where(rng.uniform(size=n) < 0.25, rng.uniform(-radius, radius, n), 2.0 * radius)
+    o = (a[:, None] * U + b[:, None] * V + depth[:, None] * W).astype(np.float32)
+    d = np.broadcast_to((-W).astype(np.float32), (n, 3)).copy()
+    tm = np.full(n, np.inf, np.float32)
+    short = rng.uniform(size=n)
+    tm[short < 0.5] = 1e4
+    tm[short < 0.25] = rng.uniform(0.1, 3.0 * radius, int((short < 0.25).sum()))
+    return o, d, tm
+
+
+@pytest.mark.parametrize("grid", [1, 9, 64])
+@pytest.mark.parametrize("toward", sorted(DIRECTIONS))
+def test_camera_buffer_closest_hits_are_the_watertight_brute_force(soup, toward, grid):
+    """Guards the closest-hit scan (its lists' order, the lower depth that rises with each
+    hit, the infinite ``tmax`` cut where the ray passes below every triangle): on every ray
+    it answers, the nearest ``t`` of the watertight test over every triangle, bit for bit,
+    and a triangle hit at that ``t`` (ties between triangles at the same ``t`` may differ);
+    it answers the camera rays itself, and hands on rays that run towards ``toward`` or
+    cross cells."""
+    v, f = soup
+    w = DIRECTIONS[toward]
+    acc = build_parallel(v, f, w, grid)
+    o, d, tm = camera_rays(v, w, 3000, seed=grid)
+    taken, t, prim, _, _, _ = (np.asarray(a) if a is not None else None
+                               for a in acc.intersect(o, d, tm))
+    t_ref, prim_ref = watertight_closest(v, f, o, d, tm)
+    assert 0.1 < np.isfinite(t_ref).mean() < 0.95, "the case needs hits and misses"
+    assert taken.mean() > 0.999, f"the buffer answered only {taken.mean():.4f} of them"
+    bad = np.nonzero(taken & ~((t == t_ref) | (np.isinf(t) & np.isinf(t_ref))))[0]
+    assert not len(bad), (f"{len(bad)} rays' t differs from the brute force, e.g. o="
+                          f"{o[bad[0]].tolist()} tmax={tm[bad[0]]}: {t[bad[0]]} vs {t_ref[bad[0]]}")
+    other = np.nonzero(taken & (prim != prim_ref))[0]
+    for k in other:   # a tie: the buffer's own triangle is hit at the same t
+        tk, _ = watertight_closest(v, f[prim[k]][None], o[k:k + 1], d[k:k + 1], tm[k:k + 1])
+        assert tk[0] == t[k], f"ray {k}: triangle {prim[k]} is not hit at t = {t[k]}"
+    # Rays towards the camera, and rays in random directions: handed on, or answered right.
+    rng = np.random.default_rng(7 + grid)
+    o2 = rng.uniform(-1.9, 1.9, (2000, 3)).astype(np.float32)
+    d2 = rng.normal(size=(2000, 3)).astype(np.float32)
+    d2[:500] = np.asarray(w, np.float32) / np.float32(np.linalg.norm(w))
+    tm2 = rng.uniform(0.01, 3.0, 2000).astype(np.float32)
+    taken2, t2, *_ = (np.asarray(a) if a is not None else None
+                      for a in acc.intersect(o2, d2, tm2))
+    assert not taken2[:500].any(), "rays running towards the camera must be handed on"
+    t2_ref, _ = watertight_closest(v, f, o2, d2, tm2)
+    bad2 = np.nonzero(taken2 & ~((t2 == t2_ref) | (np.isinf(t2) & np.isinf(t2_ref))))[0]
+    assert not len(bad2), f"{len(bad2)} random rays answered wrongly (taken {taken2.sum()})"
+    if grid >= 9:
+        assert taken2.mean() < 0.5, "rays crossing cells must be handed on"
+
+
+@pytest.mark.parametrize("grid", [1, 4])
+def test_camera_buffer_finds_a_nearer_triangle_listed_after_the_first_hit(grid):
+    """A steep triangle (depth -1 to 1) is listed before a small flat one just in front of
+    it (depth 0.01, below the steep one's top): the scan hits the steep one first and must
+    go on to the flat one, whose top lies above the first hit's depth; the brute force's
+    answer, for rays through both and through the steep one alone."""
+    v = np.array([[-1, -1, -1], [1, -1, -1], [0, 1, 1],
+                  [-0.1, -0.1, 0.01], [0.1, -0.1, 0.01], [0, 0.1, 0.01]], np.float32)
+    f = np.array([[0, 1, 2], [3, 4, 5]])
+    acc = build_parallel(v, f, (0.0, 0.0, 1.0), grid)
+    xy = np.array([[0.0, 0.0], [0.02, -0.03], [-0.03, -0.02], [0.3, 0.0], [0.0, 0.6]])
+    o = np.c_[xy, np.full(len(xy), 5.0)].astype(np.float32)
+    d = np.tile(np.array([0, 0, -1], np.float32), (len(o), 1))
+    tm = np.full(len(o), np.inf, np.float32)
+    taken, t, prim, *_ = (np.asarray(a) if a is not None else None
+                          for a in acc.intersect(o, d, tm))
+    t_ref, prim_ref = watertight_closest(v, f, o, d, tm)
+    assert taken.all()
+    assert list(prim_ref) == [1, 1, 1, 0, 0], "the case needs both kinds of ray"
+    np.testing.assert_array_equal(t, t_ref)
+    np.testing.assert_array_equal(prim, prim_ref)
+
+
 def test_counted_scan_reads_at_least_what_it_tests(soup):
     v, f = soup
     acc = build_parallel(v, f, DIRECTIONS["oblique"], 32)
