@@ -338,3 +338,62 @@ def test_suggested_resolution_is_a_power_of_two_in_range():
     from apit_drjit.parallel import suggested_resolution
     got = [suggested_resolution(n) for n in (0, 12, 4968, 69188, 100000, 10**7)]
     assert got == [128, 128, 256, 1024, 1024, 1024]
+
+
+def _ortho_scene(film=32, d=None):
+    """:func:`_sun_scene` (open box, glass ball, panel, two directional lights) seen
+    through an orthographic camera whose view extends past the scene on two sides."""
+    d = scenes.scene_dict("default", film)
+    for k in ("wall_ceiling", "wall_left"):
+        del d[k]
+    d["glass_ball"] = scenes.glass_ball((-0.35, -0.64, -0.3), 0.36, subdivisions=1)
+    T = mi.ScalarTransform4f
+    d["sensor"] = {"type": "orthographic", "film": d["sensor"]["film"],
+                   "to_world": T().look_at(origin=[-0.6, 0.4, 1.5], target=[0.1, -0.4, -1.0],
+                                           up=[0, 1, 0]) @ T().scale([1.3, 1.3, 1.0])}
+    return mi.load_dict(d)
+
+
+def test_orthographic_camera_rays_through_the_camera_buffer_match_embree():
+    """An orthographic sensor: ``apit_fast`` builds a parallel buffer towards it and answers
+    the camera rays (``coherent=True``) from it, the rays it does not take through the
+    observer's structure: Embree's ``ray_intersect_preliminary`` answers, every difference
+    classified, none unexplained; the buffer took nearly all of them (misses past the scene
+    included); a perspective sensor gets no such buffer; the render equals Embree's."""
+    scene = _ortho_scene(48)
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    assert "camera_buffer" in be.stats
+    sensor = scene.sensors()[0]
+    n = 48 * 48
+    rng = np.random.default_rng(4)
+    ray, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5),
+                               mi.Point2f(*(mi.Float(rng.uniform(size=n)) for _ in range(2))),
+                               mi.Point2f(0.5, 0.5))
+    o, d, tmax, _ = backends._rays(ray, mi.Bool(True))
+    taken = np.asarray(be._camera_par[1].intersect(o, d, tmax)[0])
+    assert taken.mean() > 0.99, taken.mean()
+    active = mi.Bool(True) | dr.zeros(mi.Bool, n)
+    ref = scene.ray_intersect_preliminary(mi.Ray3f(o, d, tmax), coherent=True, active=active)
+    got = be.intersect(scene, mi.Ray3f(o, d, tmax), active, coherent=True)
+    valid = np.array(ref.valid)
+    assert 0.2 < valid.mean() < 0.98, "the test needs hits and misses"
+    same = (valid == np.array(got.valid)) & (~valid | (
+        (np.array(ref.prim_index) == np.array(got.prim_index)) &
+        (np.array(ref.shape_index) == np.array(got.shape_index))))
+    on = np.array(o, np.float32).reshape(3, -1).T
+    dn = np.broadcast_to(np.array(d, np.float32).reshape(3, -1).T, (n, 3)).copy()
+    batch = agreement.RayBatch("closest", on, dn, np.full(n, np.inf, np.float32), np.arange(n))
+    r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
+    assert r["differ"] == np.count_nonzero(~same)
+    bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
+    assert not bad, f"unexplained differences {bad}"
+    persp = backends.make_backend("apit_fast", resolution=16)
+    persp.prepare(_sun_scene())
+    assert "camera_buffer" not in persp.stats
+    integ = mi.load_dict({"type": "apit_whitted", "backend": "apit_fast", "resolution": 16})
+    img = np.array(mi.render(scene, integrator=integ, spp=2, seed=5))
+    ref_img = np.array(mi.render(scene, integrator=mi.load_dict(
+        {"type": "apit_whitted", "backend": "mitsuba"}), spp=2, seed=5))
+    assert "camera_buffer" in integ.backend.stats
+    assert (np.abs(img - ref_img).max(axis=2) > 1e-4).mean() <= 1e-3

@@ -204,6 +204,32 @@ def sensor_position(scene: mi.Scene, sensor=0) -> np.ndarray:
     return np.array(p, dtype=np.float64).reshape(-1)[:3]
 
 
+def parallel_direction(scene: mi.Scene, sensor=0, rel: float = 1e-6):
+    """The unit direction (float64) of a sensor whose rays are all parallel (an orthographic
+    camera), asked of the sensor itself: its ``sample_ray`` at the film's centre and near
+    its four corners; None when those directions differ by more than ``rel`` (a perspective
+    or thinlens camera), or for a sensor that cannot be asked."""
+    if isinstance(sensor, (int, np.integer)):
+        sensors = scene.sensors()
+        if not 0 <= int(sensor) < len(sensors):
+            return None
+        sensor = sensors[int(sensor)]
+    xy = np.array([[0.5, 0.5], [0.01, 0.01], [0.99, 0.01], [0.01, 0.99], [0.99, 0.99]])
+    try:
+        ray, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5),
+                                   mi.Point2f(*(mi.Float(xy[:, k]) for k in range(2))),
+                                   mi.Point2f(0.5, 0.5))
+    except Exception:   # (a sensor without rays of its own)
+        return None
+    d = np.broadcast_to(np.array(ray.d, np.float64).reshape(3, -1).T, (len(xy), 3))
+    if not np.isfinite(d).all():
+        return None
+    d = d / np.linalg.norm(d, axis=1)[:, None]
+    if np.abs(d - d[0]).max() > rel:
+        return None
+    return d[0]
+
+
 def light_position(emitter: mi.Emitter) -> np.ndarray:
     """World-space position of a delta-position emitter (point, spot, projector), asked of
     the emitter itself: the point its ``sample_direction`` returns."""
@@ -404,7 +430,7 @@ class StructureBackend(IntersectionBackend):
     def __init__(self, name: str, build_fn: Callable, resolution: int = 128,
                  center=None, light_resolution: int | None = None,
                  mirror_centres: bool = False, parallel_resolution: int | None = None,
-                 light_build_fn: Callable | None = None):
+                 light_build_fn: Callable | None = None, camera_buffer: bool = True):
         self.name = name
         #: Build a structure around the observer's mirror image in each planar mirror (a
         #: plane of a mesh whose BSDF only reflects, deltas only: :func:`mirror_planes`, at
@@ -428,6 +454,13 @@ class StructureBackend(IntersectionBackend):
         self.parallel_resolution = (parallel_resolution if parallel_resolution in (None, "auto")
                                     else int(parallel_resolution))
         self._parallel = []  # [(emitter, toward, ParallelAccel, build_ms)]
+        #: With :attr:`parallel_resolution` set, a sensor whose rays are all parallel (an
+        #: orthographic camera: :func:`parallel_direction`) gets a parallel buffer towards
+        #: it, which answers its camera rays (the integrator's coherent closest-hit rays)
+        #: from one or two cells each; rays it does not take go to the observer's structure.
+        self._camera_par = None  # (toward, ParallelAccel, build_ms)
+        #: Build that buffer (off only to measure what it buys: experiments/bench_ortho.py).
+        self.camera_buffer = bool(camera_buffer)
         self._build_fn = build_fn
         #: Bytes that all of this backend's structures together may take (default
         #: :func:`apit_drjit.accel.default_max_bytes`): the observer's gets all of it; each
@@ -455,8 +488,11 @@ class StructureBackend(IntersectionBackend):
         # still be exact, only slower).
         center = (self.center if self.center is not None
                   else sensor_position(scene, 0 if sensor is None else sensor))
+        camera_dir = (None if self.parallel_resolution is None or not self.camera_buffer
+                      else parallel_direction(scene, 0 if sensor is None else sensor))
         key = (id(scene), geometry_key(scene), tuple(float(x) for x in center),
-               self._light_key(scene))
+               self._light_key(scene),
+               None if camera_dir is None else tuple(float(x) for x in camera_dir))
         if self._accel is not None and key == self._key:
             return
         tris = scene_triangles(scene, parts)
@@ -470,6 +506,7 @@ class StructureBackend(IntersectionBackend):
         dr.sync_thread()
         self._build_ms = (time.perf_counter() - t0) * 1e3
         self._accel = accel
+        self._camera_par = None     # (rebuilt below, after the lights: see _budget)
         self._counted = hasattr(accel, "occluded_counted")
         parts = tris["parts"] or []
         # Per triangle (global index), what Mitsuba's preliminary intersection names, as an
@@ -507,6 +544,7 @@ class StructureBackend(IntersectionBackend):
             self._parallel = [(e, w, a, 0.0) for e, w, a, _ in self._parallel]
         if accel is not _NO_GEOMETRY:
             self._build_mirrors(tris, center)
+            self._build_camera_buffer(tris, camera_dir)
         self._key = key
         self._kept = [(p.mesh.vertex_positions_buffer(), p.mesh.faces_buffer()) for p in parts]
         self.builds += 1
@@ -551,7 +589,8 @@ class StructureBackend(IntersectionBackend):
         used = (_bytes_of(self._accel) if self._accel not in (None, _NO_GEOMETRY) else 0) + \
             sum(_bytes_of(a) for _, _, a, _ in self._lights) + \
             sum(_bytes_of(a) for _, _, a, _ in self._parallel) + \
-            sum(_bytes_of(m[1]) for m in self._mirrors)
+            sum(_bytes_of(m[1]) for m in self._mirrors) + \
+            (_bytes_of(self._camera_par[1]) if self._camera_par is not None else 0)
         return max(total - used, 0)
 
     def _skip(self, kind: str, at, reason: str):
@@ -644,6 +683,21 @@ class StructureBackend(IntersectionBackend):
             # Opaque: a literal would compile a new render kernel for every camera position.
             image_o = mi.Point3f(*(dr.opaque(mi.Float, float(x)) for x in image))
             self._mirrors.append((image, accel, (time.perf_counter() - t0) * 1e3, image_o))
+
+    def _build_camera_buffer(self, tris, camera_dir):
+        """The parallel buffer of an orthographic sensor's rays (see :attr:`_camera_par`)."""
+        if camera_dir is None:
+            return
+        from apit_drjit.parallel import build_parallel, suggested_resolution
+        res = (suggested_resolution(len(tris["faces"])) if self.parallel_resolution == "auto"
+               else self.parallel_resolution)
+        toward = -np.asarray(camera_dir, np.float64)
+        t0 = time.perf_counter()
+        accel = self._extra(lambda left: build_parallel(
+            tris["vertices"], tris["faces"], toward, res, max_bytes=left),
+            "orthographic camera", toward)
+        if accel is not None:
+            self._camera_par = (toward, accel, (time.perf_counter() - t0) * 1e3)
 
     def _routed(self, o, d, tmax, query):
         """``query(accel, tmax)`` for every structure, each on the rays routed to it: rays whose
@@ -744,9 +798,28 @@ class StructureBackend(IntersectionBackend):
         coherent ones: those are the camera's, which pass through the observer, not an
         image. ``kw``: further arguments of ``Accel.intersect`` (``counters``)."""
         kw.update(self._query_kw(coherent))
+        if coherent and self._camera_par is not None and not kw.get("counters"):
+            return self._camera_hits(o, d, tmax, kw)
         if coherent:
             return self._accel.intersect(o, d, tmax, **kw)
         return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw)))
+
+    def _camera_hits(self, o, d, tmax, kw):
+        """An orthographic camera's rays: the camera buffer's closest hits where it takes
+        the ray; the others traced by the observer's structure in a branch that SIMD packets
+        without such a lane skip (as :meth:`_handed_on`)."""
+        from apit_drjit.accel import Hits
+        taken, t, prim, u, v, _ = self._camera_par[1].intersect(o, d, tmax)
+        rest = ~taken
+
+        def walk(t, prim, u, v, capped):
+            h = self._accel.intersect(o, d, dr.select(rest, tmax, 0.0), **kw)
+            return mi.Float(h.t), mi.Int32(h.prim), mi.Float(h.u), mi.Float(h.v), mi.Bool(h.capped)
+
+        out = dr.if_stmt(args=(mi.Float(t), mi.Int32(prim), mi.Float(u), mi.Float(v),
+                               dr.zeros(mi.Bool, dr.width(t))),
+                         cond=rest, true_fn=walk, false_fn=lambda *a: a)
+        return Hits(*out)
 
     def intersect_cost(self, scene, ray, active, coherent=False):
         self._require()
@@ -819,7 +892,8 @@ class StructureBackend(IntersectionBackend):
     def build_ms(self):
         """The last build: the observer's structure, every light's and every mirror image's."""
         return (self._build_ms + sum(b for *_, b in self._lights)
-                + sum(b for *_, b in self._parallel) + sum(m[2] for m in self._mirrors))
+                + sum(b for *_, b in self._parallel) + sum(m[2] for m in self._mirrors)
+                + (self._camera_par[2] if self._camera_par is not None else 0.0))
 
     @property
     def stats(self):
@@ -846,6 +920,12 @@ class StructureBackend(IntersectionBackend):
                  "resolution": accel.resolution, "build_ms": float(b),
                  "entries": int(accel.stats["entries"]), "bytes": int(accel.stats["bytes"])}
                 for emitter, w, accel, b in self._parallel]
+        if self._camera_par is not None:
+            toward, accel, b = self._camera_par
+            out["camera_buffer"] = {"toward": [float(x) for x in toward],
+                                    "resolution": accel.resolution, "build_ms": float(b),
+                                    "entries": int(accel.stats["entries"]),
+                                    "bytes": int(accel.stats["bytes"])}
         if self._skipped:
             out["skipped_structures"] = [dict(s) for s in self._skipped]
         if self._mirrors:
