@@ -461,6 +461,7 @@ class StructureBackend(IntersectionBackend):
         self._camera_par = None  # (toward, ParallelAccel, build_ms)
         #: Build that buffer (off only to measure what it buys: experiments/bench_ortho.py).
         self.camera_buffer = bool(camera_buffer)
+        self._camera_dir_key, self._camera_dir = None, None
         self._build_fn = build_fn
         #: Bytes that all of this backend's structures together may take (default
         #: :func:`apit_drjit.accel.default_max_bytes`): the observer's gets all of it; each
@@ -488,8 +489,7 @@ class StructureBackend(IntersectionBackend):
         # still be exact, only slower).
         center = (self.center if self.center is not None
                   else sensor_position(scene, 0 if sensor is None else sensor))
-        camera_dir = (None if self.parallel_resolution is None or not self.camera_buffer
-                      else parallel_direction(scene, 0 if sensor is None else sensor))
+        camera_dir = self._camera_direction(scene, 0 if sensor is None else sensor, center)
         key = (id(scene), geometry_key(scene), tuple(float(x) for x in center),
                self._light_key(scene),
                None if camera_dir is None else tuple(float(x) for x in camera_dir))
@@ -683,6 +683,19 @@ class StructureBackend(IntersectionBackend):
             # Opaque: a literal would compile a new render kernel for every camera position.
             image_o = mi.Point3f(*(dr.opaque(mi.Float, float(x)) for x in image))
             self._mirrors.append((image, accel, (time.perf_counter() - t0) * 1e3, image_o))
+
+    def _camera_direction(self, scene, sensor, center):
+        """:func:`parallel_direction` of ``sensor``, asked once per scene, sensor and centre
+        (a frame's :meth:`prepare` would otherwise launch a kernel and read it back, ~1 ms).
+        A sensor that only turned keeps its buffer: its rays, no longer along it, are then
+        not taken and go to the observer's structure (the same answers)."""
+        if self.parallel_resolution is None or not self.camera_buffer:
+            return None
+        key = (id(scene), sensor if isinstance(sensor, (int, np.integer)) else id(sensor),
+               tuple(float(x) for x in center))
+        if self._camera_dir_key != key:
+            self._camera_dir_key, self._camera_dir = key, parallel_direction(scene, sensor)
+        return self._camera_dir
 
     def _build_camera_buffer(self, tris, camera_dir):
         """The parallel buffer of an orthographic sensor's rays (see :attr:`_camera_par`)."""
