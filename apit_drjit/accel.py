@@ -34,7 +34,7 @@ import numpy as np
 
 from . import fragments as _frag
 from .cover import ALL_COVER
-from .node_lists import (SUB_SLOTS, NodeLists, PixelLists, build_node_lists,
+from .node_lists import (SUB_SLOTS, NodeLists, PixelLists, build_node_lists, depth_extents,
                          build_sub_lists, pixel_sorted)
 from .occupancy import Occupancy, build_occupancy
 from .packets import Packets, build_packets
@@ -420,6 +420,7 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
     extra = {}
     if sub is not None:
         extra = dict(sub_table=sub[2], crowd=sub[3], sub_a=sa, sub_b=sb)
+    extra["extent"] = depth_extents(frag_pixel, wmin, wmax, 6 * nd * nd)
     return FragmentArrays(*out[:3]), PixelLists(a, b, count, offset, nd,
                                                 out[3] if cover is not None else None,
                                                 float(pad_uv), **extra)
@@ -816,6 +817,7 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
         nd = pixel_lists.resolution
         nbytes += dr.width(direct_grid[0]) * 24 + 6 * nd * nd * 8
         nbytes += dr.width(pixel_lists.cover) * 4 if pixel_lists.cover is not None else 0
+        nbytes += dr.width(pixel_lists.extent) * 4 if pixel_lists.extent is not None else 0
         if pixel_lists.sub_table is not None:
             nbytes += dr.width(pixel_lists.sub_table) * 4 + dr.width(pixel_lists.crowd) * 4
             sh.stats["crowded_pixels"] = dr.width(pixel_lists.sub_table) // (2 * SUB_SLOTS)

@@ -103,6 +103,10 @@ class PixelLists:
     sub_table: object = None
     sub_a: object = None
     sub_b: object = None
+    #: Per fine pixel (Float): an upper bound of its fragments' depth extents ``wmax - wmin``
+    #: (:func:`depth_extents`), for the direct path's skip over a long list's entries that
+    #: lie wholly before the ray's depth range (:func:`.walk_fast.skip_ahead`); None: no skip.
+    extent: object = None
 
 
 #: A fine pixel with more fragments than this gets sub-cell lists (:func:`build_sub_lists`).
@@ -183,6 +187,19 @@ def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entr
     dr.scatter(table, dr.gather(T.UInt32, count, which), at + 1)
     dr.eval(src_a, src_b, table, crowd)
     return src_a, src_b, table, crowd
+
+
+def depth_extents(frag_pixel, wmin, wmax, npix: int):
+    """Per pixel, a float32 bound ``E >= wmax - wmin`` over its fragments (0 for an empty
+    pixel): the float32 difference widened by ``1e-6`` of itself and of the larger depth
+    magnitude, far beyond its rounding (2^-24), so that ``wmin < lo - E`` implies
+    ``wmax < lo`` and ``wmax > hi + E`` implies ``wmin > hi`` for the stored depths."""
+    ext = dr.zeros(T.Float, npix)
+    if dr.width(wmin):
+        d = (wmax - wmin) * (1.0 + 1e-6) + 1e-6 * dr.maximum(dr.abs(wmin), dr.abs(wmax))
+        dr.scatter_reduce(dr.ReduceOp.Max, ext, d, frag_pixel)
+    dr.eval(ext)
+    return ext
 
 
 def pixel_sorted(frag_pixel, key):

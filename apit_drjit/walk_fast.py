@@ -549,6 +549,48 @@ class ScanState(Candidate):
 #: Buddha (``reports/bench_fast_ab.md``, ``fast -march``): a long ray scans up to 8 lists
 #: whose fragments in front of it it reads one by one, where the walk leaps empty tiles.
 MARCH_PIXELS = 8
+#: A direct-path list longer than this starts where its entries can first overlap the ray's
+#: depth range (:func:`skip_ahead`), not at its first entry.
+SKIP_MIN = 16
+
+
+def skip_ahead(data, b0, cnt, use_b, lo, hi, pixel, mask):
+    """``(b0, cnt)`` of a direct-path list scan moved past its leading entries that cannot
+    overlap ``[lo, hi]``: in list A (``wmin`` ascending) those with ``wmin < lo - E``, in list
+    B (``wmax`` descending) those with ``wmax > hi + E``, ``E`` the pixel's depth-extent bound
+    (:func:`.node_lists.depth_extents`), so that their ``wmax < lo`` / ``wmin > hi``. Found by
+    a binary search (one gather per step) for the lanes ``mask`` whose list is longer than
+    :data:`SKIP_MIN` and whose bound is finite, in a branch that packets without such a lane
+    skip; the list's end stays where it was. Exact: it passes over only entries the scan
+    would examine without testing, for the widest depth range the scan will use (the range
+    only narrows while the list is scanned: ``best_t`` cuts it at the end the scan runs
+    towards, and the padding shrinks with it)."""
+    pl = data.pixel_lists
+    if getattr(pl, "extent", None) is None:
+        return b0, cnt
+    bound = dr.select(use_b, hi, lo)
+    long = mask & (cnt > SKIP_MIN) & dr.isfinite(bound)
+
+    def search(b0, cnt):
+        e = dr.gather(T.Float, pl.extent, pixel, long)
+        thr = dr.select(use_b, hi + e + 1e-6 * dr.abs(hi), lo - e - 1e-6 * dr.abs(lo))
+        k_lo = dr.zeros(T.UInt32, dr.width(b0))
+        k_hi = T.UInt32(dr.select(long, cnt, 0))
+
+        def step(k_lo, k_hi):
+            mid = (k_lo + k_hi) >> 1
+            go = long & (k_lo < k_hi)
+            wa = dr.gather(T.Float, data.frags.wmin, b0 + mid, go & ~use_b)
+            wb = dr.gather(T.Float, data.frags.wmax, b0 + mid, go & use_b)
+            # (true from the first entry that may overlap on: each list is sorted)
+            past = dr.select(use_b, wb <= thr, wa >= thr)
+            return dr.select(go & ~past, mid + 1, k_lo), dr.select(go & past, mid, k_hi)
+
+        k, _ = dr.while_loop((k_lo, k_hi), lambda a, b: long & (a < b), step,
+                             label="apit fast direct path, skip ahead")
+        return b0 + k, cnt - k
+
+    return if_(long, search, T.UInt32(b0), T.UInt32(cnt))
 
 
 def _pixel_list(data, pixel, mask, lo, hi, zd, any_hit: bool):
@@ -663,6 +705,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
             taken & (cnt > SUB_LIST_MIN), crowded_pixel, ray_cover, w_bypass, off, cnt,
             base_a, base_b)
     b0 = dr.select(use_b, base_b, base_a) + off
+    b0, cnt = skip_ahead(data, b0, cnt, use_b, lo, hi, fine, taken)
     cnt_c = FastCounters.zero(width) if counters else None
     s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt, cand=dr.full(T.UInt32, NONE, width),
                    best_t=T.Float(st.best_t), best_prim=T.UInt32(st.best_prim),
@@ -697,6 +740,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         lo2, hi2 = depth_interval(data, t2, t_leave, best_t, z0, zd)
         noff, ncnt, nuse_b, *_ = _pixel_list(data, nfine, ins, lo2, hi2, zd, any_hit)
         nb0 = dr.select(nuse_b, pb, pa) + noff
+        nb0, ncnt = skip_ahead(data, nb0, ncnt, nuse_b, lo2, hi2, nfine, ins)
         # (a lane handed on keeps ``t_out``: the walk starts there)
         return (ins, handed | ~ins, ni, nj, dr.select(ins, t2, t_in),
                 dr.select(ins, t_leave, t2), m_leave, moves - 1, nb0, nb0 + ncnt,

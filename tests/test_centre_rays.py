@@ -353,3 +353,59 @@ def test_extra_structures_that_would_pass_the_memory_budget_are_left_out():
               if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition)]
     _check_shadow_rays(scene, be, lights, n_rays=2048)
     _check_reflections(scene, be, 16384, 11, routed_share=0.0)
+
+
+@pytest.fixture(scope="module")
+def stack_scene():
+    """A stack of 80 small tilted squares one behind the other along +z from the centre
+    (long direct-grid lists: every square lies in the same few fine pixels), inside a box."""
+    rng = np.random.default_rng(21)
+    verts, faces = [], []
+    for k in range(80):
+        z = 0.3 + 0.02 * k
+        tilt = rng.uniform(-0.3, 0.3, 2)
+        q = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64) * 0.06
+        p = np.c_[q, z + q @ tilt]
+        b = len(verts)
+        faces += [[b, b + 1, b + 2], [b, b + 2, b + 3]]
+        verts += list(p)
+    wv, wf = meshes.box_walls((-2, -2, -2), (2, 2, 3))
+    V = np.concatenate([np.array(verts, np.float32) + CENTRE, wv]).astype(np.float32)
+    F = np.concatenate([np.array(faces), wf + len(verts)])
+    return V, F, meshes.open_scene_info(V, F, CENTRE, name="stack_in_box")
+
+
+def test_long_direct_lists_skip_what_lies_before_the_ray_and_answer_as_the_brute_force(
+        stack_scene, monkeypatch):
+    """Rays that start inside the stack (between two squares) and run outward or back
+    through it, closest and any hit, and camera rays: the float64 brute force's answers;
+    the skip over a long list's leading entries (:func:`apit_drjit.walk_fast.skip_ahead`)
+    really ran (fewer fragments examined than with it off), with the same hits and tests."""
+    import apit_drjit.walk_fast as wf
+    V, F, info = stack_scene
+    acc = apit_drjit.build(V, F, CENTRE, 8, "fast")
+    rng = np.random.default_rng(3)
+    n = 3000
+    z = rng.uniform(0.31, 1.9, n)
+    o = (CENTRE + np.c_[rng.uniform(-0.04, 0.04, (n, 2)), z]).astype(np.float32)
+    d = rng.normal(size=(n, 3)) * [0.05, 0.05, 1.0]
+    d[n // 2:, 2] *= -1
+    d = d.astype(np.float32)
+    ref = brute.intersect(V, F, o, d)
+    got = check_intersect("inside the stack", acc, stack_scene, o, d, None, ref)
+    tm = np.where(np.isfinite(ref.t), ref.t * rng.uniform(0.3, 1.7, n), 5.0).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(acc.occluded(o, d, tm)),
+                                  brute.occluded(V, F, o, d, tm))
+    co, cd = _rays_from_centre(n, 4)
+    cd[:, 2] = np.abs(cd[:, 2]) * 20
+    check_intersect("camera rays into the stack", acc, stack_scene, co, cd, None,
+                    brute.intersect(V, F, co, cd))
+    on = acc.intersect(o, d, counters=True)
+    monkeypatch.setattr(wf, "SKIP_MIN", 1 << 30)   # (read when the query is traced)
+    off = acc.intersect(o, d, counters=True)
+    np.testing.assert_array_equal(np.asarray(on.t), np.asarray(off.t))
+    np.testing.assert_array_equal(np.asarray(on.counters["tests"]),
+                                  np.asarray(off.counters["tests"]))
+    f_on, f_off = (np.asarray(h.counters["fragments"]).mean() for h in (on, off))
+    assert f_on < 0.7 * f_off, f"the skip did not run: {f_on:.1f} vs {f_off:.1f} fragments"
+    assert np.isfinite(np.asarray(got.t)).mean() > 0.5
