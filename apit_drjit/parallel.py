@@ -154,7 +154,7 @@ class ParallelAccel:
         valid = (dr.all(dr.isfinite(o)) & dr.all(dr.isfinite(d)) & dr.isfinite(tm)
                  & (tm > 0) & (dr.squared_norm(d) > 0) & dr.all(dr.isfinite(end)))
         if closest:
-            valid &= dr.dot(d, W) < 0
+            valid &= dw < 0
 
         def cell_of(p):
             x = dr.floor((dr.dot(p, U) - self.u0) * self.inv_cu)
@@ -215,12 +215,7 @@ class ParallelAccel:
             # segment's next cell, if any.
             done = ~has | behind | (cur + 1 >= stop_at)
             move = active & ~hit & done & (k + 1 < ncell)
-            k = dr.select(move, k + 1, k)
-            row = k // nx
-            nxt = (yl + row) * self.g + xl + (k - row * nx)
-            off = dr.gather(T.UInt32, self.offset, nxt, move)
-            stop_at = dr.select(move, off + dr.gather(T.UInt32, self.count, nxt, move), stop_at)
-            cur = dr.select(move, off, cur + 1)
+            k, cur, stop_at = self._next_cell(move, k, cur, stop_at, nx, xl, yl)
             active = active & ~hit & (~done | move)
             return active, k, cur, stop_at, hit, n_read, n_test, n_iter
 
@@ -228,6 +223,17 @@ class ParallelAccel:
             state, lambda a, *rest: a, body, label="apit parallel light buffer")
         cnt = dict(fragments=n_read, tests=n_test, iterations=n_iter) if counters else None
         return taken | outside, taken & hit, cnt
+
+    def _next_cell(self, move, k, cur, stop_at, nx, xl, yl):
+        """Both scans' step along a list: the lanes ``move`` go to the segment's next cell
+        (``k + 1`` of its ``nx``-wide box of cells from ``(xl, yl)``), the others to their
+        list's next entry. Returns ``(k, cur, stop_at)``."""
+        k = dr.select(move, k + 1, k)
+        row = k // nx
+        nxt = (yl + row) * self.g + xl + (k - row * nx)
+        off = dr.gather(T.UInt32, self.offset, nxt, move)
+        stop_at = dr.select(move, off + dr.gather(T.UInt32, self.count, nxt, move), stop_at)
+        return k, dr.select(move, off, cur + 1), stop_at
 
     def _closest(self, o, d, tm, rs, taken, ws, lo, hi, cur, stop_at, nx, ncell, xl, yl,
                  state, counters):
@@ -270,12 +276,7 @@ class ParallelAccel:
                 n_iter = n_iter + dr.select(active, 1, 0)
             done = ~has | behind | (cur + 1 >= stop_at)
             move = active & done & (k + 1 < ncell)
-            k = dr.select(move, k + 1, k)
-            row = k // nx
-            nxt = (yl + row) * self.g + xl + (k - row * nx)
-            off = dr.gather(T.UInt32, self.offset, nxt, move)
-            stop_at = dr.select(move, off + dr.gather(T.UInt32, self.count, nxt, move), stop_at)
-            cur = dr.select(move, off, cur + 1)
+            k, cur, stop_at = self._next_cell(move, k, cur, stop_at, nx, xl, yl)
             active = active & (~done | move)
             return active, k, cur, stop_at, lo, best_t, prim, bu, bv, n_read, n_test, n_iter
 

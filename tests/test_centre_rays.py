@@ -134,24 +134,7 @@ def test_shadow_rays_to_each_delta_light_match_embree():
     lights = [e for e in scene.emitters()
               if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition)]
     assert len(lights) == 2 and len(be.stats["lights"]) == 2
-    si = _surface_points(scene, 4096, 7)
-    for light in lights:
-        ds, _ = light.sample_direction(si, mi.Point2f(0.5, 0.5), si.is_valid())
-        ray = si.spawn_ray_to(ds.p)
-        active = si.is_valid()
-        ref = np.array(scene.ray_test(ray, active))
-        got = np.array(be.occluded(scene, ray, active, light))
-        assert 0.02 < ref.mean() < 0.98, "the test needs both blocked and free rays"
-        o = np.array(ray.o, np.float32).reshape(3, -1).T
-        dd = np.array(ray.d, np.float32).reshape(3, -1).T
-        t = np.array(ray.maxt, np.float32)
-        act = np.array(active, bool)
-        batch = agreement.RayBatch("shadow", o[act], dd[act], t[act].copy(),
-                                   np.arange(int(act.sum())), light)
-        r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
-        assert r["differ"] == np.count_nonzero((ref != got)[act])
-        bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
-        assert not bad, f"{light.class_name()}: unexplained differences {bad}"
+    _check_shadow_rays(scene, be, lights, mixed=True)
 
 
 def _mirror_scene():
@@ -271,10 +254,11 @@ def test_mirror_planes_of_a_curved_mirror_are_none():
     assert "mirror_images" not in be.stats
 
 
-def _check_shadow_rays(scene, be, lights, n_rays=4096, seed=7):
+def _check_shadow_rays(scene, be, lights, n_rays=4096, seed=7, mixed=False):
     """Shadow rays as the integrator makes them (``spawn_ray_to`` each light from surface
     points), through ``be.occluded(..., light)``: Embree's ``ray_test`` answers, every
-    difference classified, none unexplained."""
+    difference classified, none unexplained (``mixed``: each light's rays must be both
+    blocked and free)."""
     si = _surface_points(scene, n_rays, seed)
     for light in lights:
         ds, _ = light.sample_direction(si, mi.Point2f(0.5, 0.5), si.is_valid())
@@ -282,6 +266,8 @@ def _check_shadow_rays(scene, be, lights, n_rays=4096, seed=7):
         active = si.is_valid()
         ref = np.array(scene.ray_test(ray, active))
         got = np.array(be.occluded(scene, ray, active, light))
+        if mixed:
+            assert 0.02 < ref.mean() < 0.98, "the test needs both blocked and free rays"
         o = np.array(ray.o, np.float32).reshape(3, -1).T
         dd = np.array(ray.d, np.float32).reshape(3, -1).T
         t = np.array(ray.maxt, np.float32)

@@ -534,7 +534,9 @@ class StructureBackend(IntersectionBackend):
         self._instances = sum(p.instance is not None for p in parts)
         self._center_used = np.asarray(center, np.float64)
         # The lights' structures do not depend on the observer: a camera that moved keeps them.
-        self._skipped = [s for s in self._skipped if s["kind"] != "mirror image"]
+        # (what depends on the observer is decided again below)
+        self._skipped = [s for s in self._skipped
+                         if s["kind"] not in ("mirror image", "orthographic camera")]
         if accel is _NO_GEOMETRY:
             self._lights, self._mirrors, self._parallel = [], [], []
         elif self._key is None or self._key[:2] != key[:2] or self._key[3] != key[3]:
@@ -586,7 +588,7 @@ class StructureBackend(IntersectionBackend):
     def _budget(self) -> int:
         """The bytes left for another structure (see :attr:`max_bytes`)."""
         total = self._total_budget()
-        used = (_bytes_of(self._accel) if self._accel not in (None, _NO_GEOMETRY) else 0) + \
+        used = _bytes_of(self._accel) + \
             sum(_bytes_of(a) for _, _, a, _ in self._lights) + \
             sum(_bytes_of(a) for _, _, a, _ in self._parallel) + \
             sum(_bytes_of(m[1]) for m in self._mirrors) + \
@@ -627,12 +629,11 @@ class StructureBackend(IntersectionBackend):
         directional light, for the shadow rays that go to it: all parallel, each answered
         from the lists of the at most 2 x 2 cells it crosses. Built only when :attr:`parallel_resolution` is set and the
         scene has such lights."""
-        from apit_drjit.parallel import build_parallel, suggested_resolution
+        from apit_drjit.parallel import build_parallel
         self._parallel = []
         if self.parallel_resolution is None:
             return
-        res = (suggested_resolution(len(tris["faces"])) if self.parallel_resolution == "auto"
-               else self.parallel_resolution)
+        res = self._parallel_cells(tris)
         lights = sorted(((tuple(light_toward(e, scene)), k, e) for k, e in enumerate(scene.emitters())
                          if mi.has_flag(e.flags(), mi.EmitterFlags.DeltaDirection)),
                         key=lambda q: q[:2])
@@ -697,13 +698,19 @@ class StructureBackend(IntersectionBackend):
             self._camera_dir_key, self._camera_dir = key, parallel_direction(scene, sensor)
         return self._camera_dir
 
+    def _parallel_cells(self, tris) -> int:
+        """Cells per side of a parallel buffer (:attr:`parallel_resolution`, "auto": from
+        the scene's triangle count)."""
+        from apit_drjit.parallel import suggested_resolution
+        return (suggested_resolution(len(tris["faces"])) if self.parallel_resolution == "auto"
+                else int(self.parallel_resolution))
+
     def _build_camera_buffer(self, tris, camera_dir):
         """The parallel buffer of an orthographic sensor's rays (see :attr:`_camera_par`)."""
         if camera_dir is None:
             return
-        from apit_drjit.parallel import build_parallel, suggested_resolution
-        res = (suggested_resolution(len(tris["faces"])) if self.parallel_resolution == "auto"
-               else self.parallel_resolution)
+        from apit_drjit.parallel import build_parallel
+        res = self._parallel_cells(tris)
         toward = -np.asarray(camera_dir, np.float64)
         t0 = time.perf_counter()
         accel = self._extra(lambda left: build_parallel(
