@@ -521,14 +521,13 @@ class ScanState(Candidate):
     #: ``[t_in, t_out)`` of the ray in it and the plane it leaves by, the moves left, the
     #: lanes handed to the walk at ``t_out``, the list read (B where ``use_b``), and the
     #: stretch's coverage mask and bypass depth (:func:`stretch_cover`; all bits and -inf
-    #: after a move); ``marching``: the lane marches (else its answer is final when its
-    #: first pixel's list is done)
+    #: after a move). (Whether a lane marches is not loop state: it never changes, and an
+    #: unchanged loop variable makes Dr.Jit trace the loop's body twice.)
     i: object
     j: object
     t_in: object
     t_out: object
     m: object
-    marching: object
     moves: object
     handed: object
     use_b: object
@@ -711,7 +710,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
                    best_t=T.Float(st.best_t), best_prim=T.UInt32(st.best_prim),
                    best_u=T.Float(st.best_u), best_v=T.Float(st.best_v),
                    i=T.UInt32(fi), j=T.UInt32(fj), t_in=T.Float(t_in), t_out=T.Float(t_fine),
-                   m=T.UInt32(m0), marching=T.Bool(march), moves=dr.select(march, T.UInt32(MARCH_PIXELS - 1),
+                   m=T.UInt32(m0), moves=dr.select(march, T.UInt32(MARCH_PIXELS - 1),
                                                    T.UInt32(0)),
                    handed=dr.zeros(T.Bool, width), use_b=T.Bool(use_b),
                    ray_cover=T.UInt32(ray_cover), w_bypass=T.Float(w_bypass), counters=cnt_c)
@@ -771,7 +770,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         # (any hit: a lane that hit is inactive already); else the march moves on, or the
         # lane goes to the walk.
         done = s.active & (s.fcur >= s.fend)
-        more = done & s.marching & (s.best_t > s.t_out)
+        more = done & march & (s.best_t > s.t_out)
         go = more & (s.moves > 0)
         s.handed = s.handed | (more & ~go)
         s.active = (s.active & ~done) | go

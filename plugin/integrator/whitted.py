@@ -327,12 +327,21 @@ class WhittedIntegrator(metaclass=_AnyVariant):
             plan = self.prepare(scene)
         scene = self.traced_scene(scene)
         ray = self._full_width(ray, sampler)
-        if self.loop == "wavefront":
-            L, valid, sig, cost = trace_paths(self, scene, plan, sampler, mi.Ray3f(ray),
-                                              mi.Bool(active))
-        else:
-            L, valid, sig, cost = self._path(scene, plan, sampler, mi.Ray3f(ray),
-                                             mi.Bool(active), 0)
+        # Without Dr.Jit's loop optimisation (``JitFlag.OptimizeLoops``: constant propagation
+        # and loop-invariant elimination, which trace a loop's body again once they find a
+        # loop variable it does not change): the sampler's state has such a member, and so
+        # have the walks' counters, so the bounce loop's whole body (every walk in it) and
+        # the counted walks were traced twice, for no faster kernel. Measured 2026-12-20
+        # (Intel Xeon, AVX-512, Armadillo 512^2 at N = 128): a frame's tracing took 78 ms
+        # with it, 50 ms without, its kernels the same (75-78 ms). The frame is the same
+        # bit for bit (``tests/test_trace_once.py`` counts the traces).
+        with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
+            if self.loop == "wavefront":
+                L, valid, sig, cost = trace_paths(self, scene, plan, sampler, mi.Ray3f(ray),
+                                                  mi.Bool(active))
+            else:
+                L, valid, sig, cost = self._path(scene, plan, sampler, mi.Ray3f(ray),
+                                                 mi.Bool(active), 0)
         aovs = [mi.Float(sig >> 8)] if self.hit_signature else []
         if self.complexity:
             aovs.append(mi.Float(cost))
@@ -397,24 +406,41 @@ class WhittedIntegrator(metaclass=_AnyVariant):
         sig = self._mix(sig, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)))
         depth_n = mi.UInt32(depth + 1)
 
-        def cond(sampler, ray, beta, L, depth, sig, cost, active):
+        # Loop state is only what the body changes: an unchanged loop variable (a disabled
+        # AOV's signature, a cost nothing counts, the rays' literal ``maxt`` and ``time``)
+        # makes Dr.Jit trace the whole body twice, every walk in it included (it re-traces
+        # without it). The rays keep their origin and direction; every ray of the loop is a
+        # ``spawn_ray`` of a surface interaction, so its other fields are those of ``ray_n``.
+        keep_sig = self.hit_signature
+        keep_cost = self.complexity and self.backend.counts_cost
+        extra = ((sig,) if keep_sig else ()) + ((cost,) if keep_cost else ())
+
+        def cond(sampler, o, d, beta, L, depth, active, *rest):
             return active
 
-        def body(sampler, ray, beta, L, depth, sig, cost, active):
+        def body(sampler, o, d, beta, L, depth, active, *rest):
+            sig = rest[0] if keep_sig else None
+            cost = rest[-1] if keep_cost else None
+            ray = mi.Ray3f(ray_n)
+            ray.o, ray.d = o, d
             v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=False)
             L = L + beta * v.L
             sig = self._mix(sig, v.sig)
-            cost = self._add_cost(cost, v.cost)
+            if keep_cost:
+                cost = self._add_cost(cost, v.cost)
             ray, beta, cont, reflect = self._choose(plan, sampler, v, beta)
             sig = self._mix(sig, dr.select(cont, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)),
                                                 mi.UInt32(0)))
             cont &= self._continues(plan, depth)
             beta, cont = self._roulette(sampler, beta, cont, depth)
-            return sampler, ray, beta, L, depth + 1, sig, cost, cont
+            return ((sampler, ray.o, ray.d, beta, L, depth + 1, cont)
+                    + ((sig,) if keep_sig else ()) + ((cost,) if keep_cost else ()))
 
-        state = dr.while_loop((sampler, ray_n, beta, L, depth_n, sig, cost, cont), cond, body,
-                              mode=self.loop, label="apit_whitted bounces")
-        return state[3], v.hit, state[5], state[6]
+        state = dr.while_loop((sampler, ray_n.o, ray_n.d, beta, L, depth_n, cont) + extra,
+                              cond, body, mode=self.loop, label="apit_whitted bounces")
+        rest = state[7:]
+        return (state[4], v.hit, rest[0] if keep_sig else sig,
+                rest[-1] if keep_cost else cost)
 
     def _roulette(self, sampler, beta, cont, depth):
         """Russian roulette for unbounded paths, as Mitsuba's ``path``: from ``rr_depth``

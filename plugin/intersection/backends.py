@@ -87,6 +87,12 @@ class IntersectionBackend:
         from a structure of that light's own. The answer must not depend on it."""
         raise NotImplementedError
 
+    @property
+    def counts_cost(self) -> bool:
+        """Whether :meth:`intersect_cost` and :meth:`occluded_cost` count anything on the
+        prepared scene (else they report a constant 0)."""
+        return False
+
     def intersect_cost(self, scene: mi.Scene, ray: mi.Ray3f, active: mi.Bool,
                        coherent: bool = False):
         """:meth:`intersect` plus the ray's cost in the paper's complexity measure (Figure 6):
@@ -840,6 +846,10 @@ class StructureBackend(IntersectionBackend):
                                dr.zeros(mi.Bool, dr.width(t))),
                          cond=rest, true_fn=walk, false_fn=lambda *a: a)
         return Hits(*out)
+
+    @property
+    def counts_cost(self) -> bool:
+        return bool(getattr(self, "_counted", False))
 
     def intersect_cost(self, scene, ray, active, coherent=False):
         self._require()

@@ -1,0 +1,70 @@
+"""Every symbolic loop of a frame traces its body once.
+
+Dr.Jit traces a loop's body a second time when its state holds a variable the body does
+not change (a literal such as a disabled AOV's value or a ray's ``maxt``, or, with its loop
+optimisation on, any unchanged member: the sampler has one). The frame is the same either
+way; the second trace is Python time paid by every traced frame (on 2026-12-20, 78 against
+50 ms of tracing per Armadillo frame, its kernel unchanged): the whole bounce body twice,
+every walk in it included, and each direct path's loop twice more.
+
+The reference is the count itself, taken by wrapping ``dr.while_loop``: each call's body must
+run once. The images of the frames these tests trace are checked against Embree and the
+brute force elsewhere (``test_plugin_integrator``, ``test_agreement``).
+"""
+from __future__ import annotations
+
+import apit_mitsuba  # noqa: F401  (first: libLLVM, variant, plugin)
+
+import collections
+
+import drjit as dr
+import mitsuba as mi
+import pytest
+
+from apit_mitsuba import scenes
+
+
+def _body_traces(monkeypatch, fn):
+    """``{label: [bodies traced per call]}`` of the symbolic loops ``fn()`` runs."""
+    traces = collections.defaultdict(list)
+    real = dr.while_loop
+
+    def counted(state, cond, body, *args, **kw):
+        label = kw.get("label") or getattr(body, "__qualname__", "?")
+        calls = [0]
+
+        def once(*s):
+            calls[0] += 1
+            return body(*s)
+
+        out = real(state, cond, once, *args, **kw)
+        traces[label].append(calls[0])
+        return out
+
+    monkeypatch.setattr(dr, "while_loop", counted)
+    fn()
+    monkeypatch.setattr(dr, "while_loop", real)
+    return dict(traces)
+
+
+@pytest.mark.parametrize("backend", ["apit_fast", "mitsuba"])
+@pytest.mark.parametrize("aov", [{}, {"hit_signature": True}, {"complexity": True},
+                                 {"max_depth": -1}])
+def test_each_loop_body_traced_once(monkeypatch, backend, aov):
+    scene = scenes.load_scene("default", 32, 32)
+    integ = mi.load_dict({"type": "apit_whitted", "backend": backend, "resolution": 32,
+                          "max_depth": 8, **aov})
+    integ.prepare(scene)
+    img = mi.render(scene, integrator=integ, seed=1, spp=1)   # compiles, untraced here
+    dr.eval(img)
+
+    def frame():
+        dr.eval(mi.render(scene, integrator=integ, seed=2, spp=1))
+
+    traces = _body_traces(monkeypatch, frame)
+    assert "apit_whitted bounces" in traces
+    if backend == "apit_fast":
+        # the centre rays' direct path (camera and shadow rays) and the walk
+        assert "apit fast direct path" in traces
+    twice = {k: v for k, v in traces.items() if any(n != 1 for n in v)}
+    assert not twice, f"loop bodies traced more than once per loop: {twice}"
