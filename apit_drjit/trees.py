@@ -76,8 +76,18 @@ def build_pit(frag_pixel, wmin, wmax, count, offset, npix: int) -> PitTrees:
     dr.eval(act, cur)
     level = 0
     slot_min = dr.full(T.UInt32, NONE, 2 * cap)
+    # In round ``level`` every fragment still moving sits at depth ``level - 1`` of its
+    # pixel's tree, whose nodes each hold a fragment of that pixel: no build needs more
+    # rounds than the fullest pixel has fragments.
+    rounds = int(dr.max(count)[0]) if dr.width(act) else 0
     while dr.width(act):
         level += 1
+        if level > rounds:
+            raise RuntimeError(
+                f"build_pit: {dr.width(act)} fragment(s) still unplaced after {level - 1} "
+                f"rounds, more than the {rounds} fragments of the fullest pixel allow: the "
+                f"fragment arrays are inconsistent (each pixel's count[pixel] fragments must "
+                f"be contiguous from offset[pixel]) or a device step went wrong")
         lo = dr.gather(T.Float, wmin, act)
         hi = dr.gather(T.Float, wmax, act)
         d = dr.gather(T.Float, disc, cur)

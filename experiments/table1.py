@@ -6,8 +6,10 @@ A frame is one ``mi.render`` call at 512 x 512 and one sample per pixel with the
 ``apit_whitted`` integrator (max_depth 8: every bounce and every shadow ray), timed wall-clock
 with ``dr.sync_thread()`` after it. Each cell renders ``--warmup`` frames that are not timed
 (the first compiles the kernel; its compile time is recorded apart from Dr.Jit's kernel
-history) and then ``--frames`` timed frames, each with its own seed; the table gives their
-median, min and max.
+history) and then ``--frames`` timed frames, each with its own seed (``--baseline-frames``
+for the ``mitsuba`` cell, the baseline every ratio of its scene divides by: its frames are
+cheap, and one noisy cell would skew every ratio); the table gives their median, min and
+max.
 
 Writes ``reports/table1.json`` (one record per cell, saved after each cell; a rerun skips the
 cells already there: ``--fresh`` starts over), ``reports/table1.md`` and its discussion
@@ -39,6 +41,9 @@ def _args(argv=None):
     p.add_argument("--backends", nargs="+",
                    default=["mitsuba", "abuffer", "apit", "apit_fast"])
     p.add_argument("--frames", type=int, default=5, help="timed frames per cell")
+    p.add_argument("--baseline-frames", type=int, default=9,
+                   help="timed frames of the mitsuba cells, which every ratio divides by "
+                        "(cheap frames; at least --frames)")
     p.add_argument("--warmup", type=int, default=1, help="untimed frames per cell")
     p.add_argument("--film", type=int, default=512, help="image width = height")
     p.add_argument("--max-depth", type=int, default=8)
@@ -78,10 +83,16 @@ STAT_KEYS = ("fragments", "nodes", "max_height", "mean_height", "max_fragments_p
              "empty_pixels", "pixels", "bytes", "near_triangles")
 
 
+def _frames(backend) -> int:
+    """Timed frames of a cell: more for Embree / OptiX (``mitsuba``), the baseline every
+    ratio of its scene divides by, whose single cell is otherwise as noisy as any."""
+    return max(ARGS.frames, ARGS.baseline_frames) if backend == "mitsuba" else ARGS.frames
+
+
 def measure(scene, scene_name, backend, resolution, variant):
     integ = mi.load_dict({"type": "apit_whitted", "backend": backend,
                           "resolution": int(resolution or 128), "max_depth": ARGS.max_depth})
-    n = ARGS.warmup + ARGS.frames
+    n = ARGS.warmup + _frames(backend)
     res = render_progressive(scene, integ, spp=n, seed=1)
     times = res.frame_ms[ARGS.warmup:]
     st = res.stats
@@ -97,7 +108,7 @@ def measure(scene, scene_name, backend, resolution, variant):
         "structure": {k: st[k] for k in STAT_KEYS if k in st},
     }
     if backend in FROZEN:
-        rec.update(frozen_frames(scene, integ))
+        rec.update(frozen_frames(scene, integ, _frames(backend)))
     return rec, res.image
 
 
@@ -106,8 +117,8 @@ def measure(scene, scene_name, backend, resolution, variant):
 FROZEN = ("mitsuba", "apit_fast")
 
 
-def frozen_frames(scene, integ) -> dict:
-    """``--frames`` replayed frames of ``integ`` after 2 recording calls (the second makes
+def frozen_frames(scene, integ, n: int) -> dict:
+    """``n`` replayed frames of ``integ`` after 2 recording calls (the second makes
     Dr.Jit's auto-opaque literals opaque): their wall times (a frame recorded again is
     counted, not timed as a replay)."""
     from apit_mitsuba.integrator.frozen import FrozenFrames
@@ -119,7 +130,7 @@ def frozen_frames(scene, integ) -> dict:
         dr.sync_thread()
         seed += 1
     times, again = [], 0
-    for _ in range(ARGS.frames):
+    for _ in range(n):
         t0 = time.perf_counter()
         dr.eval(frames(scene, seed))
         dr.sync_thread()
@@ -445,9 +456,12 @@ def write_markdown(out: Path):
         mp = out / f"{path}_machine.json"
         if recs:
             m = json.loads(mp.read_text()) if mp.is_file() else recs[0].get("machine", {})
-            frames = sorted({r["frames"] for r in recs})
+            frames = sorted({r["frames"] for r in recs if r["backend"] != "mitsuba"})
+            base = sorted({r["frames"] for r in recs if r["backend"] == "mitsuba"})
             lines += [f"## {name}", "", f"Machine: {machine_line(m)}. Timed frames per cell: "
-                      f"{', '.join(map(str, frames))}.", ""]
+                      f"{', '.join(map(str, frames))}"
+                      + (f" (mitsuba, the baseline of every ratio: {', '.join(map(str, base))})"
+                         if base and base != frames else "") + ".", ""]
             lines += table(recs, f"{name}: ms per frame")
             lines += frozen_table(recs, f"{name}: frozen frames")
         else:
