@@ -146,6 +146,28 @@ def frozen_frames(scene, integ, n: int) -> dict:
     return out
 
 
+def _resumed(recs) -> str:
+    """A sentence naming the cells of a resumed run measured after its first sitting (""
+    for one sitting)."""
+    dates = {}
+    for r in recs:
+        d = (r.get("machine") or {}).get("date")
+        if d:
+            dates.setdefault(d, []).append(r)
+    if len(dates) < 2:
+        return ""
+    first, *later = sorted(dates)
+
+    def cell(r):
+        name = TITLES.get(r["scene"], r["scene"]).split(" (")[0]
+        return f"{name} {r['backend']}" + (f" N = {r['resolution']}" if r.get("resolution")
+                                           else "")
+
+    return (f" The run started {first} was interrupted and resumed (a rerun measures only "
+            f"the cells not yet in the json): " + "; ".join(
+                f"{', '.join(cell(r) for r in dates[d])} from {d}" for d in later) + ".")
+
+
 def frozen_table(recs, title: str) -> list:
     """Frozen frames beside traced ones, for the backends of :data:`FROZEN` present."""
     if not any("frozen_ms_median" in r for r in recs):
@@ -461,7 +483,7 @@ def write_markdown(out: Path):
             lines += [f"## {name}", "", f"Machine: {machine_line(m)}. Timed frames per cell: "
                       f"{', '.join(map(str, frames))}"
                       + (f" (mitsuba, the baseline of every ratio: {', '.join(map(str, base))})"
-                         if base and base != frames else "") + ".", ""]
+                         if base and base != frames else "") + "." + _resumed(recs), ""]
             lines += table(recs, f"{name}: ms per frame")
             lines += frozen_table(recs, f"{name}: frozen frames")
         else:
