@@ -22,6 +22,11 @@ frame of each backend compiles and is excluded from the medians. Results:
 ``reports/bench_dynamic.json`` (one record per scenario and backend, written as measured; a
 rerun skips those already there, ``--fresh`` starts over) and ``reports/bench_dynamic.md``.
 
+Each rebuild is also broken down by the structures it made (:func:`structure_builds`, from
+the backend's ``stats``): the observer's, and ``apit_fast``'s light structures, directional
+light buffers, mirror images and orthographic camera buffer, each with how many were built
+and their build time; a light structure that did not move is kept, not rebuilt.
+
     .venv/bin/python experiments/bench_dynamic.py [camera|mesh|both] [--frames 30]
 """
 from __future__ import annotations
@@ -69,6 +74,7 @@ def run_backend(scenario: str, backend: str, args) -> dict:
     v0 = np.array(params[key]).reshape(-1, 3) if scenario == "mesh" else None
     y0 = float(v0[:, 1].min()) if v0 is not None else 0.0
     update_ms, build_ms, render_ms, frame_ms = [], [], [], []
+    parts = []   # per frame: {kind: (structures rebuilt, ms)}
     for k in range(args.frames + 1):
         t0 = time.perf_counter()
         if scenario == "camera":
@@ -92,6 +98,7 @@ def run_backend(scenario: str, backend: str, args) -> dict:
         t3 = time.perf_counter()
         update_ms.append((t1 - t0) * 1e3)
         build_ms.append((t2 - t1) * 1e3 if rebuilt else 0.0)
+        parts.append(structure_builds(integ.backend) if rebuilt else {})
         render_ms.append((t3 - t2) * 1e3)
         frame_ms.append((t3 - t0) * 1e3)
         print(f"{scenario:6s} {backend:9s} frame {k:3d}/{args.frames}: update {update_ms[-1]:7.1f} "
@@ -102,7 +109,43 @@ def run_backend(scenario: str, backend: str, args) -> dict:
                 update_ms=med(update_ms), rebuild_ms=med(build_ms), render_ms=med(render_ms),
                 frame_ms=med(frame_ms), frame_ms_min=min(frame_ms[1:]),
                 frame_ms_max=max(frame_ms[1:]), first_frame_ms=frame_ms[0],
-                rebuilds=sum(b > 0 for b in build_ms[1:]), date=time.strftime("%Y-%m-%d"))
+                rebuilds=sum(b > 0 for b in build_ms[1:]), date=time.strftime("%Y-%m-%d"),
+                structures=_structure_medians(parts[1:]))
+
+
+#: The kinds of structure a backend's rebuild makes, in the order the report lists them
+#: (``StructureBackend.stats``: the observer's, and ``apit_fast``'s extra centres).
+KINDS = ("observer", "lights", "directional_lights", "mirror_images", "camera_buffer")
+
+
+def structure_builds(backend) -> dict:
+    """``{kind: (structures built, ms)}`` of the backend's last rebuild, from its stats
+    (a light structure kept from before reports 0 ms and is not counted)."""
+    st = getattr(backend, "stats", {}) or {}
+    if not st:
+        return {}
+    out = {"observer": (1, float(st.get("observer_build_ms", backend.build_ms)))}
+    for kind in KINDS[1:]:
+        items = st.get(kind) or []
+        items = [items] if isinstance(items, dict) else items
+        built = [float(i["build_ms"]) for i in items if float(i["build_ms"]) > 0]
+        if built:
+            out[kind] = (len(built), sum(built))
+    if len(out) == 1:
+        out["observer"] = (1, float(backend.build_ms))
+    return out
+
+
+def _structure_medians(frames) -> dict:
+    """Per kind, the median over the rebuilt frames of the structures built and their ms."""
+    frames = [f for f in frames if f]
+    out = {}
+    for kind in KINDS:
+        got = [f.get(kind, (0, 0.0)) for f in frames]
+        if any(n for n, _ in got):
+            out[kind] = {"built": statistics.median(n for n, _ in got),
+                         "ms": statistics.median(ms for _, ms in got)}
+    return out
 
 
 def markdown(rec: Records, meta: dict) -> str:
@@ -128,6 +171,21 @@ def markdown(rec: Records, meta: dict) -> str:
                        f"{r['render_ms']:.0f} | {share:.0%} | {r['rebuilds']} | "
                        f"{r['frame_ms'] / emb:.2f} |" if emb else "|")
         out.append("")
+        with_parts = [r for r in rows if r.get("structures")]
+        if with_parts:
+            out += [f"What each rebuild built ({scenario}): per kind of structure, the median "
+                    "over the frames of how many were built and their build time in ms "
+                    "(from the backend's `stats`; the rebuild column above is their sum plus "
+                    "the backend's own bookkeeping).", "",
+                    "| backend | " + " | ".join(k.replace("_", " ") for k in KINDS) + " |",
+                    "|---|" + "---:|" * len(KINDS)]
+            for r in sorted(with_parts, key=lambda r: BACKENDS.index(r["backend"])):
+                cells = []
+                for k in KINDS:
+                    c = r["structures"].get(k)
+                    cells.append(f"{c['built']:g} x, {c['ms']:.0f} ms" if c else "-")
+                out.append(f"| {r['backend']} | " + " | ".join(cells) + " |")
+            out.append("")
     out += verdict(rec.items)
     return "\n".join(out)
 
