@@ -131,8 +131,6 @@ def structure_builds(backend) -> dict:
         built = [float(i["build_ms"]) for i in items if float(i["build_ms"]) > 0]
         if built:
             out[kind] = (len(built), sum(built))
-    if len(out) == 1:
-        out["observer"] = (1, float(backend.build_ms))
     return out
 
 

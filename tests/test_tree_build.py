@@ -19,15 +19,15 @@ from apit_drjit.variant import types
 T = types()
 
 
-def _build(intervals, count, offset=None):
+def _build(intervals, count):
+    """``build_pit`` of pixel-sorted fragments: ``count[p]`` of ``intervals`` per pixel."""
     lo = np.array([a for a, _ in intervals], np.float32)
     hi = np.array([b for _, b in intervals], np.float32)
-    n = len(count)
-    if offset is None:
-        offset = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.uint32)
-    pixel = np.repeat(np.arange(n, dtype=np.uint32), count)
-    return build_pit(T.UInt32(pixel), T.Float(lo), T.Float(hi), T.UInt32(np.uint32(count)),
-                     T.UInt32(offset), n)
+    count = np.array(count, np.uint32)
+    offset = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.uint32)
+    pixel = np.repeat(np.arange(len(count), dtype=np.uint32), count)
+    return build_pit(T.UInt32(pixel), T.Float(lo), T.Float(hi), T.UInt32(count),
+                     T.UInt32(offset), len(count))
 
 
 def test_chain_of_disjoint_intervals_builds_the_hand_made_tree():

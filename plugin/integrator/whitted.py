@@ -413,14 +413,21 @@ class WhittedIntegrator(metaclass=_AnyVariant):
         # ``spawn_ray`` of a surface interaction, so its other fields are those of ``ray_n``.
         keep_sig = self.hit_signature
         keep_cost = self.complexity and self.backend.counts_cost
-        extra = ((sig,) if keep_sig else ()) + ((cost,) if keep_cost else ())
+
+        def pack(sig, cost):
+            """The optional loop state: those of ``sig`` and ``cost`` that are kept."""
+            return ((sig,) if keep_sig else ()) + ((cost,) if keep_cost else ())
+
+        def unpack(rest, sig, cost):
+            """``(sig, cost)`` from the optional loop state ``rest``; ``sig`` and ``cost``
+            where they are not kept."""
+            return rest[0] if keep_sig else sig, rest[-1] if keep_cost else cost
 
         def cond(sampler, o, d, beta, L, depth, active, *rest):
             return active
 
         def body(sampler, o, d, beta, L, depth, active, *rest):
-            sig = rest[0] if keep_sig else None
-            cost = rest[-1] if keep_cost else None
+            sig, cost = unpack(rest, None, None)
             ray = mi.Ray3f(ray_n)
             ray.o, ray.d = o, d
             v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=False)
@@ -433,14 +440,12 @@ class WhittedIntegrator(metaclass=_AnyVariant):
                                                 mi.UInt32(0)))
             cont &= self._continues(plan, depth)
             beta, cont = self._roulette(sampler, beta, cont, depth)
-            return ((sampler, ray.o, ray.d, beta, L, depth + 1, cont)
-                    + ((sig,) if keep_sig else ()) + ((cost,) if keep_cost else ()))
+            return (sampler, ray.o, ray.d, beta, L, depth + 1, cont) + pack(sig, cost)
 
-        state = dr.while_loop((sampler, ray_n.o, ray_n.d, beta, L, depth_n, cont) + extra,
-                              cond, body, mode=self.loop, label="apit_whitted bounces")
-        rest = state[7:]
-        return (state[4], v.hit, rest[0] if keep_sig else sig,
-                rest[-1] if keep_cost else cost)
+        state = dr.while_loop((sampler, ray_n.o, ray_n.d, beta, L, depth_n, cont)
+                              + pack(sig, cost), cond, body, mode=self.loop,
+                              label="apit_whitted bounces")
+        return (state[4], v.hit) + unpack(state[7:], sig, cost)
 
     def _roulette(self, sampler, beta, cont, depth):
         """Russian roulette for unbounded paths, as Mitsuba's ``path``: from ``rr_depth``
