@@ -163,8 +163,9 @@ def _resumed(recs) -> str:
         return f"{name} {r['backend']}" + (f" N = {r['resolution']}" if r.get("resolution")
                                            else "")
 
-    return (f" The run started {first} was interrupted and resumed (a rerun measures only "
-            f"the cells not yet in the json): " + "; ".join(
+    return (f" The run started {first} was resumed later (a rerun measures only the cells "
+            f"not yet in the json; only ratios between cells of one sitting compare): "
+            + "; ".join(
                 f"{', '.join(cell(r) for r in dates[d])} from {d}" for d in later) + ".")
 
 

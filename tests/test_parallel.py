@@ -397,3 +397,61 @@ def test_orthographic_camera_rays_through_the_camera_buffer_match_embree():
         {"type": "apit_whitted", "backend": "mitsuba"}), spp=2, seed=5))
     assert "camera_buffer" in integ.backend.stats
     assert (np.abs(img - ref_img).max(axis=2) > 1e-4).mean() <= 1e-3
+
+
+def test_camera_rays_among_other_rays_take_the_camera_buffer(monkeypatch):
+    """The bounce loop's first iteration asks for camera rays among others (``coherent`` a
+    mask, as Mitsuba's ``path`` passes it): the camera lanes the buffer takes are answered
+    from it and never walked, every other lane (rays from inside the box in random
+    directions, camera rays the buffer leaves) is traced by the observer's structure; every
+    answer is Embree's, every difference classified."""
+    scene = _ortho_scene(32)
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    sensor = scene.sensors()[0]
+    n = 32 * 32
+    rng = np.random.default_rng(8)
+    cam, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5),
+                               mi.Point2f(*(mi.Float(rng.uniform(size=n)) for _ in range(2))),
+                               mi.Point2f(0.5, 0.5))
+    co, cd, ct, _ = backends._rays(cam, mi.Bool(True))
+    co = np.array(co, np.float32).reshape(3, -1).T
+    cd = np.broadcast_to(np.array(cd, np.float32).reshape(3, -1).T, (n, 3))
+    ct = np.broadcast_to(np.array(ct, np.float32), (n,))
+    oo = rng.uniform(-0.8, 0.8, (n, 3)).astype(np.float32)
+    od = rng.normal(size=(n, 3)).astype(np.float32)
+    order = rng.permutation(2 * n)
+    on = np.concatenate([co, oo])[order]
+    dn = np.concatenate([cd, od])[order]
+    tn = np.concatenate([ct, np.full(n, np.inf, np.float32)])[order]
+    camera = order < n
+    walked = []
+    real = be._accel.intersect
+
+    def spy(o, d, tmax, **kw):
+        walked.append(tmax)
+        return real(o, d, tmax, **kw)
+    monkeypatch.setattr(be._accel, "intersect", spy)
+    ray = mi.Ray3f(mi.Point3f(*on.T), mi.Vector3f(*dn.T), mi.Float(tn))
+    active = dr.full(mi.Bool, True, 2 * n)
+    got = be.intersect(scene, ray, active, coherent=mi.Bool(camera))
+    dr.eval(got)
+    taken = np.asarray(be._camera_par[1].intersect(ray.o, ray.d, dr.select(
+        mi.Bool(camera), ray.maxt, 0.0))[0]) & camera
+    assert taken.sum() > 0.9 * n
+    assert len(walked) == 1
+    tm_walk = np.asarray(walked[0])
+    assert np.all(tm_walk[taken] == 0), "camera rays the buffer took were walked"
+    tm_all = np.asarray(backends._rays(ray, active)[2])
+    assert np.all(tm_walk[~taken] == tm_all[~taken])
+    ref = scene.ray_intersect_preliminary(ray, coherent=False, active=active)
+    valid = np.array(ref.valid)
+    assert 0.2 < valid.mean() < 0.98, "the test needs hits and misses"
+    same = (valid == np.array(got.valid)) & (~valid | (
+        (np.array(ref.prim_index) == np.array(got.prim_index)) &
+        (np.array(ref.shape_index) == np.array(got.shape_index))))
+    batch = agreement.RayBatch("closest", on, dn, tn, np.arange(2 * n))
+    r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
+    assert r["differ"] == np.count_nonzero(~same)
+    bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
+    assert not bad, f"unexplained differences {bad}"

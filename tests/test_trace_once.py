@@ -68,3 +68,60 @@ def test_each_loop_body_traced_once(monkeypatch, backend, aov):
         assert "apit fast direct path" in traces
     twice = {k: v for k, v in traces.items() if any(n != 1 for n in v)}
     assert not twice, f"loop bodies traced more than once per loop: {twice}"
+
+
+@pytest.mark.parametrize("backend", ["apit_fast", "mitsuba"])
+@pytest.mark.parametrize("aov", [{}, {"split_depth": 1}])
+def test_camera_rays_are_the_bounce_loops_first_iteration(monkeypatch, backend, aov):
+    """A frame traces each of its ray queries once: the camera rays' query and their
+    shadow rays are the bounce loop's first iteration, not a copy of its body before the
+    loop (which traced every walk of the body twice over; until 2026-12-20). With the
+    paper's split, the split vertex is traced before the loop (it recurses in Python) and
+    each branch's path from its first vertex on is one loop. The reference is where the
+    queries are traced: inside a bounce loop's body or not."""
+    scene = scenes.load_scene("default", 32, 32)
+    integ = mi.load_dict({"type": "apit_whitted", "backend": backend, "resolution": 32,
+                          "max_depth": 8, **aov})
+    integ.prepare(scene)
+    dr.eval(mi.render(scene, integrator=integ, seed=1, spp=1))
+    inside, where = [0], []
+    real = dr.while_loop
+
+    def tracked(state, cond, body, *args, **kw):
+        bounce = kw.get("label") == "apit_whitted bounces"
+
+        def run(*s):
+            inside[0] += bounce
+            try:
+                return body(*s)
+            finally:
+                inside[0] -= bounce
+        return real(state, cond, run, *args, **kw)
+
+    be = integ.backend
+    for name in ("intersect", "occluded"):
+        fn = getattr(be, name)
+
+        def spy(*a, fn=fn, name=name, **k):
+            where.append((name, inside[0] > 0))
+            return fn(*a, **k)
+        monkeypatch.setattr(be, name, spy)
+    monkeypatch.setattr(dr, "while_loop", tracked)
+    dr.eval(mi.render(scene, integrator=integ, seed=2, spp=1))
+    monkeypatch.setattr(dr, "while_loop", real)
+    plan = integ.plan
+    lights = len(plan.lights.delta) + len(plan.lights.sampled)
+    assert lights > 0
+    # one vertex's queries: its ray, a shadow ray per light, the MIS sample's ray
+    vertex = [("intersect", True)] + [("occluded", True)] * lights + \
+        [("intersect", True)] * (bool(plan.lights.sampled) and integ.mis)
+    inside_q = sorted(w for w in where if w[1])
+    outside = sorted(w for w in where if not w[1])
+    if aov:
+        # the split vertex (its camera ray and shadow rays) before the loops, then one loop
+        # per branch
+        assert outside == sorted((name, False) for name, _ in vertex)
+        assert inside_q == sorted(vertex * (2 if plan.refraction else 1))
+    else:
+        assert not outside, f"queries traced outside the bounce loop: {outside}"
+        assert inside_q == sorted(vertex)

@@ -380,17 +380,18 @@ class WhittedIntegrator(metaclass=_AnyVariant):
 
     def _path(self, scene, plan, sampler, ray, active, depth: int):
         """Radiance of the path that starts with ``ray`` at vertex ``depth`` (a Python int),
-        whether its first ray hit anything, its hit signature and its cost."""
-        # --- First vertex of this (sub)path ---
-        v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=depth == 0)
-        L = mi.Spectrum(v.L)
-        sig = self._mix(mi.UInt32(2166136261), v.sig)
-        cost = v.cost if self.complexity else mi.UInt32(0)
-        if not plan.bounce or not self._continues(plan, depth):
-            return L, v.hit, sig, cost
+        whether its first ray hit anything, its hit signature and its cost.
 
-        # --- The paper's split: both delta branches for the first split_depth vertices ---
-        if plan.split and depth < self.split_depth:
+        The paper's split (the first ``split_depth`` vertices) recurses in Python, one
+        vertex at a time; every other path runs from its first vertex on in one symbolic
+        loop (:meth:`_bounces`), a camera ray's path from the camera ray on."""
+        if plan.split and depth < self.split_depth and plan.bounce \
+                and self._continues(plan, depth):
+            # --- The paper's split: both delta branches for the first split_depth vertices
+            v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=depth == 0)
+            L = mi.Spectrum(v.L)
+            sig = self._mix(mi.UInt32(2166136261), v.sig)
+            cost = v.cost if self.complexity else mi.UInt32(0)
             for wo, w in self._branches(plan, sampler, v):
                 sub = v.si.spawn_ray(v.si.to_world(wo))
                 L_b, _, sig_b, cost_b = self._path(scene, plan, sampler, sub,
@@ -399,20 +400,39 @@ class WhittedIntegrator(metaclass=_AnyVariant):
                 sig = self._mix(sig, sig_b)
                 cost = cost + cost_b
             return L, v.hit, sig, cost
+        if not plan.bounce or not self._continues(plan, depth):
+            # --- One vertex, no bounce: no loop
+            v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=depth == 0)
+            sig = self._mix(mi.UInt32(2166136261), v.sig)
+            return mi.Spectrum(v.L), v.hit, sig, v.cost if self.complexity else mi.UInt32(0)
+        return self._bounces(scene, plan, sampler, ray, active, depth)
 
-        # --- One sampled branch per vertex from here on ---
-        ray_n, beta, cont, reflect = self._choose(plan, sampler, v, mi.Spectrum(1.0))
-        beta, cont = self._roulette(sampler, beta, cont, depth)
-        sig = self._mix(sig, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)))
-        depth_n = mi.UInt32(depth + 1)
+    def _bounces(self, scene, plan, sampler, ray, active, depth: int):
+        """:meth:`_path` of a path that samples one branch per vertex, from its first vertex
+        ``depth`` on, in one symbolic loop whose every iteration is one vertex: its
+        intersection, emission and direct light, then the delta branch it follows.
 
-        # Loop state is only what the body changes: an unchanged loop variable (a disabled
-        # AOV's signature, a cost nothing counts, the rays' literal ``maxt`` and ``time``)
-        # makes Dr.Jit trace the whole body twice, every walk in it included (it re-traces
-        # without it). The rays keep their origin and direction; every ray of the loop is a
-        # ``spawn_ray`` of a surface interaction, so its other fields are those of ``ray_n``.
+        A camera ray's first vertex is an iteration of the loop, not a copy of its body
+        before the loop (until 2026-12-20): the body, with its walks, is traced once per
+        frame instead of twice over (the camera's query and its shadow ray, then the
+        bounces'). The first iteration (``depth`` equal to the path's start) tells the
+        backend its rays are coherent (a mask, as Mitsuba's ``path`` does), keeps its
+        hit as the path's ``valid``, and mixes its branch into the signature as every
+        iteration but with ``cont`` not yet applied, as the peeled vertex did: same frames bit
+        for bit.
+
+        Loop state is only what the body changes: an unchanged loop variable (a disabled
+        AOV's signature, a cost nothing counts) makes Dr.Jit trace the whole body twice,
+        every walk in it included. The rays keep their origin, direction and ``maxt``
+        (the camera ray's first, then ``spawn_ray``'s infinity); their time (and
+        wavelengths) are the first ray's all along, as ``spawn_ray`` copies them."""
         keep_sig = self.hit_signature
         keep_cost = self.complexity and self.backend.counts_cost
+        start = depth
+        template = mi.Ray3f(ray)
+        width = max(dr.width(ray.o), dr.width(ray.d), dr.width(active))
+        sig0 = mi.UInt32(2166136261)
+        cost0 = mi.UInt32(0)
 
         def pack(sig, cost):
             """The optional loop state: those of ``sig`` and ``cost`` that are kept."""
@@ -423,29 +443,36 @@ class WhittedIntegrator(metaclass=_AnyVariant):
             where they are not kept."""
             return rest[0] if keep_sig else sig, rest[-1] if keep_cost else cost
 
-        def cond(sampler, o, d, beta, L, depth, active, *rest):
+        def cond(sampler, o, d, maxt, beta, L, depth, valid, active, *rest):
             return active
 
-        def body(sampler, o, d, beta, L, depth, active, *rest):
+        def body(sampler, o, d, maxt, beta, L, depth, valid, active, *rest):
             sig, cost = unpack(rest, None, None)
-            ray = mi.Ray3f(ray_n)
-            ray.o, ray.d = o, d
-            v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=False)
+            first = depth == start
+            ray = mi.Ray3f(template)
+            ray.o, ray.d, ray.maxt = o, d, maxt
+            v = self._vertex(scene, plan, sampler, ray, active, depth, coherent=first)
             L = L + beta * v.L
+            valid = dr.select(first, v.hit, valid)
             sig = self._mix(sig, v.sig)
             if keep_cost:
                 cost = self._add_cost(cost, v.cost)
             ray, beta, cont, reflect = self._choose(plan, sampler, v, beta)
-            sig = self._mix(sig, dr.select(cont, dr.select(reflect, mi.UInt32(1), mi.UInt32(2)),
-                                                mi.UInt32(0)))
+            sig = self._mix(sig, dr.select(cont | first,
+                                           dr.select(reflect, mi.UInt32(1), mi.UInt32(2)),
+                                           mi.UInt32(0)))
             cont &= self._continues(plan, depth)
             beta, cont = self._roulette(sampler, beta, cont, depth)
-            return (sampler, ray.o, ray.d, beta, L, depth + 1, cont) + pack(sig, cost)
+            return (sampler, ray.o, ray.d, ray.maxt, beta, L, depth + 1, valid,
+                    cont) + pack(sig, cost)
 
-        state = dr.while_loop((sampler, ray_n.o, ray_n.d, beta, L, depth_n, cont)
-                              + pack(sig, cost), cond, body, mode=self.loop,
-                              label="apit_whitted bounces")
-        return (state[4], v.hit) + unpack(state[7:], sig, cost)
+        state = dr.while_loop(
+            (sampler, ray.o, ray.d, mi.Float(ray.maxt),
+             dr.full(mi.Spectrum, 1.0, width), dr.zeros(mi.Spectrum, width),
+             dr.full(mi.UInt32, depth, width), dr.zeros(mi.Bool, width), mi.Bool(active))
+            + pack(sig0, cost0), cond, body, mode=self.loop, label="apit_whitted bounces")
+        sig, cost = unpack(state[9:], sig0, cost0)
+        return state[5], state[7], sig, cost
 
     def _roulette(self, sampler, beta, cont, depth):
         """Russian roulette for unbounded paths, as Mitsuba's ``path``: from ``rr_depth``

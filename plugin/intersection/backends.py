@@ -318,6 +318,22 @@ def _light_structure(entries, light):
     return None
 
 
+def _in_branch(mask, query):
+    """``query()`` (:class:`apit_drjit.accel.Hits` without counters) in a branch that SIMD
+    packets without a lane of ``mask`` skip; other lanes' values are undefined."""
+    from apit_drjit.accel import Hits
+
+    def run(t, prim, u, v, capped):
+        h = query()
+        return mi.Float(h.t), mi.Int32(h.prim), mi.Float(h.u), mi.Float(h.v), mi.Bool(h.capped)
+
+    w = dr.width(mask)
+    out = dr.if_stmt(args=(dr.zeros(mi.Float, w), dr.zeros(mi.Int32, w), dr.zeros(mi.Float, w),
+                           dr.zeros(mi.Float, w), dr.zeros(mi.Bool, w)),
+                     cond=mask, true_fn=run, false_fn=lambda *a: a)
+    return Hits(*out)
+
+
 def _merge_hits(parts):
     """One :class:`apit_drjit.accel.Hits` from the routed queries of
     :meth:`StructureBackend._routed` (each lane answered by the structure it was routed to)."""
@@ -725,14 +741,18 @@ class StructureBackend(IntersectionBackend):
         if accel is not None:
             self._camera_par = (toward, accel, (time.perf_counter() - t0) * 1e3)
 
-    def _routed(self, o, d, tmax, query):
+    def _routed(self, o, d, tmax, query, observer=None, branch=False):
         """``query(accel, tmax)`` for every structure, each on the rays routed to it: rays whose
         line passes through a mirror image of the observer (within 1e-3 rad, leaving it) go to
-        that image's structure, the others to the observer's. The answer does not depend on
-        the routing (every structure is exact for every ray), only its cost does."""
+        that image's structure, the others (and the lanes ``observer``, camera rays) to the
+        observer's. The answer does not depend on the routing (every structure is exact for
+        every ray), only its cost does. ``branch``: each image's query in a branch that SIMD
+        packets without a ray routed to it skip (:func:`_in_branch`; never with counters)."""
         if not self._mirrors:
             return [(None, query(self._accel, tmax))]
         rest = dr.full(mi.Bool, True, dr.width(tmax))
+        if observer is not None:
+            rest = rest & ~observer
         out = []
         for _, accel, _, image_o in self._mirrors:
             q = o - image_o
@@ -740,7 +760,11 @@ class StructureBackend(IntersectionBackend):
             perp2 = dr.squared_norm(q) * dr.squared_norm(d) - dr.square(along)
             mine = rest & (along > 0) & (perp2 <= ROUTE_SIN2 * dr.squared_norm(q) * dr.squared_norm(d))
             rest &= ~mine
-            out.append((mine, query(accel, dr.select(mine, tmax, 0.0))))
+            def ask(accel=accel, mine=mine):
+                return query(accel, dr.select(mine, tmax, 0.0))
+            out.append((mine, _in_branch(mine, ask) if branch else ask()))
+        if observer is not None:
+            rest = rest | observer
         out.append((rest, query(self._accel, dr.select(rest, tmax, 0.0))))
         return out
 
@@ -822,24 +846,47 @@ class StructureBackend(IntersectionBackend):
     def _closest(self, o, d, tmax, coherent, **kw):
         """The structures' closest hits of the rays, each routed (:meth:`_routed`) but
         coherent ones: those are the camera's, which pass through the observer, not an
-        image. ``kw``: further arguments of ``Accel.intersect`` (``counters``)."""
+        image. ``coherent``: a Python bool for the whole query, or a mask of the camera's
+        rays among others (the bounce loop's first iteration, :meth:`WhittedIntegrator.
+        _bounces`). ``kw``: further arguments of ``Accel.intersect`` (``counters``)."""
+        if not isinstance(coherent, bool):
+            camera = mi.Bool(coherent)
+            kw.update(self._query_kw(False))
+
+            def routed(tm):
+                return _merge_hits(self._routed(o, d, tm, lambda a, t: a.intersect(o, d, t, **kw),
+                                                observer=camera, branch=self._branches(kw)))
+            if self._camera_par is not None and not kw.get("counters"):
+                return self._camera_hits(o, d, tmax, routed, camera)
+            return routed(tmax)
         kw.update(self._query_kw(coherent))
         if coherent and self._camera_par is not None and not kw.get("counters"):
-            return self._camera_hits(o, d, tmax, kw)
+            return self._camera_hits(o, d, tmax, lambda tm: self._accel.intersect(o, d, tm, **kw))
         if coherent:
             return self._accel.intersect(o, d, tmax, **kw)
-        return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw)))
+        return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw),
+                                        branch=self._branches(kw)))
 
-    def _camera_hits(self, o, d, tmax, kw):
-        """An orthographic camera's rays: the camera buffer's closest hits where it takes
-        the ray; the others traced by the observer's structure in a branch that SIMD packets
+    def _branches(self, kw) -> bool:
+        """Whether a mirror image's routed query runs in a branch (:func:`_in_branch`):
+        in the loop forms, for queries without counters. Measured 2026-12-20 (Intel Xeon,
+        Armadillo 512^2, N = 128, frame kernels, old / new integrator interleaved in one
+        process, medians of 9): with the camera's rays in the bounce loop, 65.6 ms
+        unbranched against 62.0 before, 61.6 branched against 61.6."""
+        return not kw.get("counters") and not self.evaluated_queries
+
+    def _camera_hits(self, o, d, tmax, others, camera=None):
+        """An orthographic camera's rays (all of them, or the lanes ``camera``): the camera
+        buffer's closest hits where it takes the ray; the others traced by ``others(tmax)``
+        (the observer's structure, or the routed structures) in a branch that SIMD packets
         without such a lane skip (as :meth:`_handed_on`)."""
         from apit_drjit.accel import Hits
-        taken, t, prim, u, v, _ = self._camera_par[1].intersect(o, d, tmax)
-        rest = ~taken
+        tm_c = tmax if camera is None else dr.select(camera, tmax, 0.0)
+        taken, t, prim, u, v, _ = self._camera_par[1].intersect(o, d, tm_c)
+        rest = ~taken if camera is None else ~(taken & camera)
 
         def walk(t, prim, u, v, capped):
-            h = self._accel.intersect(o, d, dr.select(rest, tmax, 0.0), **kw)
+            h = others(dr.select(rest, tmax, 0.0))
             return mi.Float(h.t), mi.Int32(h.prim), mi.Float(h.u), mi.Float(h.v), mi.Bool(h.capped)
 
         out = dr.if_stmt(args=(mi.Float(t), mi.Int32(prim), mi.Float(u), mi.Float(v),
