@@ -41,7 +41,7 @@ from .packets import Packets, build_packets
 from .trees import PitTrees, build_pit
 from .variant import backend, types
 from .walk import BALL_FRACTION, NONE, query
-from .walk_fast import query_fast, refill_lanes
+from .walk_fast import query_direct, query_fast, refill_lanes
 
 T = types()
 #: ``abuffer`` and ``pit``: the paper's two structures; ``fast``: this project's A-PIT
@@ -359,6 +359,15 @@ class FastAccel(Accel):
     def _walk(self, o, d, tm, any_hit, counters, refill):
         return query_fast(self, o, d, tm, any_hit, counters,
                           lanes=refill_lanes(dr.width(o)) if refill else None)
+
+    def intersect_direct(self, origins, directions, tmax=float("inf")):
+        """The direct path's closest hits alone (:func:`.walk_fast.query_direct`):
+        ``(Hits, left)``, ``left`` the rays whose answer is not final (their hit so far, if
+        any, bounds the closest one); no walk is traced."""
+        o, d, tm = self._rays(origins, directions, tmax)
+        r, left = query_direct(self, o, d, tm)
+        prim = dr.select(r["prim"] == NONE, T.Int32(-1), T.Int32(r["prim"]))
+        return Hits(r["t"], prim, r["u"], r["v"], r["capped"], {}), left
 
 
 def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o, est,

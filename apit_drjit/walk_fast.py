@@ -798,6 +798,29 @@ def _after_direct(st: Start, taken, scan: ScanState) -> Start:
                  dr.select(handed, dr.fma(st.d, t_h, st.q0), st.q_start), t_h)
 
 
+def query_direct(data, o, d, tmax):
+    """Closest hits from the direct path alone (:func:`direct_first`, after the near list
+    and centre ball of :func:`.walk.start`), without the walk: ``(res, left)``, the answers
+    as :func:`.walk.results` gives them (``capped`` all False) and the rays for which they
+    are not final: those the direct path did not take and those its march handed on. For
+    those, ``res`` holds the nearest hit found so far, if any: the closest hit is no
+    farther, so any exact structure's walk over ``(0, res.t)`` finishes them, and where it
+    finds nothing ``res`` is the answer (a triangle's watertight test depends on the ray and
+    the triangle only, so every structure gives the same ``t``). Used for the rays routed to
+    a mirror image, whose remaining rays join the observer's walk (one walk traced instead
+    of two)."""
+    st = start(data, o, d, tmax, False)
+    direct = (data.fast.direct and data.pixel_lists is not None
+              and data.pixel_lists.resolution > 0)
+    if direct:
+        taken, scan = direct_first(data, st, False, False)
+        st = _after_direct(st, taken, scan)
+    miss = st.best_prim == NONE
+    res = dict(t=dr.select(miss, INF, st.best_t), prim=st.best_prim, u=st.best_u,
+               v=st.best_v, capped=dr.zeros(T.Bool, dr.width(st.best_t)))
+    return res, T.Bool(st.active)
+
+
 #: The names of the walk's counters (:class:`FastCounters`).
 _COUNTER_NAMES = frozenset(f.name for f in fields(FastCounters))
 

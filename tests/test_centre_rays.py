@@ -80,6 +80,35 @@ def test_direct_path_closest_hits_equal_the_brute_force(box_scene, resolution, f
 
 
 @pytest.mark.parametrize("resolution", [8, 32])
+def test_direct_path_alone_is_final_or_an_upper_bound(box_scene, resolution):
+    """``FastAccel.intersect_direct`` (the direct path without the walk, for a mirror
+    image's rays): on rays from the centre, from off it and from random points, every ray
+    it calls final has the float64 brute force's hit; every other ray's hit so far, if
+    any, is a real hit no nearer than the brute force's; rays from the centre are nearly
+    all final, and random rays leave some unfinished."""
+    V, F, info = box_scene
+    acc = apit_drjit.build(V, F, CENTRE, resolution, "fast")
+    rng = np.random.default_rng(9)
+    n = 2000
+    o = np.concatenate([np.repeat(CENTRE[None], n, 0),
+                        CENTRE + rng.normal(scale=0.02, size=(n, 3)),
+                        rng.uniform(-1.9, 1.9, size=(n, 3))]).astype(np.float32)
+    d = rng.normal(size=(3 * n, 3)).astype(np.float32)
+    ref = brute.intersect(V, F, o, d)
+    h, left = acc.intersect_direct(o, d)
+    left = np.asarray(left)
+    t, prim = np.asarray(h.t), np.asarray(h.prim)
+    assert left[:n].mean() < 0.05 and left[2 * n:].mean() > 0.2
+    fin = ~left
+    hit_ref = np.isfinite(ref.t)
+    np.testing.assert_array_equal(prim[fin] >= 0, hit_ref[fin])
+    both = fin & hit_ref
+    np.testing.assert_allclose(t[both], ref.t[both], rtol=1e-5, atol=1e-6)
+    some = left & (prim >= 0)
+    assert np.all(hit_ref[some]) and np.all(t[some] >= ref.t[some] * (1 - 1e-5) - 1e-6)
+
+
+@pytest.mark.parametrize("resolution", [8, 32])
 def test_direct_path_any_hit_equals_the_brute_force_and_the_tree(box_scene, resolution):
     """Rays aimed at the centre from random points of the box (some blocked by the sphere,
     some free), any hit: the same answers as the brute force and as the walk without the
@@ -395,3 +424,45 @@ def test_long_direct_lists_skip_what_lies_before_the_ray_and_answer_as_the_brute
     f_on, f_off = (np.asarray(h.counters["fragments"]).mean() for h in (on, off))
     assert f_on < 0.7 * f_off, f"the skip did not run: {f_on:.1f} vs {f_off:.1f} fragments"
     assert np.isfinite(np.asarray(got.t)).mean() > 0.5
+
+
+def test_rays_an_images_direct_path_leaves_join_the_observers_walk(monkeypatch):
+    """Closest hits routed to a mirror image are answered by its direct path alone; the
+    rays it leaves unfinished are walked by the observer's structure below their hit so
+    far (``StructureBackend._imaged``). Here each image's direct path is made to leave a
+    random half of its rays unfinished, and half of those forget their hit so far: the
+    observer's walk finishes them, and every answer is still Embree's (every difference
+    classified), with the observer's walk given each such ray and its bound."""
+    scene = _mirror_scene()
+    be = backends.make_backend("apit_fast", resolution=16)
+    be.prepare(scene)
+    assert be._mirrors and be._branches({})
+    rng = np.random.default_rng(5)
+    made = []
+    for _, accel, _, _ in be._mirrors:
+        real = accel.intersect_direct
+
+        def leaving(o, d, tmax, real=real):
+            h, left = real(o, d, tmax)
+            r = type(h.t)(rng.uniform(size=dr.width(left)).astype(np.float32))
+            forget = r < 0.25
+            h.t = dr.select(forget, type(h.t)(np.inf), h.t)
+            h.prim = dr.select(forget, type(h.prim)(-1), h.prim)
+            made.append((r, tmax))
+            return h, left | (r < 0.5)
+        monkeypatch.setattr(accel, "intersect_direct", leaving)
+    walked = []
+    real_obs = be._accel.intersect
+
+    def observer(o, d, tmax, **kw):
+        walked.append(tmax)
+        return real_obs(o, d, tmax, **kw)
+    monkeypatch.setattr(be._accel, "intersect", observer)
+    _check_reflections(scene, be, 16384, 12)
+    assert made and walked
+    r, tm_img = (np.asarray(x) for x in made[-1])
+    handed = (tm_img > 0) & (r < 0.25)
+    assert handed.sum() > 50, "the test needs rays the image's direct path leaves"
+    tm_obs = np.asarray(walked[-1])
+    assert np.all(tm_obs[handed] == tm_img[handed]), \
+        "a ray that forgot its hit must be walked over its whole range"

@@ -318,20 +318,13 @@ def _light_structure(entries, light):
     return None
 
 
-def _in_branch(mask, query):
-    """``query()`` (:class:`apit_drjit.accel.Hits` without counters) in a branch that SIMD
-    packets without a lane of ``mask`` skip; other lanes' values are undefined."""
-    from apit_drjit.accel import Hits
-
-    def run(t, prim, u, v, capped):
-        h = query()
-        return mi.Float(h.t), mi.Int32(h.prim), mi.Float(h.u), mi.Float(h.v), mi.Bool(h.capped)
-
-    w = dr.width(mask)
-    out = dr.if_stmt(args=(dr.zeros(mi.Float, w), dr.zeros(mi.Int32, w), dr.zeros(mi.Float, w),
-                           dr.zeros(mi.Float, w), dr.zeros(mi.Bool, w)),
-                     cond=mask, true_fn=run, false_fn=lambda *a: a)
-    return Hits(*out)
+def _through(o, d, point):
+    """The rays whose line passes through ``point`` within 1e-3 rad, leaving it
+    (:data:`ROUTE_SIN2`): those routed to a mirror image centred there."""
+    q = o - point
+    along = dr.dot(q, d)
+    qq = dr.squared_norm(q) * dr.squared_norm(d)
+    return (along > 0) & (qq - dr.square(along) <= ROUTE_SIN2 * qq)
 
 
 def _merge_hits(parts):
@@ -741,13 +734,12 @@ class StructureBackend(IntersectionBackend):
         if accel is not None:
             self._camera_par = (toward, accel, (time.perf_counter() - t0) * 1e3)
 
-    def _routed(self, o, d, tmax, query, observer=None, branch=False):
+    def _routed(self, o, d, tmax, query, observer=None):
         """``query(accel, tmax)`` for every structure, each on the rays routed to it: rays whose
         line passes through a mirror image of the observer (within 1e-3 rad, leaving it) go to
         that image's structure, the others (and the lanes ``observer``, camera rays) to the
         observer's. The answer does not depend on the routing (every structure is exact for
-        every ray), only its cost does. ``branch``: each image's query in a branch that SIMD
-        packets without a ray routed to it skip (:func:`_in_branch`; never with counters)."""
+        every ray), only its cost does. (Closest hits in the loop forms take :meth:`_imaged`.)"""
         if not self._mirrors:
             return [(None, query(self._accel, tmax))]
         rest = dr.full(mi.Bool, True, dr.width(tmax))
@@ -755,14 +747,9 @@ class StructureBackend(IntersectionBackend):
             rest = rest & ~observer
         out = []
         for _, accel, _, image_o in self._mirrors:
-            q = o - image_o
-            along = dr.dot(q, d)
-            perp2 = dr.squared_norm(q) * dr.squared_norm(d) - dr.square(along)
-            mine = rest & (along > 0) & (perp2 <= ROUTE_SIN2 * dr.squared_norm(q) * dr.squared_norm(d))
+            mine = rest & _through(o, d, image_o)
             rest &= ~mine
-            def ask(accel=accel, mine=mine):
-                return query(accel, dr.select(mine, tmax, 0.0))
-            out.append((mine, _in_branch(mine, ask) if branch else ask()))
+            out.append((mine, query(accel, dr.select(mine, tmax, 0.0))))
         if observer is not None:
             rest = rest | observer
         out.append((rest, query(self._accel, dr.select(rest, tmax, 0.0))))
@@ -854,8 +841,10 @@ class StructureBackend(IntersectionBackend):
             kw.update(self._query_kw(False))
 
             def routed(tm):
+                if self._branches(kw):
+                    return self._imaged(o, d, tm, kw, observer=camera)
                 return _merge_hits(self._routed(o, d, tm, lambda a, t: a.intersect(o, d, t, **kw),
-                                                observer=camera, branch=self._branches(kw)))
+                                                observer=camera))
             if self._camera_par is not None and not kw.get("counters"):
                 return self._camera_hits(o, d, tmax, routed, camera)
             return routed(tmax)
@@ -864,16 +853,62 @@ class StructureBackend(IntersectionBackend):
             return self._camera_hits(o, d, tmax, lambda tm: self._accel.intersect(o, d, tm, **kw))
         if coherent:
             return self._accel.intersect(o, d, tmax, **kw)
-        return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw),
-                                        branch=self._branches(kw)))
+        if self._branches(kw):
+            return self._imaged(o, d, tmax, kw)
+        return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw)))
 
     def _branches(self, kw) -> bool:
-        """Whether a mirror image's routed query runs in a branch (:func:`_in_branch`):
-        in the loop forms, for queries without counters. Measured 2026-12-20 (Intel Xeon,
-        Armadillo 512^2, N = 128, frame kernels, old / new integrator interleaved in one
-        process, medians of 9): with the camera's rays in the bounce loop, 65.6 ms
-        unbranched against 62.0 before, 61.6 branched against 61.6."""
-        return not kw.get("counters") and not self.evaluated_queries
+        """Whether closest hits routed to mirror images take :meth:`_imaged` (each image's
+        direct path in a branch, the rest walked by the observer's structure): in the loop
+        forms, for queries without counters, when every image's structure has a direct path
+        (``fast``). Measured 2026-12-20 (Intel Xeon, Armadillo 512^2, N = 128, frame
+        kernels, old / new integrator interleaved in one process, medians of 9): with the
+        camera's rays in the bounce loop, the image's whole query unbranched cost 65.6 ms
+        against 62.0 before, branched 61.6 against 61.6."""
+        return (bool(self._mirrors) and not kw.get("counters") and not self.evaluated_queries
+                and all(hasattr(m[1], "intersect_direct") for m in self._mirrors))
+
+    def _imaged(self, o, d, tmax, kw, observer=None):
+        """Closest hits with mirror images (:meth:`_branches`): the rays routed to an image
+        (as :meth:`_routed`; never the lanes ``observer``) are answered by its structure's
+        direct path alone, in a branch that SIMD packets without such a ray skip
+        (:meth:`apit_drjit.accel.FastAccel.intersect_direct`); those it leaves unfinished
+        join the observer's walk with their hit so far as ``tmax``, so a frame traces one
+        walk for all of them instead of one per image. Exact: the observer's structure finds
+        the closest hit below that bound, and where it finds none the image's hit stands."""
+        from apit_drjit.accel import Hits
+        w = dr.width(tmax)
+        rest = dr.full(mi.Bool, True, w)
+        if observer is not None:
+            rest = rest & ~observer
+        parts, tm_obs, walked = [], mi.Float(tmax), dr.zeros(mi.Bool, w)
+        for _, accel, _, image_o in self._mirrors:
+            mine = rest & _through(o, d, image_o)
+            rest &= ~mine
+
+            def direct(t, prim, u, v, left, accel=accel, mine=mine):
+                h, left = accel.intersect_direct(o, d, dr.select(mine, tmax, 0.0))
+                return mi.Float(h.t), mi.Int32(h.prim), mi.Float(h.u), mi.Float(h.v), mi.Bool(left)
+
+            t, prim, u, v, left = dr.if_stmt(
+                args=(dr.zeros(mi.Float, w), dr.full(mi.Int32, -1, w), dr.zeros(mi.Float, w),
+                      dr.zeros(mi.Float, w), dr.zeros(mi.Bool, w)),
+                cond=mine, true_fn=direct, false_fn=lambda *a: a)
+            left = mine & left
+            parts.append((mine, left, Hits(t, prim, u, v, dr.zeros(mi.Bool, w))))
+            tm_obs = dr.select(left & (prim >= 0), t, tm_obs)
+            walked |= left
+        obs = rest | walked if observer is None else rest | walked | observer
+        out = self._accel.intersect(o, d, dr.select(obs, tm_obs, 0.0), **kw)
+        out = Hits(out.t, out.prim, out.u, out.v, out.capped, dict(out.counters))
+        for mine, left, h in parts:
+            keep = mine & ~(left & (out.prim >= 0))
+            out.t = dr.select(keep, h.t, out.t)
+            out.prim = dr.select(keep, h.prim, out.prim)
+            out.u = dr.select(keep, h.u, out.u)
+            out.v = dr.select(keep, h.v, out.v)
+            out.capped = dr.select(keep, h.capped, out.capped)
+        return out
 
     def _camera_hits(self, o, d, tmax, others, camera=None):
         """An orthographic camera's rays (all of them, or the lanes ``camera``): the camera
