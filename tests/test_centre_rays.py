@@ -436,7 +436,7 @@ def test_rays_an_images_direct_path_leaves_join_the_observers_walk(monkeypatch):
     scene = _mirror_scene()
     be = backends.make_backend("apit_fast", resolution=16)
     be.prepare(scene)
-    assert be._mirrors and be._branches({})
+    assert be._mirrors and be._images_share_walk({})
     rng = np.random.default_rng(5)
     made = []
     for _, accel, _, _ in be._mirrors:
@@ -455,14 +455,16 @@ def test_rays_an_images_direct_path_leaves_join_the_observers_walk(monkeypatch):
     real_obs = be._accel.intersect
 
     def observer(o, d, tmax, **kw):
-        walked.append(tmax)
+        # (paired with the image's direct path of the same query, called just before)
+        walked.append((made[-1] if made else None, tmax))
         return real_obs(o, d, tmax, **kw)
     monkeypatch.setattr(be._accel, "intersect", observer)
     _check_reflections(scene, be, 16384, 12)
-    assert made and walked
-    r, tm_img = (np.asarray(x) for x in made[-1])
+    paired = [(m, tm) for m, tm in walked if m is not None]
+    assert paired
+    (r, tm_img), tm_obs = (tuple(np.asarray(x) for x in paired[-1][0]),
+                           np.asarray(paired[-1][1]))
     handed = (tm_img > 0) & (r < 0.25)
     assert handed.sum() > 50, "the test needs rays the image's direct path leaves"
-    tm_obs = np.asarray(walked[-1])
     assert np.all(tm_obs[handed] == tm_img[handed]), \
         "a ray that forgot its hit must be walked over its whole range"

@@ -354,6 +354,34 @@ def _ortho_scene(film=32, d=None):
     return mi.load_dict(d)
 
 
+def _ortho_camera_rays(scene, n, rng):
+    """``n`` rays of the scene's (orthographic) sensor through film points drawn from
+    ``rng``, as the backend reads them: ``(o, d, tmax)`` (``d`` and ``tmax`` may be one
+    value for all)."""
+    ray, _ = scene.sensors()[0].sample_ray(
+        mi.Float(0.0), mi.Float(0.5),
+        mi.Point2f(*(mi.Float(rng.uniform(size=n)) for _ in range(2))), mi.Point2f(0.5, 0.5))
+    o, d, tmax, _ = backends._rays(ray, mi.Bool(True))
+    return o, d, tmax
+
+
+def _check_like_embree(scene, be, ref, got, on, dn, tn):
+    """``got`` (the backend's preliminary intersections of the rays ``on + t dn``, ``t <
+    tn``, NumPy) against Embree's ``ref``: the rays need hits and misses, and every ray
+    whose hit / miss or primitive differs is one ``agreement.hit_agreement`` classifies as
+    explained."""
+    valid = np.array(ref.valid)
+    assert 0.2 < valid.mean() < 0.98, "the test needs hits and misses"
+    same = (valid == np.array(got.valid)) & (~valid | (
+        (np.array(ref.prim_index) == np.array(got.prim_index)) &
+        (np.array(ref.shape_index) == np.array(got.shape_index))))
+    batch = agreement.RayBatch("closest", on, dn, tn, np.arange(len(on)))
+    r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
+    assert r["differ"] == np.count_nonzero(~same)
+    bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
+    assert not bad, f"unexplained differences {bad}"
+
+
 def test_orthographic_camera_rays_through_the_camera_buffer_match_embree():
     """An orthographic sensor: ``apit_fast`` builds a parallel buffer towards it and answers
     the camera rays (``coherent=True``) from it, the rays it does not take through the
@@ -364,30 +392,16 @@ def test_orthographic_camera_rays_through_the_camera_buffer_match_embree():
     be = backends.make_backend("apit_fast", resolution=16)
     be.prepare(scene)
     assert "camera_buffer" in be.stats
-    sensor = scene.sensors()[0]
     n = 48 * 48
-    rng = np.random.default_rng(4)
-    ray, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5),
-                               mi.Point2f(*(mi.Float(rng.uniform(size=n)) for _ in range(2))),
-                               mi.Point2f(0.5, 0.5))
-    o, d, tmax, _ = backends._rays(ray, mi.Bool(True))
+    o, d, tmax = _ortho_camera_rays(scene, n, np.random.default_rng(4))
     taken = np.asarray(be._camera_par[1].intersect(o, d, tmax)[0])
     assert taken.mean() > 0.99, taken.mean()
     active = mi.Bool(True) | dr.zeros(mi.Bool, n)
     ref = scene.ray_intersect_preliminary(mi.Ray3f(o, d, tmax), coherent=True, active=active)
     got = be.intersect(scene, mi.Ray3f(o, d, tmax), active, coherent=True)
-    valid = np.array(ref.valid)
-    assert 0.2 < valid.mean() < 0.98, "the test needs hits and misses"
-    same = (valid == np.array(got.valid)) & (~valid | (
-        (np.array(ref.prim_index) == np.array(got.prim_index)) &
-        (np.array(ref.shape_index) == np.array(got.shape_index))))
     on = np.array(o, np.float32).reshape(3, -1).T
     dn = np.broadcast_to(np.array(d, np.float32).reshape(3, -1).T, (n, 3)).copy()
-    batch = agreement.RayBatch("closest", on, dn, np.full(n, np.inf, np.float32), np.arange(n))
-    r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
-    assert r["differ"] == np.count_nonzero(~same)
-    bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
-    assert not bad, f"unexplained differences {bad}"
+    _check_like_embree(scene, be, ref, got, on, dn, np.full(n, np.inf, np.float32))
     persp = backends.make_backend("apit_fast", resolution=16)
     persp.prepare(_sun_scene())
     assert "camera_buffer" not in persp.stats
@@ -408,13 +422,9 @@ def test_camera_rays_among_other_rays_take_the_camera_buffer(monkeypatch):
     scene = _ortho_scene(32)
     be = backends.make_backend("apit_fast", resolution=16)
     be.prepare(scene)
-    sensor = scene.sensors()[0]
     n = 32 * 32
     rng = np.random.default_rng(8)
-    cam, _ = sensor.sample_ray(mi.Float(0.0), mi.Float(0.5),
-                               mi.Point2f(*(mi.Float(rng.uniform(size=n)) for _ in range(2))),
-                               mi.Point2f(0.5, 0.5))
-    co, cd, ct, _ = backends._rays(cam, mi.Bool(True))
+    co, cd, ct = _ortho_camera_rays(scene, n, rng)
     co = np.array(co, np.float32).reshape(3, -1).T
     cd = np.broadcast_to(np.array(cd, np.float32).reshape(3, -1).T, (n, 3))
     ct = np.broadcast_to(np.array(ct, np.float32), (n,))
@@ -445,13 +455,4 @@ def test_camera_rays_among_other_rays_take_the_camera_buffer(monkeypatch):
     tm_all = np.asarray(backends._rays(ray, active)[2])
     assert np.all(tm_walk[~taken] == tm_all[~taken])
     ref = scene.ray_intersect_preliminary(ray, coherent=False, active=active)
-    valid = np.array(ref.valid)
-    assert 0.2 < valid.mean() < 0.98, "the test needs hits and misses"
-    same = (valid == np.array(got.valid)) & (~valid | (
-        (np.array(ref.prim_index) == np.array(got.prim_index)) &
-        (np.array(ref.shape_index) == np.array(got.shape_index))))
-    batch = agreement.RayBatch("closest", on, dn, tn, np.arange(2 * n))
-    r = agreement.hit_agreement(scene, [batch], be, backends.make_backend("mitsuba"))
-    assert r["differ"] == np.count_nonzero(~same)
-    bad = {c: r["classes"][c] for c in ("t_only", "unexplained") if r["classes"][c]}
-    assert not bad, f"unexplained differences {bad}"
+    _check_like_embree(scene, be, ref, got, on, dn, tn)

@@ -328,8 +328,10 @@ def _through(o, d, point):
 
 
 def _merge_hits(parts):
-    """One :class:`apit_drjit.accel.Hits` from the routed queries of
-    :meth:`StructureBackend._routed` (each lane answered by the structure it was routed to)."""
+    """One :class:`apit_drjit.accel.Hits` from ``[(mask, hits), ..., (_, base)]``: ``base``
+    where no earlier mask holds, else the hits of the mask that holds (the masks disjoint:
+    the routed queries of :meth:`StructureBackend._routed`, each lane answered by the
+    structure it was routed to, or :meth:`StructureBackend._imaged`'s)."""
     if len(parts) == 1:
         return parts[0][1]
     from apit_drjit.accel import Hits
@@ -742,18 +744,25 @@ class StructureBackend(IntersectionBackend):
         every ray), only its cost does. (Closest hits in the loop forms take :meth:`_imaged`.)"""
         if not self._mirrors:
             return [(None, query(self._accel, tmax))]
-        rest = dr.full(mi.Bool, True, dr.width(tmax))
+        images, rest = self._routes(o, d, dr.width(tmax), observer)
+        out = [(mine, query(accel, dr.select(mine, tmax, 0.0))) for accel, mine in images]
+        out.append((rest, query(self._accel, dr.select(rest, tmax, 0.0))))
+        return out
+
+    def _routes(self, o, d, width: int, observer=None):
+        """``([(accel, mine), ...], rest)``: each mirror image's structure with the rays
+        routed to it (their line through the image, :func:`_through`; a ray goes to the first
+        image it passes through; never the lanes ``observer``), and the rays left to the
+        observer's structure (``observer`` included)."""
+        rest = dr.full(mi.Bool, True, width)
         if observer is not None:
             rest = rest & ~observer
-        out = []
+        images = []
         for _, accel, _, image_o in self._mirrors:
             mine = rest & _through(o, d, image_o)
             rest &= ~mine
-            out.append((mine, query(accel, dr.select(mine, tmax, 0.0))))
-        if observer is not None:
-            rest = rest | observer
-        out.append((rest, query(self._accel, dr.select(rest, tmax, 0.0))))
-        return out
+            images.append((accel, mine))
+        return images, rest if observer is None else rest | observer
 
     def _for_light(self, light):
         """The structure that answers shadow rays to ``light`` (its own, else the observer's)."""
@@ -841,10 +850,7 @@ class StructureBackend(IntersectionBackend):
             kw.update(self._query_kw(False))
 
             def routed(tm):
-                if self._branches(kw):
-                    return self._imaged(o, d, tm, kw, observer=camera)
-                return _merge_hits(self._routed(o, d, tm, lambda a, t: a.intersect(o, d, t, **kw),
-                                                observer=camera))
+                return self._routed_hits(o, d, tm, kw, camera)
             if self._camera_par is not None and not kw.get("counters"):
                 return self._camera_hits(o, d, tmax, routed, camera)
             return routed(tmax)
@@ -853,11 +859,18 @@ class StructureBackend(IntersectionBackend):
             return self._camera_hits(o, d, tmax, lambda tm: self._accel.intersect(o, d, tm, **kw))
         if coherent:
             return self._accel.intersect(o, d, tmax, **kw)
-        if self._branches(kw):
-            return self._imaged(o, d, tmax, kw)
-        return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw)))
+        return self._routed_hits(o, d, tmax, kw)
 
-    def _branches(self, kw) -> bool:
+    def _routed_hits(self, o, d, tmax, kw, observer=None):
+        """The routed closest hits (:meth:`_routed`, the lanes ``observer`` kept with the
+        observer's structure): by :meth:`_imaged` where :meth:`_images_share_walk`, else
+        each structure's own query, merged."""
+        if self._images_share_walk(kw):
+            return self._imaged(o, d, tmax, kw, observer)
+        return _merge_hits(self._routed(o, d, tmax, lambda a, tm: a.intersect(o, d, tm, **kw),
+                                        observer))
+
+    def _images_share_walk(self, kw) -> bool:
         """Whether closest hits routed to mirror images take :meth:`_imaged` (each image's
         direct path in a branch, the rest walked by the observer's structure): in the loop
         forms, for queries without counters, when every image's structure has a direct path
@@ -869,7 +882,7 @@ class StructureBackend(IntersectionBackend):
                 and all(hasattr(m[1], "intersect_direct") for m in self._mirrors))
 
     def _imaged(self, o, d, tmax, kw, observer=None):
-        """Closest hits with mirror images (:meth:`_branches`): the rays routed to an image
+        """Closest hits with mirror images (:meth:`_images_share_walk`): the rays routed to an image
         (as :meth:`_routed`; never the lanes ``observer``) are answered by its structure's
         direct path alone, in a branch that SIMD packets without such a ray skip
         (:meth:`apit_drjit.accel.FastAccel.intersect_direct`); those it leaves unfinished
@@ -878,14 +891,9 @@ class StructureBackend(IntersectionBackend):
         the closest hit below that bound, and where it finds none the image's hit stands."""
         from apit_drjit.accel import Hits
         w = dr.width(tmax)
-        rest = dr.full(mi.Bool, True, w)
-        if observer is not None:
-            rest = rest & ~observer
+        images, rest = self._routes(o, d, w, observer)
         parts, tm_obs, walked = [], mi.Float(tmax), dr.zeros(mi.Bool, w)
-        for _, accel, _, image_o in self._mirrors:
-            mine = rest & _through(o, d, image_o)
-            rest &= ~mine
-
+        for accel, mine in images:
             def direct(t, prim, u, v, left, accel=accel, mine=mine):
                 h, left = accel.intersect_direct(o, d, dr.select(mine, tmax, 0.0))
                 return mi.Float(h.t), mi.Int32(h.prim), mi.Float(h.u), mi.Float(h.v), mi.Bool(left)
@@ -898,17 +906,10 @@ class StructureBackend(IntersectionBackend):
             parts.append((mine, left, Hits(t, prim, u, v, dr.zeros(mi.Bool, w))))
             tm_obs = dr.select(left & (prim >= 0), t, tm_obs)
             walked |= left
-        obs = rest | walked if observer is None else rest | walked | observer
-        out = self._accel.intersect(o, d, dr.select(obs, tm_obs, 0.0), **kw)
-        out = Hits(out.t, out.prim, out.u, out.v, out.capped, dict(out.counters))
-        for mine, left, h in parts:
-            keep = mine & ~(left & (out.prim >= 0))
-            out.t = dr.select(keep, h.t, out.t)
-            out.prim = dr.select(keep, h.prim, out.prim)
-            out.u = dr.select(keep, h.u, out.u)
-            out.v = dr.select(keep, h.v, out.v)
-            out.capped = dr.select(keep, h.capped, out.capped)
-        return out
+        out = self._accel.intersect(o, d, dr.select(rest | walked, tm_obs, 0.0), **kw)
+        # an image's answer stands where the observer's walk found nothing nearer
+        return _merge_hits([(mine & ~(left & (out.prim >= 0)), h) for mine, left, h in parts]
+                           + [(rest | walked, out)])
 
     def _camera_hits(self, o, d, tmax, others, camera=None):
         """An orthographic camera's rays (all of them, or the lanes ``camera``): the camera
