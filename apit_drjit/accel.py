@@ -33,7 +33,7 @@ import drjit as dr
 import numpy as np
 
 from . import fragments as _frag
-from .cover import ALL_COVER
+from .cover import ALL_COVER, COVER_PAD
 from .node_lists import (SUB_SLOTS, NodeLists, PixelLists, build_node_lists, depth_extents,
                          build_sub_lists, pixel_sorted)
 from .occupancy import Occupancy, build_occupancy
@@ -432,7 +432,7 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
     extra["extent"] = depth_extents(frag_pixel, wmin, wmax, 6 * nd * nd)
     return FragmentArrays(*out[:3]), PixelLists(a, b, count, offset, nd,
                                                 out[3] if cover is not None else None,
-                                                float(pad_uv), **extra)
+                                                COVER_PAD, **extra)
 
 
 def as_rays(origins, directions, tmax):

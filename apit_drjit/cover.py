@@ -18,6 +18,15 @@ T = types()
 #: 4 x 8 too).
 COVER_U, COVER_V = 8, 4
 ALL_COVER = 0xFFFFFFFF
+#: The masks' widening (face coordinates) on both sides, the fragment's box at the build
+#: and the ray's stretch at the query (which adds its own rounding allowance,
+#: :data:`.walk_fast.COVER_ROUNDING`): 5e-6 of a face, about 40 float32 spacings at
+#: ``|u| = 1``, over the rounding of a clipped polygon's projected corners and of the
+#: vertices relative to the centre (a few spacings each). It was the fragments' ``pad_uv``
+#: (2e-5) until 2026-12-22: so wide that 53 % of the Armadillo's slowest camera rays (misses
+#: beside the silhouette) had a mask of two bits or more and scanned their whole pixel
+#: instead of a sub-list.
+COVER_PAD = 5e-6
 
 
 def cover_mask(ulo, uhi, vlo, vhi, u0, u1, v0, v1, pad):
@@ -25,8 +34,8 @@ def cover_mask(ulo, uhi, vlo, vhi, u0, u1, v0, v1, pad):
     box ``[ulo, uhi] x [vlo, vhi]``, widened by ``pad`` on each side, touches (clamped to the
     pixel's sub-grid). Build (a fragment's clipped polygon) and query (a ray's projected
     stretch) use this one function, so both place a coordinate alike; the widening covers
-    the float32 rounding of either projection (``pad`` = the fragments' ``pad_uv``, 2e-5 of
-    a face, about 100 times it).
+    the float32 rounding of either projection (``pad``: :data:`COVER_PAD`, the query adding
+    its own rounding allowance).
 
     Exactness: a triangle the ray's stretch hits, at a point inside the pixel, has that
     point in its clipped polygon and on the stretch, so the two boxes share its sub-cell,

@@ -25,7 +25,7 @@ from __future__ import annotations
 import drjit as dr
 
 from .clip import clip_triangle
-from .cover import cover_mask
+from .cover import COVER_PAD, cover_mask
 from .cube import face_axes, comp, pixel_bounds
 from .variant import types
 
@@ -152,7 +152,7 @@ def build_candidates(qx, qy, qz, pairs, n: int, pad_uv: float, pad_w_rel: float,
     extra = ()
     if want_cover:
         extra = (cover_mask(r["umin"], r["umax"], r["vmin"], r["vmax"], u0, u1, v0, v1,
-                            pad_uv),)
+                            COVER_PAD),)
     dr.eval(valid, wmin, wmax, pixel, tri, *extra)
     keep = dr.compress(valid)
     frag_pixel = dr.gather(T.UInt32, pixel, keep)

@@ -93,7 +93,7 @@ class PixelLists:
     #: in its fine pixel (:func:`.cover.cover_mask`; every bit set on the node lists' entries, which
     #: the direct path never reads); None without a direct grid.
     cover: object = None
-    #: The face-coordinate padding the masks were built with (the fragments' ``pad_uv``).
+    #: The face-coordinate padding the masks were built with (:data:`.cover.COVER_PAD`).
     pad_uv: float = 0.0
     #: Sub-cell lists of the crowded pixels (:func:`build_sub_lists`; None without them):
     #: per fine pixel its crowded rank (NONE: not crowded), the table of ``SUB_SLOTS``

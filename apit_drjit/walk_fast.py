@@ -476,9 +476,9 @@ def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):
 
     The mask is the box of the face coordinates of the stretch's two ends (a segment in the
     pixel's cone projects to the segment between its ends' projections; the far end at
-    infinity is the direction's own), widened by ``pad_uv`` and by the float32 rounding of
-    those projections (:data:`COVER_ROUNDING` times the larger of ``(|q0|_1 + t |d|_1) /
-    z`` at the two ends). A ray heading for the centre keeps only the part deeper than
+    infinity is the direction's own), widened by ``pl.pad_uv`` (:data:`.cover.COVER_PAD`)
+    and by the float32 rounding of those projections (:data:`COVER_ROUNDING` times the
+    larger of ``(|q0|_1 + t |d|_1) / z`` at the two ends). A ray heading for the centre keeps only the part deeper than
     :data:`COVER_SPLIT` of its start's depth (``w_bypass`` is that depth). Every bit where
     an end cannot be projected."""
     q0n = dr.abs(x0) + dr.abs(y0) + dr.abs(z0)
