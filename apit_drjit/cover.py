@@ -23,9 +23,9 @@ ALL_COVER = 0xFFFFFFFF
 #: :data:`.walk_fast.COVER_ROUNDING`): 5e-6 of a face, about 40 float32 spacings at
 #: ``|u| = 1``, over the rounding of a clipped polygon's projected corners and of the
 #: vertices relative to the centre (a few spacings each). It was the fragments' ``pad_uv``
-#: (2e-5) until 2026-12-22: so wide that 53 % of the Armadillo's slowest camera rays (misses
-#: beside the silhouette) had a mask of two bits or more and scanned their whole pixel
-#: instead of a sub-list.
+#: (2e-5) until 2026-12-22: so wide that 53 % of the Armadillo's slow camera-ray misses (10
+#: or more loop iterations, no hit) had a mask of two bits or more and scanned their whole
+#: pixel instead of a sub-list.
 COVER_PAD = 5e-6
 
 
