@@ -393,7 +393,7 @@ def _direct_grid(qx, qy, qz, ids, n, fast, pad_uv, pad_w_rel, pad_abs_o, near_o,
 
 
 def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, cover, count,
-                      offset, nd, pad_uv, est, max_bytes, sub_lists: bool = True):
+                      offset, nd, est, max_bytes, sub_lists: bool = True):
     """``frags`` (the node lists) followed by the two pixel lists of
     :class:`.node_lists.PixelLists` (built from the direct grid's pixel-sorted fragments),
     and their offsets and coverage masks."""
@@ -809,8 +809,8 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
     if lists is None:
         lists = NodeLists(frags.tri, frags.wmin, frags.wmax, dr.opaque(T.UInt32, 0))
     if direct_grid is not None:
-        frags, pixel_lists = _with_pixel_lists(frags, *direct_grid, sh.pad_uv, sh.est,
-                                               sh.max_bytes, fast.sub_lists)
+        frags, pixel_lists = _with_pixel_lists(frags, *direct_grid, sh.est, sh.max_bytes,
+                                               fast.sub_lists)
     else:
         z = dr.opaque(T.UInt32, 0)
         pixel_lists = PixelLists(z, z, dr.zeros(T.UInt32, 1), dr.zeros(T.UInt32, 1), 0)

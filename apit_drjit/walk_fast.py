@@ -478,9 +478,9 @@ def stretch_cover(pl, t_in, t_end, uv_in, bounds, x0, y0, z0, xd, yd, zd):
     pixel's cone projects to the segment between its ends' projections; the far end at
     infinity is the direction's own), widened by ``pl.pad_uv`` (:data:`.cover.COVER_PAD`)
     and by the float32 rounding of those projections (:data:`COVER_ROUNDING` times the
-    larger of ``(|q0|_1 + t |d|_1) / z`` at the two ends). A ray heading for the centre keeps only the part deeper than
-    :data:`COVER_SPLIT` of its start's depth (``w_bypass`` is that depth). Every bit where
-    an end cannot be projected."""
+    larger of ``(|q0|_1 + t |d|_1) / z`` at the two ends). A ray heading for the centre
+    keeps only the part deeper than :data:`COVER_SPLIT` of its start's depth (``w_bypass``
+    is that depth). Every bit where an end cannot be projected."""
     q0n = dr.abs(x0) + dr.abs(y0) + dr.abs(z0)
     dn = dr.abs(xd) + dr.abs(yd) + dr.abs(zd)
     z_in = dr.fma(t_in, zd, z0)
@@ -562,10 +562,9 @@ def skip_ahead(data, b0, cnt, use_b, lo, hi, pixel, mask, plo=None, phi=None):
     :data:`SKIP_MIN`, whose bound is finite and whose list's first entry (``plo``, list A's
     first wmin, and ``phi``, list B's first wmax, where given) does not already reach the
     range, in a branch that packets without such a lane skip; the list's end stays where it
-    was. Exact: it passes over only entries the scan
-    would examine without testing, for the widest depth range the scan will use (the range
-    only narrows while the list is scanned: ``best_t`` cuts it at the end the scan runs
-    towards, and the padding shrinks with it)."""
+    was. Exact: it passes over only entries the scan would examine without testing, for the
+    widest depth range the scan will use (the range only narrows while the list is scanned:
+    ``best_t`` cuts it at the end the scan runs towards, and the padding shrinks with it)."""
     pl = data.pixel_lists
     if getattr(pl, "extent", None) is None:
         return b0, cnt
@@ -576,8 +575,9 @@ def skip_ahead(data, b0, cnt, use_b, lo, hi, pixel, mask, plo=None, phi=None):
         # first wmin >= lo, or list B's first wmax <= hi (``plo`` / ``phi``: the first
         # entries of the pixel's own lists, which bound a sub-list's; inf where unknown).
         # Camera rays and most shadow rays start before their pixel's first fragment, and
-        # their search was wasted: without it their direct path ran 1.07-1.20x as fast
-        # (2026-12-22, AMD EPYC, the four scenes of bench_centre.py, interleaved).
+        # their search was wasted: without it the shadow rays of the four scenes of
+        # bench_centre.py ran 1.10-1.20x as fast, the Armadillo's and Buddha's camera rays
+        # 1.07x and 1.10x, the others' 1.00-1.02x (2026-12-22, AMD EPYC, interleaved).
         long = long & ~dr.select(use_b, phi <= hi, plo >= lo)
 
     def search(b0, cnt):
