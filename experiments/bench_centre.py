@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 from _study import (REPORTS, Records, kernel_timed, machine, machine_line,  # noqa: E402
                     measure_scenes)
 from apit_mitsuba import scenes  # noqa: E402
+from apit_mitsuba.comparison import agreement  # noqa: E402
 from apit_mitsuba.intersection import backends as B  # noqa: E402
 
 SCENES = ("paper_bunny", "paper_armadillo", "paper_buddha", "default")
@@ -79,6 +80,7 @@ def measure(name, args) -> dict:
     bes["apit_fast"].prepare(scene)
     build_ms = (time.perf_counter() - t0) * 1e3
     calls, answers = {}, {}
+    light_of = {sname: light for sname, (_, light) in sets.items()}
     for bname, be in bes.items():
         for sname, (ray, light) in sets.items():
             active = dr.full(mi.Bool, True, dr.width(ray.maxt))
@@ -119,7 +121,9 @@ def measure(name, args) -> dict:
             hit_r, hit_g = ref[0], got[0]
             differ = int(((hit_r != hit_g) | (hit_r & ((ref[1] != got[1]) | (ref[2] != got[2])))).sum())
             frac = float(hit_r.mean())
-        cells[sname] = dict(rays=n, hit_fraction=frac, differ=differ, **{
+        cells[sname] = dict(rays=n, hit_fraction=frac, differ=differ,
+                            differ_classes=_classes(scene, bes, ray, light_of[sname], ref, got),
+                            **{
             f"{b}_{m}_ms": statistics.median(src[(b, sname)])
             for b in bes for m, src in (("wall", wall), ("kernel", kern))})
         c = cells[sname]
@@ -132,6 +136,24 @@ def measure(name, args) -> dict:
                 calls=args.calls, sets=cells, build_ms=build_ms,
                 light_structures=st.get("lights", []),
                 date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+
+
+def _classes(scene, bes, ray, light, ref, got) -> dict:
+    """The rays answered differently (``ref``: Embree's answers, ``got``: ``apit_fast``'s),
+    replayed through both backends and classified as :func:`agreement.hit_agreement` does
+    (an edge tie, a graze, ..., or ``unexplained``): class -> count, the nonzero ones."""
+    if len(ref) == 1:
+        bad = np.nonzero(ref[0] != got[0])[0]
+    else:
+        bad = np.nonzero((ref[0] != got[0]) | (ref[0] & ((ref[1] != got[1]) | (ref[2] != got[2]))))[0]
+    if not len(bad):
+        return {}
+    o = np.array(ray.o, np.float32).reshape(3, -1).T[bad]
+    d = np.array(ray.d, np.float32).reshape(3, -1).T[bad]
+    t = np.array(ray.maxt, np.float32)[bad]
+    batch = agreement.RayBatch("closest" if light is None else "shadow", o, d, t, bad, light)
+    res = agreement.hit_agreement(scene, [batch], bes["mitsuba"], bes["apit_fast"])
+    return {k: v for k, v in res["classes"].items() if v}
 
 
 def markdown(rec: Records, meta: dict) -> str:
@@ -154,11 +176,21 @@ def markdown(rec: Records, meta: dict) -> str:
                      f"{sname} | {c['rays']:,} | {c['hit_fraction']:.1%} | "
                      f"{c['mitsuba_kernel_ms']:.2f} | {c['apit_fast_kernel_ms']:.2f} | {rk:.2f} | "
                      f">= {tgt:g} | {'yes' if rk >= tgt else 'no'} | {c['mitsuba_wall_ms']:.2f} | "
-                     f"{c['apit_fast_wall_ms']:.2f} | {rw:.2f} | {c['differ']} |")
-    L += ["", "Differing answers: camera rays whose hit / miss or primitive differs from Embree's "
-          "(ties between triangles sharing an edge count here too: `reports/accuracy.md` "
-          "classifies them), shadow rays whose blocked / free answer differs.", ""]
+                     f"{c['apit_fast_wall_ms']:.2f} | {rw:.2f} | {_differ(c)} |")
+    L += ["", "Differing answers: camera rays whose hit / miss or primitive differs from Embree's, "
+          "shadow rays whose blocked / free answer differs; each replayed through both "
+          "backends and classified as `reports/accuracy.md` classifies rays "
+          "(`agreement.hit_agreement`): " + "; ".join(
+              f"`{k}`: {agreement.CLASS_TEXT[k]}" for k in agreement.CLASSES) + ".", ""]
     return "\n".join(L) + "\n"
+
+
+def _differ(c) -> str:
+    """A cell's differing answers and their classes (``0``, or ``1 (tie_shared_edge 1)``)."""
+    cls = c.get("differ_classes")
+    if not c["differ"] or cls is None:
+        return str(c["differ"])
+    return f"{c['differ']} (" + ", ".join(f"{k} {v}" for k, v in cls.items()) + ")"
 
 
 def main(argv=None):

@@ -123,8 +123,16 @@ def _closest(backend, scene, o, d, t):
             "prim": np.where(valid, np.array(pi.prim_index, np.int64), -1),
             # A miss has no barycentrics: NaN, whatever the backend left there (0 from ours,
             # anything from another), so that no miss can ever pass for an edge graze.
-            "u": np.where(valid, np.array(pi.prim_uv.x, np.float64), np.nan),
-            "v": np.where(valid, np.array(pi.prim_uv.y, np.float64), np.nan)}
+            "u": np.where(valid, _floats(pi.prim_uv.x), np.nan),
+            "v": np.where(valid, _floats(pi.prim_uv.y), np.nan)}
+
+
+def _floats(x) -> np.ndarray:
+    """``x`` as float64, without the floating-point "invalid" warning that a signalling NaN
+    left in a miss's lane (uninitialised memory: another backend's) raises when widened;
+    every such lane is replaced by the caller."""
+    with np.errstate(invalid="ignore"):
+        return np.array(x, np.float64)
 
 
 def _occluded(backend, scene, o, d, t, light=None):
