@@ -34,8 +34,8 @@ import numpy as np
 
 from . import fragments as _frag
 from .cover import ALL_COVER, COVER_PAD
-from .node_lists import (SUB_SLOTS, NodeLists, PixelLists, build_node_lists, depth_extents,
-                         build_sub_lists, pixel_sorted)
+from .node_lists import (SUB_SLOTS, NodeLists, PixelLists, build_node_lists, build_sub_lists,
+                         pixel_sorted, running_reach)
 from .occupancy import Occupancy, build_occupancy
 from .packets import Packets, build_packets
 from .trees import PitTrees, build_pit
@@ -401,10 +401,11 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
     orders = [pixel_sorted(frag_pixel, wmin), pixel_sorted(frag_pixel, -wmax)]  # A, B
     sub = None
     if cover is not None and nf and sub_lists:
-        # Each sub-list entry: two copies of a fragment (A and B order), 12 + 4 + 16 bytes
-        # each with its packed record, and the build's temporaries: about 96 bytes.
+        # Each sub-list entry: two copies of a fragment (A and B order), 12 + 4 + 4 + 16
+        # bytes each with its reach and packed record, and the build's temporaries: about
+        # 104 bytes.
         sub = build_sub_lists(frag_pixel, cover, orders[0], orders[1], count, offset,
-                              max_entries=max(max_bytes - est, 0) // 96)
+                              max_entries=max(max_bytes - est, 0) // 104)
     nsub = dr.width(sub[0]) if sub is not None else 0
     total = n_old + 2 * nf + 2 * nsub
     out = [dr.zeros(T.UInt32, total), dr.zeros(T.Float, total), dr.zeros(T.Float, total)]
@@ -429,10 +430,34 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
     extra = {}
     if sub is not None:
         extra = dict(sub_table=sub[2], crowd=sub[3], sub_a=sa, sub_b=sb)
-    extra["extent"] = depth_extents(frag_pixel, wmin, wmax, 6 * nd * nd)
+    extra["reach"] = _reach(out[1], out[2], total, nf, nsub, a, b, sa, sb, orders, frag_pixel,
+                            offset, count, sub)
     return FragmentArrays(*out[:3]), PixelLists(a, b, count, offset, nd,
                                                 out[3] if cover is not None else None,
                                                 COVER_PAD, **extra)
+
+
+def _reach(wmin, wmax, total, nf, nsub, a, b, sa, sb, orders, frag_pixel, offset, count,
+           sub):
+    """:func:`.node_lists.running_reach` of every entry of the fragment arrays (``total``
+    entries: the node lists, which the direct path never reads, each entry a list of its
+    own, then the pixel lists A and B from ``a`` and ``b`` and the sub-lists from ``sa``
+    and ``sb``), each pixel list starting at its pixel's offset and each sub-list at its
+    own (``sub[4]``, ``sub[5]``)."""
+    start = dr.arange(T.UInt32, total)
+    is_b = dr.zeros(T.Bool, total)
+    for base, order, in_b in ((a, orders[0], False), (b, orders[1], True)):
+        k = base + dr.arange(T.UInt32, nf)
+        dr.scatter(start, base + dr.gather(T.UInt32, offset, dr.gather(T.UInt32, frag_pixel,
+                                                                       order)), k)
+        dr.scatter(is_b, in_b, k)
+    if sub is not None:
+        for base, first, in_b in ((sa, sub[4], False), (sb, sub[5], True)):
+            k = base + dr.arange(T.UInt32, nsub)
+            dr.scatter(start, base + first, k)
+            dr.scatter(is_b, in_b, k)
+    longest = int(dr.max(count)[0]) if dr.width(count) else 0
+    return running_reach(wmin, wmax, start, is_b, longest)
 
 
 def as_rays(origins, directions, tmax):
@@ -826,7 +851,7 @@ def _build_fast(sh: _Shared, fast: FastOptions) -> FastAccel:
         nd = pixel_lists.resolution
         nbytes += dr.width(direct_grid[0]) * 24 + 6 * nd * nd * 8
         nbytes += dr.width(pixel_lists.cover) * 4 if pixel_lists.cover is not None else 0
-        nbytes += dr.width(pixel_lists.extent) * 4 if pixel_lists.extent is not None else 0
+        nbytes += dr.width(pixel_lists.reach) * 4 if pixel_lists.reach is not None else 0
         if pixel_lists.sub_table is not None:
             nbytes += dr.width(pixel_lists.sub_table) * 4 + dr.width(pixel_lists.crowd) * 4
             sh.stats["crowded_pixels"] = dr.width(pixel_lists.sub_table) // (2 * SUB_SLOTS)

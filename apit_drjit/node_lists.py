@@ -103,10 +103,11 @@ class PixelLists:
     sub_table: object = None
     sub_a: object = None
     sub_b: object = None
-    #: Per fine pixel (Float): an upper bound of its fragments' depth extents ``wmax - wmin``
-    #: (:func:`depth_extents`), for the direct path's skip over a long list's entries that
-    #: lie wholly before the ray's depth range (:func:`.walk_fast.skip_ahead`); None: no skip.
-    extent: object = None
+    #: Per entry of the structure's fragment arrays (Float): its list's reach up to it
+    #: (:func:`running_reach`: list A's largest ``wmax`` so far, list B's smallest
+    #: ``wmin``), for the direct path's skip over a long list's entries that lie wholly
+    #: before the ray's depth range (:func:`.walk_fast.skip_ahead`); None: no skip.
+    reach: object = None
 
 
 #: A fine pixel with more fragments than this gets sub-cell lists (:func:`build_sub_lists`).
@@ -128,12 +129,14 @@ def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entr
 
     Returns None where no pixel is crowded, or where the sub-lists would hold more than
     ``max_entries`` entries (the caller's memory budget; they are an economy, never needed
-    for an answer), else ``(src_a, src_b, table, crowd)``:
+    for an answer), else ``(src_a, src_b, table, crowd, first_a, first_b)``:
     ``src_a`` / ``src_b`` the sub-lists' entries as indices into the pixel-sorted
     fragments (sub-list ``(rank, b)`` contiguous, ranks and bits in order); ``table``,
     UInt32, ``2 SUB_SLOTS`` words per crowded pixel, slot ``b < 32``: the sub-list's
     ``(offset from the sub-lists' base, count)``, slot 32: the pixel's own ``(offset,
-    count)``; ``crowd``, per fine pixel, its rank among the crowded ones or NONE."""
+    count)``; ``crowd``, per fine pixel, its rank among the crowded ones or NONE;
+    ``first_a`` / ``first_b``, per entry of ``src_a`` / ``src_b``, where its sub-list starts
+    (from the sub-lists' base: the offset of its table slot)."""
     # Crowded: more than SUB_LIST_MIN fragments, and a sub-cell's list at most half the
     # pixel's on average (sum of the masks' bits <= 16 x count): a pixel whose fragments
     # mostly cover it whole (walls) gains little and would copy each of them 32 times.
@@ -171,7 +174,7 @@ def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entr
     if first is None:
         return None
     src_a, key_a = first
-    src_b, _ = expand(order_b)
+    src_b, key_b = expand(order_b)
     sub_count = dr.zeros(T.UInt32, ncrowd * nsub)
     dr.scatter_reduce(dr.ReduceOp.Add, sub_count, T.UInt32(1), key_a)
     sub_off = dr.prefix_sum(sub_count)
@@ -185,21 +188,33 @@ def build_sub_lists(frag_pixel, cover, order_a, order_b, count, offset, max_entr
     at = 2 * (dr.arange(T.UInt32, ncrowd) * SUB_SLOTS + nsub)
     dr.scatter(table, dr.gather(T.UInt32, offset, which), at)
     dr.scatter(table, dr.gather(T.UInt32, count, which), at + 1)
-    dr.eval(src_a, src_b, table, crowd)
-    return src_a, src_b, table, crowd
+    first_a = dr.gather(T.UInt32, sub_off, key_a)
+    first_b = dr.gather(T.UInt32, sub_off, key_b)
+    dr.eval(src_a, src_b, table, crowd, first_a, first_b)
+    return src_a, src_b, table, crowd, first_a, first_b
 
 
-def depth_extents(frag_pixel, wmin, wmax, npix: int):
-    """Per pixel, a float32 bound ``E >= wmax - wmin`` over its fragments (0 for an empty
-    pixel): the float32 difference widened by ``1e-6`` of itself and of the larger depth
-    magnitude, far beyond its rounding (2^-24), so that ``wmin < lo - E`` implies
-    ``wmax < lo`` and ``wmax > hi + E`` implies ``wmin > hi`` for the stored depths."""
-    ext = dr.zeros(T.Float, npix)
-    if dr.width(wmin):
-        d = (wmax - wmin) * (1.0 + 1e-6) + 1e-6 * dr.maximum(dr.abs(wmin), dr.abs(wmax))
-        dr.scatter_reduce(dr.ReduceOp.Max, ext, d, frag_pixel)
-    dr.eval(ext)
-    return ext
+def running_reach(wmin, wmax, start, is_b, longest: int):
+    """Per entry of sorted lists laid out contiguously (entry ``k``'s list starts at
+    ``start[k]``): in a list A (``is_b`` False) the largest ``wmax`` of the list's entries up
+    to ``k`` (inclusive), in a list B the smallest ``wmin``. Along a list A it never falls
+    and along a list B it never rises, so a binary search finds the first entry whose reach
+    meets a depth range: every entry before it lies wholly in front of the range (A) or
+    behind it (B) (:func:`.walk_fast.skip_ahead`). ``longest``: the longest list's length
+    (the scan takes ``ceil(log2(longest))`` evaluated rounds, a Hillis-Steele scan clipped
+    at each list's start)."""
+    v = dr.select(is_b, -wmin, wmax)
+    idx = dr.arange(T.UInt32, dr.width(v))
+    dr.eval(v)
+    step = 1
+    while step < longest:
+        ok = idx >= start + step
+        v = dr.select(ok, dr.maximum(v, dr.gather(T.Float, v, idx - step, ok)), v)
+        dr.eval(v)
+        step *= 2
+    out = dr.select(is_b, -v, v)
+    dr.eval(out)
+    return out
 
 
 def pixel_sorted(frag_pixel, key):

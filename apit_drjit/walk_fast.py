@@ -549,24 +549,39 @@ class ScanState(Candidate):
 #: whose fragments in front of it it reads one by one, where the walk leaps empty tiles.
 MARCH_PIXELS = 8
 #: A direct-path list longer than this starts where its entries can first overlap the ray's
-#: depth range (:func:`skip_ahead`), not at its first entry.
-SKIP_MIN = 16
+#: depth range (:func:`skip_ahead`), not at its first entry. Measured with the lists' reach
+#: (2026-12-24, AMD EPYC Zen 5, AVX-512, 16-lane packets, traced 512^2 frames at N = 128,
+#: interleaved in shuffled order, medians of 15, scratch runs): 4 entries made the Buddha's
+#: frame 1.09-1.13x and the bunny's 1.10-1.14x faster than the per-pixel extent bound
+#: before it at 16 (the same at 16: 1.10x and 1.03x), the default scene's and the
+#: Armadillo's within their noise (duplicates 1.00-1.03x); camera and shadow rays 0.97-1.04x.
+SKIP_MIN = 4
 
 
-def skip_ahead(data, b0, cnt, use_b, lo, hi, pixel, mask, plo=None, phi=None):
+def skip_ahead(data, b0, cnt, use_b, lo, hi, mask, plo=None, phi=None):
     """``(b0, cnt)`` of a direct-path list scan moved past its leading entries that cannot
-    overlap ``[lo, hi]``: in list A (``wmin`` ascending) those with ``wmin < lo - E``, in list
-    B (``wmax`` descending) those with ``wmax > hi + E``, ``E`` the pixel's depth-extent bound
-    (:func:`.node_lists.depth_extents`), so that their ``wmax < lo`` / ``wmin > hi``. Found by
-    a binary search (one gather per step) for the lanes ``mask`` whose list is longer than
+    overlap ``[lo, hi]``: in list A (``wmin`` ascending) those before the first entry whose
+    reach (:func:`.node_lists.running_reach`: the largest ``wmax`` so far) meets ``lo``, in
+    list B (``wmax`` descending) those before the first whose reach (the smallest ``wmin``
+    so far) meets ``hi``, so that every entry passed over has ``wmax < lo`` / ``wmin > hi``.
+    Found by a binary search over the reach (one gather per step; it never falls along A
+    and never rises along B) for the lanes ``mask`` whose list is longer than
     :data:`SKIP_MIN`, whose bound is finite and whose list's first entry (``plo``, list A's
     first wmin, and ``phi``, list B's first wmax, where given) does not already reach the
     range, in a branch that packets without such a lane skip; the list's end stays where it
     was. Exact: it passes over only entries the scan would examine without testing, for the
     widest depth range the scan will use (the range only narrows while the list is scanned:
-    ``best_t`` cuts it at the end the scan runs towards, and the padding shrinks with it)."""
+    ``best_t`` cuts it at the end the scan runs towards, and the padding shrinks with it).
+    (The search's threshold is moved by ``1e-6`` of the bound towards the list's start, so
+    that it passes over less, never more.)
+
+    It replaced a bound ``E`` of each pixel's depth extents (entries of A with ``wmin < lo -
+    E``): the Buddha's specular rays of a 256^2 frame examined 49.1 fragments each instead
+    of 67.3 (45.2 with :data:`SKIP_MIN` 4), their direct path's loop 34.8 iterations
+    instead of 52.9, with the same hits and tests (2026-12-24, scratch run)."""
     pl = data.pixel_lists
-    if getattr(pl, "extent", None) is None:
+    reach = getattr(pl, "reach", None)
+    if reach is None:
         return b0, cnt
     bound = dr.select(use_b, hi, lo)
     long = mask & (cnt > SKIP_MIN) & dr.isfinite(bound)
@@ -581,18 +596,16 @@ def skip_ahead(data, b0, cnt, use_b, lo, hi, pixel, mask, plo=None, phi=None):
         long = long & ~dr.select(use_b, phi <= hi, plo >= lo)
 
     def search(b0, cnt):
-        e = dr.gather(T.Float, pl.extent, pixel, long)
-        thr = dr.select(use_b, hi + e + 1e-6 * dr.abs(hi), lo - e - 1e-6 * dr.abs(lo))
+        thr = dr.select(use_b, hi + 1e-6 * dr.abs(hi), lo - 1e-6 * dr.abs(lo))
         k_lo = dr.zeros(T.UInt32, dr.width(b0))
         k_hi = T.UInt32(dr.select(long, cnt, 0))
 
         def step(k_lo, k_hi):
             mid = (k_lo + k_hi) >> 1
             go = long & (k_lo < k_hi)
-            wa = dr.gather(T.Float, data.frags.wmin, b0 + mid, go & ~use_b)
-            wb = dr.gather(T.Float, data.frags.wmax, b0 + mid, go & use_b)
-            # (true from the first entry that may overlap on: each list is sorted)
-            past = dr.select(use_b, wb <= thr, wa >= thr)
+            r = dr.gather(T.Float, reach, b0 + mid, go)
+            # (true from the first entry that may overlap on: the reach is monotone)
+            past = dr.select(use_b, r <= thr, r >= thr)
             return dr.select(go & ~past, mid + 1, k_lo), dr.select(go & past, mid, k_hi)
 
         k, _ = dr.while_loop((k_lo, k_hi), lambda a, b: long & (a < b), step,
@@ -715,7 +728,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
             taken & (cnt > SUB_LIST_MIN), crowded_pixel, ray_cover, w_bypass, off, cnt,
             base_a, base_b)
     b0 = dr.select(use_b, base_b, base_a) + off
-    b0, cnt = skip_ahead(data, b0, cnt, use_b, lo, hi, fine, taken, plo, phi)
+    b0, cnt = skip_ahead(data, b0, cnt, use_b, lo, hi, taken, plo, phi)
     cnt_c = FastCounters.zero(width) if counters else None
     s0 = ScanState(active=taken, fcur=b0, fend=b0 + cnt, cand=dr.full(T.UInt32, NONE, width),
                    best_t=T.Float(st.best_t), best_prim=T.UInt32(st.best_prim),
@@ -750,7 +763,7 @@ def direct_first(data, st: Start, any_hit: bool, counters: bool):
         lo2, hi2 = depth_interval(data, t2, t_leave, best_t, z0, zd)
         noff, ncnt, nuse_b, nplo, nphi, *_ = _pixel_list(data, nfine, ins, lo2, hi2, zd, any_hit)
         nb0 = dr.select(nuse_b, pb, pa) + noff
-        nb0, ncnt = skip_ahead(data, nb0, ncnt, nuse_b, lo2, hi2, nfine, ins, nplo, nphi)
+        nb0, ncnt = skip_ahead(data, nb0, ncnt, nuse_b, lo2, hi2, ins, nplo, nphi)
         # (a lane handed on keeps ``t_out``: the walk starts there)
         return (ins, handed | ~ins, ni, nj, dr.select(ins, t2, t_in),
                 dr.select(ins, t_leave, t2), m_leave, moves - 1, nb0, nb0 + ncnt,

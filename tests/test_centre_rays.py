@@ -24,6 +24,7 @@ import mitsuba as mi
 
 import apit_drjit
 from apit_drjit.accel import FastOptions
+from apit_drjit.node_lists import SUB_SLOTS
 from apit_mitsuba import scenes
 from apit_mitsuba.comparison import agreement
 from apit_mitsuba.intersection import backends
@@ -424,6 +425,58 @@ def test_long_direct_lists_skip_what_lies_before_the_ray_and_answer_as_the_brute
     f_on, f_off = (np.asarray(h.counters["fragments"]).mean() for h in (on, off))
     assert f_on < 0.7 * f_off, f"the skip did not run: {f_on:.1f} vs {f_off:.1f} fragments"
     assert np.isfinite(np.asarray(got.t)).mean() > 0.5
+
+
+def _soup_in_box(n: int = 3000, seed: int = 4):
+    """Small random triangles (about 1/20 of a fine pixel across, at depths 1-3) in a narrow
+    cone along +z from the centre, inside a box: crowded fine pixels with partial coverage,
+    so the direct grid gets sub-cell lists."""
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.15, 0.15, (n, 2))
+    z = rng.uniform(1.0, 3.0, n)
+    base = np.c_[c * z[:, None], z]
+    tri = base[:, None, :] + rng.normal(scale=0.01, size=(n, 3, 3))
+    # and a few steep ones across the cone, from depth 0.9 to 3.2: early in a list A with
+    # a far wmax, so that a list's reach is not the reach of its last few entries
+    steep = np.array([[[-0.5, -0.5 + k / 8, 0.9], [0.6, -0.4 + k / 8, 0.95],
+                       [0.05, 0.1 + k / 8, 3.2]] for k in range(8)])
+    tri = np.concatenate([steep, tri])
+    wv, wf = meshes.box_walls((-4, -4, -4), (4, 4, 5))
+    m = len(tri)
+    V = np.concatenate([tri.reshape(-1, 3).astype(np.float32) + CENTRE, wv]).astype(np.float32)
+    F = np.concatenate([np.arange(3 * m).reshape(-1, 3), wf + 3 * m])
+    return V, F
+
+
+@pytest.mark.parametrize("which", ["stack", "soup"])
+def test_each_list_entrys_reach_is_its_lists_running_extreme(stack_scene, which):
+    """The direct grid's reach (:func:`apit_drjit.node_lists.running_reach`, what the skip
+    ahead searches) against NumPy's running maximum / minimum of each list read back from
+    the structure: at every entry of every pixel's list A the largest ``wmax`` of the list
+    up to it, of list B the smallest ``wmin``, and the same for every sub-cell list (the
+    soup has them)."""
+    V, F = stack_scene[:2] if which == "stack" else _soup_in_box()
+    acc = apit_drjit.build(V, F, CENTRE, 8, "fast")
+    pl = acc.pixel_lists
+    reach = np.asarray(pl.reach)
+    wmin, wmax = np.asarray(acc.frags.wmin), np.asarray(acc.frags.wmax)
+    a, b = (int(np.asarray(x)[0]) for x in (pl.a, pl.b))
+    lists = [(a + o, c) for o, c in zip(np.asarray(pl.offset), np.asarray(pl.count)) if c]
+    lists_b = [(b + o - a, c) for o, c in lists]
+    if which == "soup":
+        assert pl.sub_table is not None, "the soup should have crowded pixels"
+        # (SUB_SLOTS pairs per crowded pixel: one per sub-cell, then the pixel's own)
+        rows = np.asarray(pl.sub_table).reshape(-1, SUB_SLOTS, 2)[:, :SUB_SLOTS - 1]
+        rows = rows.reshape(-1, 2)
+        sa, sb = (int(np.asarray(x)[0]) for x in (pl.sub_a, pl.sub_b))
+        subs = [(o, c) for o, c in rows if c]
+        assert len(subs) > 10
+        lists += [(sa + o, c) for o, c in subs]
+        lists_b += [(sb + o, c) for o, c in subs]
+    assert max(c for _, c in lists) > 8
+    for (s_a, c), (s_b, _) in zip(lists, lists_b):
+        np.testing.assert_array_equal(reach[s_a:s_a + c], np.maximum.accumulate(wmax[s_a:s_a + c]))
+        np.testing.assert_array_equal(reach[s_b:s_b + c], np.minimum.accumulate(wmin[s_b:s_b + c]))
 
 
 def test_rays_an_images_direct_path_leaves_join_the_observers_walk(monkeypatch):
