@@ -419,45 +419,32 @@ def _with_pixel_lists(frags: FragmentArrays, frag_tri, frag_pixel, wmin, wmax, c
     # Opaque offsets: literal sizes would compile new kernels for every scene.
     a, b = dr.opaque(T.UInt32, n_old), dr.opaque(T.UInt32, n_old + nf)
     sa, sb = dr.opaque(T.UInt32, n_old + 2 * nf), dr.opaque(T.UInt32, n_old + 2 * nf + nsub)
-    parts = [(a, orders[0]), (b, orders[1])]
+    # Each list (part): its base, its entries' fragments, where each entry's list starts
+    # (from the base) and whether it is a list B, for the reach
+    # (:func:`.node_lists.running_reach`; a node-list entry is a list of its own).
+    def pixel_first(order):
+        return dr.gather(T.UInt32, offset, dr.gather(T.UInt32, frag_pixel, order))
+
+    parts = [(a, orders[0], pixel_first(orders[0]), False),
+             (b, orders[1], pixel_first(orders[1]), True)]
     if sub is not None:
-        parts += [(sa, sub[0]), (sb, sub[1])]
-    for base, p in parts:
+        parts += [(sa, sub[0], sub[4], False), (sb, sub[1], sub[5], True)]
+    start, is_b = dr.arange(T.UInt32, total), dr.zeros(T.Bool, total)
+    for base, p, first, in_b in parts:
         dst = base + dr.arange(T.UInt32, dr.width(p))
         for arr, src in zip(out, srcs):
             dr.scatter(arr, dr.gather(type(src), src, p), dst)
+        dr.scatter(start, base + first, dst)
+        dr.scatter(is_b, in_b, dst)
     dr.eval(*out)
     extra = {}
     if sub is not None:
         extra = dict(sub_table=sub[2], crowd=sub[3], sub_a=sa, sub_b=sb)
-    extra["reach"] = _reach(out[1], out[2], total, nf, nsub, a, b, sa, sb, orders, frag_pixel,
-                            offset, count, sub)
+    longest = int(dr.max(count)[0]) if dr.width(count) else 0
+    extra["reach"] = running_reach(out[1], out[2], start, is_b, longest)
     return FragmentArrays(*out[:3]), PixelLists(a, b, count, offset, nd,
                                                 out[3] if cover is not None else None,
                                                 COVER_PAD, **extra)
-
-
-def _reach(wmin, wmax, total, nf, nsub, a, b, sa, sb, orders, frag_pixel, offset, count,
-           sub):
-    """:func:`.node_lists.running_reach` of every entry of the fragment arrays (``total``
-    entries: the node lists, which the direct path never reads, each entry a list of its
-    own, then the pixel lists A and B from ``a`` and ``b`` and the sub-lists from ``sa``
-    and ``sb``), each pixel list starting at its pixel's offset and each sub-list at its
-    own (``sub[4]``, ``sub[5]``)."""
-    start = dr.arange(T.UInt32, total)
-    is_b = dr.zeros(T.Bool, total)
-    for base, order, in_b in ((a, orders[0], False), (b, orders[1], True)):
-        k = base + dr.arange(T.UInt32, nf)
-        dr.scatter(start, base + dr.gather(T.UInt32, offset, dr.gather(T.UInt32, frag_pixel,
-                                                                       order)), k)
-        dr.scatter(is_b, in_b, k)
-    if sub is not None:
-        for base, first, in_b in ((sa, sub[4], False), (sb, sub[5], True)):
-            k = base + dr.arange(T.UInt32, nsub)
-            dr.scatter(start, base + first, k)
-            dr.scatter(is_b, in_b, k)
-    longest = int(dr.max(count)[0]) if dr.width(count) else 0
-    return running_reach(wmin, wmax, start, is_b, longest)
 
 
 def as_rays(origins, directions, tmax):

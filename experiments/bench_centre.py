@@ -80,7 +80,6 @@ def measure(name, args) -> dict:
     bes["apit_fast"].prepare(scene)
     build_ms = (time.perf_counter() - t0) * 1e3
     calls, answers = {}, {}
-    light_of = {sname: light for sname, (_, light) in sets.items()}
     for bname, be in bes.items():
         for sname, (ray, light) in sets.items():
             active = dr.full(mi.Bool, True, dr.width(ray.maxt))
@@ -110,26 +109,24 @@ def measure(name, args) -> dict:
                 wall[key].append(w)
                 kern[key].append(k)
     cells = {}
-    for sname, (ray, _) in sets.items():
+    for sname, (ray, light) in sets.items():
         n = int(dr.width(ray.maxt))
         ref = answers[("mitsuba", sname)]
         got = answers[("apit_fast", sname)]
-        if len(ref) == 1:
-            differ = int((ref[0] != got[0]).sum())
-            frac = float(ref[0].mean())
-        else:
-            hit_r, hit_g = ref[0], got[0]
-            differ = int(((hit_r != hit_g) | (hit_r & ((ref[1] != got[1]) | (ref[2] != got[2])))).sum())
-            frac = float(hit_r.mean())
-        cells[sname] = dict(rays=n, hit_fraction=frac, differ=differ,
-                            differ_classes=_classes(scene, bes, ray, light_of[sname], ref, got),
+        # shadow rays: blocked or free; camera rays: hit or miss, and the primitive hit
+        bad = ref[0] != got[0]
+        if len(ref) > 1:
+            bad |= ref[0] & ((ref[1] != got[1]) | (ref[2] != got[2]))
+        bad = np.nonzero(bad)[0]
+        cells[sname] = dict(rays=n, hit_fraction=float(ref[0].mean()), differ=len(bad),
+                            differ_classes=_classes(scene, bes, ray, light, bad),
                             **{
             f"{b}_{m}_ms": statistics.median(src[(b, sname)])
             for b in bes for m, src in (("wall", wall), ("kernel", kern))})
         c = cells[sname]
         print(f"{name} {sname}: {n:,} rays; Embree {c['mitsuba_kernel_ms']:.2f} ms, apit_fast "
               f"{c['apit_fast_kernel_ms']:.2f} ms kernel ({c['mitsuba_kernel_ms'] / c['apit_fast_kernel_ms']:.2f}x); "
-              f"wall {c['mitsuba_wall_ms']:.2f} / {c['apit_fast_wall_ms']:.2f}; differ {differ}",
+              f"wall {c['mitsuba_wall_ms']:.2f} / {c['apit_fast_wall_ms']:.2f}; differ {c['differ']}",
               flush=True)
     st = bes["apit_fast"].stats
     return dict(scene=name, film=args.film, resolution=args.resolution, rounds=args.rounds,
@@ -138,14 +135,11 @@ def measure(name, args) -> dict:
                 date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
 
 
-def _classes(scene, bes, ray, light, ref, got) -> dict:
-    """The rays answered differently (``ref``: Embree's answers, ``got``: ``apit_fast``'s),
-    replayed through both backends and classified as :func:`agreement.hit_agreement` does
-    (an edge tie, a graze, ..., or ``unexplained``): class -> count, the nonzero ones."""
-    if len(ref) == 1:
-        bad = np.nonzero(ref[0] != got[0])[0]
-    else:
-        bad = np.nonzero((ref[0] != got[0]) | (ref[0] & ((ref[1] != got[1]) | (ref[2] != got[2]))))[0]
+def _classes(scene, bes, ray, light, bad) -> dict:
+    """The rays ``bad`` (indices into ``ray``) that Embree and ``apit_fast`` answered
+    differently, replayed through both backends and classified as
+    :func:`agreement.hit_agreement` does (an edge tie, a graze, ..., or ``unexplained``):
+    class -> count, the nonzero ones."""
     if not len(bad):
         return {}
     o = np.array(ray.o, np.float32).reshape(3, -1).T[bad]

@@ -461,8 +461,9 @@ def test_each_list_entrys_reach_is_its_lists_running_extreme(stack_scene, which)
     reach = np.asarray(pl.reach)
     wmin, wmax = np.asarray(acc.frags.wmin), np.asarray(acc.frags.wmax)
     a, b = (int(np.asarray(x)[0]) for x in (pl.a, pl.b))
-    lists = [(a + o, c) for o, c in zip(np.asarray(pl.offset), np.asarray(pl.count)) if c]
-    lists_b = [(b + o - a, c) for o, c in lists]
+    pixels = [(o, c) for o, c in zip(np.asarray(pl.offset), np.asarray(pl.count)) if c]
+    lists = [(a + o, c) for o, c in pixels]
+    lists_b = [(b + o, c) for o, c in pixels]
     if which == "soup":
         assert pl.sub_table is not None, "the soup should have crowded pixels"
         # (SUB_SLOTS pairs per crowded pixel: one per sub-cell, then the pixel's own)
